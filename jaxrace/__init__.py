@@ -1,0 +1,3 @@
+"""jaxrace: a JAX-accelerated, batched racing simulator and trainer."""
+
+__version__ = "0.1.0"
