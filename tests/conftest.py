@@ -13,6 +13,12 @@ import pathlib
 
 import pytest
 
+# Tests share the persistent compilation cache (a repeat run skips most compiles).
+os.environ.setdefault("JAXRACE_CACHE_DIR", str(pathlib.Path.home() / ".cache" / "jaxrace" / "xla-tests"))
+from jaxrace._cache import enable_compilation_cache  # noqa: E402
+
+enable_compilation_cache()
+
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 DEFAULT_TRACKS_DIR = REPO_ROOT.parent / "shared" / "tracks"
 

@@ -26,8 +26,8 @@ algebraic Riccati equation (DARE)::
 and ``u = -K x`` with ``K = (R + B' P B)^{-1} B' P A`` (python-control's
 ``control.dlqr`` convention).
 
-The DARE is solved by the structure-preserving doubling algorithm (SDA; Chu,
-Fan, Lin & Wang 2004). With ``G = B R^{-1} B'``, start from
+The DARE is solved by the structure-preserving doubling algorithm (SDA of
+E. K.-W. Chu, H.-Y. Fan, W.-W. Lin and co-authors). With ``G = B R^{-1} B'``, start from
 ``A_0 = A, G_0 = G, H_0 = Q`` and iterate, with ``W_k = I + G_k H_k``::
 
     A_{k+1} = A_k W_k^{-1} A_k
@@ -35,9 +35,11 @@ Fan, Lin & Wang 2004). With ``G = B R^{-1} B'``, start from
     H_{k+1} = H_k + A_k' H_k W_k^{-1} A_k
 
 ``H_k -> P`` quadratically: the error falls like ``rho(A - BK)^(2^(k+1))``,
-so a fixed 50 iterations converge to machine precision even for closed-loop
-poles within 1e-12 of the unit circle. The iteration count is static
-(``lax.fori_loop``), so the solve is jit- and vmap-able.
+so the steps needed grow only like ``log2(1 / (1 - rho))``. The AV-21 model
+at ``dt = 0.01`` (closed-loop ``rho`` up to about 0.999) converges in 15; the
+fixed default of 50 leaves a wide margin. After convergence ``A_k`` underflows
+to zero and the iterates stay put. The count is static (``lax.fori_loop``),
+so the solve is jit- and vmap-able.
 
 Gradients come from implicit differentiation of the DARE (``jax.custom_vjp``),
 not from unrolling the iteration. At the solution, with ``Acl = A - B K``,
@@ -49,6 +51,12 @@ so for a cotangent ``P_bar`` the adjoint ``Y`` solves ``Y = Acl Y Acl' + sym(P_b
 and ``Q_bar = Y``, ``R_bar = K Y K'``, ``A_bar = 2 P Acl Y``,
 ``B_bar = -2 P Acl Y K'``. Only the symmetric parts of ``Q`` and ``R`` are
 used (they are symmetrised on entry) and ``P`` is returned exactly symmetric.
+The Stein equation is solved directly as the ``n^2 x n^2`` linear system
+``(I - Acl (x) Acl) vec(Y) = vec(C)`` (``solve_stein``): for n = 4 that is one
+16 x 16 LU, exact to rounding however close ``rho(Acl)`` is to 1, with no
+iteration count to choose; above n = 8 (cost ``n^6``) Smith's doubling is
+used instead. The backward pass is itself differentiable (reverse over
+reverse works); forward mode (``jax.jvp``, ``jacfwd``) is not defined.
 
 Feed-forward for a steady turn of curvature ``kappa`` (Rajamani eq. 3.12,
 axle stiffnesses): with ``L = lf + lr`` and the understeer gradient
@@ -59,9 +67,10 @@ the error model has ``e_y = 0`` and ``e_psi = e_psi_ss`` when::
     e_psi_ss = (-lr + lf m vx^2 / (cr L)) kappa,
 
 where ``k_epsi = K[2]`` is the heading-error gain of ``u = -K x + delta_ff``.
-The first term alone (``k_epsi = 0``) is the kinematic-plus-understeer steer
-of a steady turn; the second cancels the pull of the heading-error feedback
-on the heading error that a steady turn needs.
+The first term alone (``k_epsi = 0``) is the steer of the steady turn itself
+(kinematic plus understeer); the second offsets the feedback
+``-k_epsi * e_psi_ss`` that the turn's unavoidable heading error would
+otherwise add, which would leave the car settled off the line (``e_y != 0``).
 """
 
 from __future__ import annotations
@@ -167,8 +176,9 @@ def _sda(a, b, q, r, num_iters):
     def body(_, carry):
         ak, gk, hk = carry
         w = eye + gk @ hk
-        w_inv_a = jnp.linalg.solve(w, ak)
-        w_inv_g = jnp.linalg.solve(w, gk)
+        # One factorisation of W for both right-hand sides.
+        w_inv_ag = jnp.linalg.solve(w, jnp.concatenate([ak, gk], axis=1))
+        w_inv_a, w_inv_g = w_inv_ag[:, :n], w_inv_ag[:, n:]
         a_next = ak @ w_inv_a
         g_next = _sym(gk + ak @ w_inv_g @ ak.T)
         h_next = _sym(hk + ak.T @ hk @ w_inv_a)
@@ -225,6 +235,7 @@ def _lqr_args(a, b, q, r):
     return a, b, _sym(q), _sym(r)
 
 
+@functools.partial(jax.jit, static_argnames=("num_iters",))
 def dare(A, B, Q, R, *, num_iters=SDA_ITERS):
     """Stabilising solution of the discrete algebraic Riccati equation.
 
@@ -238,7 +249,7 @@ def dare(A, B, Q, R, *, num_iters=SDA_ITERS):
       A: (n, n) state matrix.
       B: (n, m) input matrix; ``(A, B)`` stabilisable.
       Q: (n, n) state weight, symmetric positive semi-definite (only its
-        symmetric part is used); ``(Q, A)`` detectable.
+        symmetric part is used); ``(A, Q^(1/2))`` detectable.
       R: (m, m) input weight, symmetric positive definite.
       num_iters: doubling steps (static). The error falls like
         ``rho(A - B K)^(2^(k+1))``; the default 50 is far beyond convergence.
@@ -250,6 +261,7 @@ def dare(A, B, Q, R, *, num_iters=SDA_ITERS):
     return _dare(a, b, q, r, int(num_iters))
 
 
+@functools.partial(jax.jit, static_argnames=("num_iters",))
 def dlqr(A, B, Q, R, *, num_iters=SDA_ITERS):
     """Discrete-time LQR gain, with ``u = -K x`` as in ``control.dlqr``.
 
@@ -273,6 +285,7 @@ def dlqr(A, B, Q, R, *, num_iters=SDA_ITERS):
 # Lateral error model
 
 
+@jax.jit
 def lateral_error_model(vx, mass, lf, lr, iz, cf, cr):
     """Continuous-time lateral error dynamics at constant speed (Rajamani).
 
@@ -316,6 +329,7 @@ def lateral_error_model(vx, mass, lf, lr, iz, cf, cr):
     return a, b, e
 
 
+@jax.jit
 def discretize(A, B, E, dt):
     """Exact zero-order-hold discretisation of ``dx/dt = A x + B u + E d``.
 
@@ -327,7 +341,8 @@ def discretize(A, B, E, dt):
 
     Returns:
       ``(Ad, Bd, Ed)``: (n, n), (n, m), (n, p), from the matrix exponential
-      of ``dt * [[A, B, E], [0, 0, 0]]``.
+      of ``dt * [[A, B, E], [0, 0, 0]]`` (``jax.scipy.linalg.expm``, which
+      gives NaN past its 16 squarings, i.e. for a norm above about 3e5).
     """
     dtype = _float_dtype(A, B, E, dt)
     a, b, e, dt = (jnp.asarray(x, dtype) for x in (A, B, E, dt))
@@ -359,8 +374,8 @@ def understeer_gradient(mass, lf, lr, cf, cr):
 def steady_state_heading_error(vx, kappa, mass, lf, lr, cr):
     """Heading error of the steady turn that has ``e_y = 0``.
 
-    ``e_psi_ss = (-lr + lf m vx^2 / (cr L)) kappa``: the body side-slip that a
-    turn of curvature ``kappa`` at speed ``vx`` needs, seen as heading error.
+    ``e_psi_ss = (-lr + lf m vx^2 / (cr L)) kappa``: minus the body side-slip
+    angle of a steady turn of curvature ``kappa`` at speed ``vx``.
 
     Args:
       vx: (...) m/s.
@@ -478,6 +493,11 @@ def build_gain_schedule(speeds, Q, R, dt, mass, lf, lr, iz, cf, cr, *, num_iters
     q = _per_speed("Q", q, num_speeds, [(n, n)], [(num_speeds, n, n)], (n, n))
     r = _per_speed("R", r, num_speeds, [(), (1, 1)], [(num_speeds,), (num_speeds, 1, 1)], (1, 1))
 
+    return _build_gain_schedule(speeds, q, r, dt, mass, lf, lr, iz, cf, cr, num_iters=int(num_iters))
+
+
+@functools.partial(jax.jit, static_argnames=("num_iters",))
+def _build_gain_schedule(speeds, q, r, dt, mass, lf, lr, iz, cf, cr, *, num_iters):
     def one(vx, q_s, r_s):
         a, b, e = lateral_error_model(vx, mass, lf, lr, iz, cf, cr)
         ad, bd, _ = discretize(a, b, e, dt)
@@ -496,6 +516,7 @@ def build_gain_schedule(speeds, Q, R, dt, mass, lf, lr, iz, cf, cr, *, num_iters
     )
 
 
+@jax.jit
 def gain_at(schedule, vx):
     """Gain row at speed ``vx``, linear between grid speeds, clamped at the ends.
 
@@ -518,6 +539,7 @@ def gain_at(schedule, vx):
     return (1.0 - w) * gains[idx] + w * gains[idx + 1]
 
 
+@jax.jit
 def feedforward_at(schedule, vx, kappa):
     """Steady-turn feed-forward steer using the schedule's heading gain.
 

@@ -1,38 +1,40 @@
 """Minimum-curvature race line over lateral offsets (host side, NumPy/SciPy float64).
 
-The race line is the closed curve p(s) = c(s) + ey(s) n(s) (c the centre line,
-n its unit left normal, ey the lateral offset, > 0 to the left) that minimises
-the bending energy
-
-    J = sum_i kappa_i^2 ds_i
-
-subject to the box bounds -(w_right_i - d) <= ey_i <= w_left_i - d, with
-d = half_width + margin the clearance kept from each edge.
+The race line is the closed curve p = c + ey n (c the centre line, n its unit
+left normal, ey the lateral offset, > 0 to the left) that keeps
+-(w_right - d) <= ey <= w_left - d, d = half_width + margin the clearance from
+each edge, and bends as little as possible: sum_i kappa_i^2 ds_i.
 
 Method (iterated QP, after Heilmeier et al. 2019, in our own formulation):
 
 1. Resample the centre line at uniform arc length ``step`` (periodic cubic
-   spline), giving reference points r_j with fixed unit left normals n_j and
-   bounds from the widths.
+   spline): knots r_j with fixed unit left normals n_j. Each knot's bounds are
+   the tightest of the input points' within half a step.
 2. Linearise the curvature around the current line q_j = r_j + ey_j n_j with
    its first derivatives frozen: the unit tangent t_j = (q_{j+1} - q_{j-1}) /
-   |q_{j+1} - q_{j-1}| and the chords h_j = |q_{j+1} - q_j| are held, and the
+   |q_{j+1} - q_{j-1}| and the chords h_j = |q_{j+1} - q_j| are held and the
    second derivative is the three-point difference, so that
 
        kappa_j ~= 2 / (h_{j-1} + h_j) * t_j x ((p_{j+1} - p_j) / h_j
                                               - (p_j - p_{j-1}) / h_{j-1})
 
-   is affine in the new offsets (x is the planar cross product).
+   is affine in the new offsets (x the planar cross product).
 3. Minimise sum_j w_j kappa_j^2 (w_j = (h_{j-1} + h_j) / 2) under the box
-   bounds: a box-bounded sparse linear least-squares problem, convex.
-4. Rebuild the line, recompute the curvature exactly, and repeat until the
-   largest gap between the linearised and the recomputed curvature is below
-   ``tol`` (the first iterations take damped steps, as in the reference
-   method).
-5. Map the offsets back to the input points: the optimised knots are joined
-   by a periodic cubic spline, and each input point's offset is where its
-   normal meets that curve; a final clip keeps every input point inside its
-   bounds.
+   bounds: a convex QP with a periodic pentadiagonal Hessian, solved by
+   projected Newton with sparse LU (exact once the active set settles).
+4. Rebuild the line, recompute its curvature and repeat until the largest gap
+   between the linearised and the recomputed curvature is below ``tol``; the
+   first ``DAMPED_ITERS`` steps are scaled by k / DAMPED_ITERS.
+5. Map back: each input point's offset is where its normal meets the periodic
+   cubic spline through the optimised knots. Where that puts an input point
+   past its bound, the two knots beside it are tightened by the overshoot and
+   the QP is solved again (once is usually enough); a last clip removes what
+   is left (at most BOUND_SLACK_M unless the passes run out).
+
+Frozen derivatives make each QP prefer the line that bends less per
+reference step, which is the shorter one where the two differ: a ring of
+constant width comes out on its inner edge (also the quicker lap), as with
+TUM's optimiser, although the bending energy alone would pick the outer edge.
 
 Curvature of any closed polyline (:func:`closed_curvature`) comes from a
 periodic cubic spline in chord length, kappa = (x' y'' - y' x'') /
@@ -46,15 +48,18 @@ from typing import NamedTuple
 import numpy as np
 import scipy.sparse as sp
 from scipy.interpolate import CubicSpline
-from scipy.optimize import lsq_linear
+from scipy.sparse.linalg import spsolve
 
 from jaxrace.errors import JaxraceError
 
 MIN_POINTS = 8
 DEFAULT_STEP_M = 3.0
-DEFAULT_TOL = 1e-3  # 1/m, largest linearisation error of the curvature at convergence
+DEFAULT_TOL = 1e-4  # 1/m, largest linearisation error of the curvature at convergence
 DEFAULT_MAX_ITERS = 30
 DAMPED_ITERS = 3  # the first iterations take the step scaled by k / DAMPED_ITERS
+BOUND_PASSES = 4  # solves with tightened knot bounds until the input points clear the edges
+BOUND_SLACK_M = 1e-4  # overshoot at an input point that the final clip may remove, m
+BOUND_PAD_M = 2e-3  # extra tightening of an offending knot bound, m
 
 
 class RacelineResult(NamedTuple):
@@ -86,7 +91,8 @@ def _as_closed_xy(xy, name: str = "xy") -> np.ndarray:
         raise JaxraceError(f"{name} needs at least {MIN_POINTS} points, got {xy.shape[0]}")
     bad = ~np.isfinite(xy).all(axis=1)
     if bad.any():
-        raise JaxraceError(f"{name} has a non-finite point at row {int(np.argmax(bad))}: {xy[np.argmax(bad)]}")
+        k = int(np.argmax(bad))
+        raise JaxraceError(f"{name} has a non-finite point at row {k}: {xy[k]}")
     seg = np.linalg.norm(np.roll(xy, -1, axis=0) - xy, axis=1)
     if np.any(seg <= 1e-9):
         k = int(np.argmax(seg <= 1e-9))
@@ -137,12 +143,27 @@ def left_normals(xy) -> np.ndarray:
     return np.stack([-t[:, 1], t[:, 0]], axis=1)
 
 
-def race_line_xy(xy, ey) -> np.ndarray:
-    """Race line points xy + ey * n_left, with n_left from :func:`left_normals`.
+def _point_normals(xy: np.ndarray, normals) -> np.ndarray:
+    if normals is None:
+        return left_normals(xy)
+    nrm = np.asarray(normals, np.float64)
+    if nrm.shape != xy.shape:
+        raise JaxraceError(f"normals must have shape {xy.shape}, got {nrm.shape}")
+    norm = np.linalg.norm(nrm, axis=1, keepdims=True)
+    bad = ~(np.isfinite(norm[:, 0]) & (norm[:, 0] > 0.5) & (norm[:, 0] < 2.0))
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise JaxraceError(f"normals must be unit vectors, got {nrm[k]} at row {k}")
+    return nrm / norm
+
+
+def race_line_xy(xy, ey, normals=None) -> np.ndarray:
+    """Race line points xy + ey * n_left.
 
     Args:
       xy: (N, 2) closed centre line.
       ey: (N,) lateral offsets, m, > 0 left.
+      normals: (N, 2) unit left normals to use; None for :func:`left_normals`.
 
     Returns:
       (N, 2) race line points.
@@ -151,7 +172,7 @@ def race_line_xy(xy, ey) -> np.ndarray:
     ey = np.asarray(ey, np.float64)
     if ey.shape != (xy.shape[0],):
         raise JaxraceError(f"ey must have shape ({xy.shape[0]},), got {ey.shape}")
-    return xy + ey[:, None] * left_normals(xy)
+    return xy + ey[:, None] * _point_normals(xy, normals)
 
 
 def kappa2_integral(xy) -> float:
@@ -240,10 +261,50 @@ def _linear_curvature(ref: np.ndarray, nrm: np.ndarray, q: np.ndarray):
     return k_mat, k0, 0.5 * (hf + hb)
 
 
-def _solve_box_lsq(a_mat, b, lo, hi, x0):
-    res = lsq_linear(a_mat, b, bounds=(lo, hi), method="trf", tol=1e-12, lsmr_tol="auto",
-                     max_iter=2000)
-    return np.clip(res.x, lo, hi)
+def _solve_box_qp(h_mat, g, lo, hi, x0, max_iter: int = 200, tol: float = 1e-10):
+    """min 1/2 x^T H x + g^T x subject to lo <= x <= hi, H sparse positive semidefinite.
+
+    Projected Newton (Bertsekas 1982): the variables held at a bound by their
+    gradient are fixed, the rest take an exact Newton step (sparse LU), and a
+    backtracking search along the projection arc makes every pass descend.
+    Warm-started from ``x0``; exact in finitely many passes once the active set
+    settles. Returns (x, solved): solved is False when the passes ran out
+    before the projected gradient fell below ``tol``.
+    """
+    x = np.clip(x0, lo, hi)
+    diag = h_mat.diagonal()
+    reg = 1e-12 * float(np.mean(diag))
+    eye = sp.identity(len(x), format="csr")
+    h_reg = (h_mat + reg * eye).tocsr()
+    f = lambda z: 0.5 * z @ (h_mat @ z) + g @ z
+    fx = f(x)
+    for k in range(1, max_iter + 1):
+        grad = h_mat @ x + g
+        pg = x - np.clip(x - grad, lo, hi)
+        pg_norm = float(np.max(np.abs(pg)))
+        if pg_norm <= tol:
+            return x, True
+        eps = min(1e-6, pg_norm)
+        fixed = ((x <= lo + eps) & (grad > 0)) | ((x >= hi - eps) & (grad < 0))
+        free = ~fixed
+        d = np.zeros_like(x)
+        d[fixed] = -grad[fixed] / diag[fixed]
+        if free.any():
+            d[free] = spsolve(h_reg[free][:, free].tocsc(), -grad[free])
+        alpha = 1.0
+        for _ in range(40):
+            x_new = np.clip(x + alpha * d, lo, hi)
+            f_new = f(x_new)
+            # Armijo on the projection arc (Bertsekas' condition).
+            step = x - x_new
+            decrease = grad[free] @ step[free] + grad[fixed] @ step[fixed]
+            if fx - f_new >= 1e-4 * decrease:
+                break
+            alpha *= 0.5
+        else:  # no descent left at rounding level: as good as it gets
+            return x, pg_norm <= 1e3 * tol
+        x, fx = x_new, f_new
+    return x, False
 
 
 def _map_to_points(line_knots: np.ndarray, ey_guess: np.ndarray, xy: np.ndarray,
@@ -277,6 +338,46 @@ def _map_to_points(line_knots: np.ndarray, ey_guess: np.ndarray, xy: np.ndarray,
     return ey
 
 
+def _window_min(s_pts, values, s_knots, length, half_window):
+    """Per knot, the smallest of the input points' values within +-half_window
+    of arc length (periodic); a knot with no point in reach takes the
+    interpolated value."""
+    n = len(s_pts)
+    s_ext = np.concatenate([s_pts - length, s_pts, s_pts + length])
+    i0 = np.searchsorted(s_ext, s_knots - half_window - 1e-9, side="left")
+    i1 = np.searchsorted(s_ext, s_knots + half_window + 1e-9, side="right")
+    out = np.interp(s_knots, s_pts, values, period=length)
+    out = np.where(i1 > i0, np.inf, out)
+    for off in range(int(np.max(i1 - i0, initial=0))):
+        out = np.where(i0 + off < i1, np.minimum(out, values[np.mod(i0 + off, n)]), out)
+    return out
+
+
+def _ordered(lo, hi):
+    """Where a lower bound passed the upper one, both become their midpoint."""
+    mid = 0.5 * (lo + hi)
+    return np.minimum(lo, mid), np.maximum(hi, mid)
+
+
+def _iterate_qp(ref, nrm, lo, hi, ey, max_iters, tol, damped):
+    """The IQP loop on the knots. Returns (ey, iterations, converged)."""
+    min_iters = DAMPED_ITERS if damped else 1
+    for it in range(1, max_iters + 1):
+        q = ref + ey[:, None] * nrm
+        k_mat, k0, w = _linear_curvature(ref, nrm, q)
+        # sum_j w_j kappa_j^2 = x^T (K^T W K) x + 2 (K^T W k0)^T x + const.
+        kw = (sp.diags(w) @ k_mat).tocsr()
+        sol, solved = _solve_box_qp((k_mat.T @ kw).tocsr(), kw.T @ k0, lo, hi, ey)
+        frac = min(1.0, it / DAMPED_ITERS) if damped else 1.0
+        ey_new = ey + frac * (sol - ey)
+        err = float(np.max(np.abs((k_mat @ ey_new + k0)
+                                  - _three_point_curvature(ref + ey_new[:, None] * nrm))))
+        ey = ey_new
+        if it >= min_iters and err < tol and solved:
+            return ey, it, True
+    return ey, max_iters, False
+
+
 def _validate_widths(n: int, w_left, w_right, half_width, margin):
     wl = np.asarray(w_left, np.float64)
     wr = np.asarray(w_right, np.float64)
@@ -284,7 +385,8 @@ def _validate_widths(n: int, w_left, w_right, half_width, margin):
         if w.shape != (n,):
             raise JaxraceError(f"{name} must have shape ({n},), got {w.shape}")
         if not np.isfinite(w).all():
-            raise JaxraceError(f"{name} has a non-finite value at index {int(np.argmax(~np.isfinite(w)))}")
+            k = int(np.argmax(~np.isfinite(w)))
+            raise JaxraceError(f"{name} has a non-finite value at index {k}")
     for name, v in (("half_width", half_width), ("margin", margin)):
         if not np.isfinite(v) or v < 0:
             raise JaxraceError(f"{name} must be a non-negative number of metres, got {v}")
@@ -307,6 +409,8 @@ def min_curvature_offsets(
     step: float = DEFAULT_STEP_M,
     max_iters: int = DEFAULT_MAX_ITERS,
     tol: float = DEFAULT_TOL,
+    *,
+    normals=None,
 ) -> RacelineResult:
     """Minimum-curvature race line of a closed track, as lateral offsets.
 
@@ -321,9 +425,11 @@ def min_curvature_offsets(
       max_iters: most QP solves.
       tol: stop once the largest linearisation error of the curvature is
         below this, 1/m.
+      normals: (N, 2) unit left normals of xy along which the widths were
+        measured and ey is wanted (a Track's own); None for :func:`left_normals`.
 
     Returns:
-      :class:`RacelineResult`; the line is ``race_line_xy(xy, result.ey)``.
+      :class:`RacelineResult`; the line is ``race_line_xy(xy, result.ey, normals)``.
     """
     xy = _as_closed_xy(xy)
     n = len(xy)
@@ -333,7 +439,7 @@ def min_curvature_offsets(
     if int(max_iters) < 1:
         raise JaxraceError(f"max_iters must be at least 1, got {max_iters}")
 
-    # Reference at uniform arc length `step`, bounds interpolated along it.
+    # Reference at uniform arc length `step`.
     spline, u = _closed_spline(xy)
     length = u[-1]
     m = max(MIN_POINTS, int(round(length / step)))
@@ -342,40 +448,42 @@ def min_curvature_offsets(
     d1 = spline(u_ref, 1)
     t_ref = d1 / np.linalg.norm(d1, axis=1, keepdims=True)
     nrm_ref = np.stack([-t_ref[:, 1], t_ref[:, 0]], axis=1)
+    # Knot bounds: the tightest input-point bound within half a step either
+    # side, so that the curve between knots also clears the edges there.
+    s_pts = u[:-1]
+    half = 0.5 * length / m
+    lo, hi = _ordered(-_window_min(s_pts, -lo_pts, u_ref, length, half),
+                      _window_min(s_pts, hi_pts, u_ref, length, half))
 
-    def periodic(values, at):
-        return np.interp(at, u, np.concatenate([values, values[:1]]))
-
-    lo, hi = periodic(lo_pts, u_ref), periodic(hi_pts, u_ref)
-
+    nrm_pts = _point_normals(xy, normals)
+    s_frac = s_pts / length
     ey = np.clip(np.zeros(m), lo, hi)
-    converged = False
-    it = 0
-    for it in range(1, int(max_iters) + 1):
-        q = ref + ey[:, None] * nrm_ref
-        k_mat, k0, w = _linear_curvature(ref, nrm_ref, q)
-        sw = np.sqrt(w)
-        a_mat = sp.diags(sw) @ k_mat
-        sol = _solve_box_lsq(a_mat.tocsr(), -sw * k0, lo, hi, ey)
-        frac = min(1.0, it / DAMPED_ITERS)
-        ey_new = ey + frac * (sol - ey)
-        kappa_lin = k_mat @ ey_new + k0
-        kappa_new = _three_point_curvature(ref + ey_new[:, None] * nrm_ref)
-        err = float(np.max(np.abs(kappa_lin - kappa_new)))
-        ey = ey_new
-        if it >= DAMPED_ITERS and err < tol:
-            converged = True
+    iterations, converged = 0, False
+    for attempt in range(BOUND_PASSES):
+        ey, its, conv = _iterate_qp(ref, nrm_ref, lo, hi, ey, int(max_iters), float(tol),
+                                    damped=attempt == 0)
+        iterations += its
+        converged = conv if attempt == 0 else (converged and conv)
+        # Back to the input points: where each point's normal meets the
+        # periodic spline through the optimised knots.
+        ey_guess = np.interp(s_pts, u_ref, ey, period=length)
+        ey_pts = _map_to_points(ref + ey[:, None] * nrm_ref, ey_guess, xy, nrm_pts, s_frac)
+        over = np.maximum(ey_pts - hi_pts, 0.0)
+        under = np.maximum(lo_pts - ey_pts, 0.0)
+        if max(over.max(), under.max()) <= BOUND_SLACK_M:
             break
-
-    # Back to the input points.
-    line_knots = ref + ey[:, None] * nrm_ref
-    nrm_pts = left_normals(xy)
-    ey_guess = np.interp(u[:-1], np.append(u_ref, length), np.append(ey, ey[0]))
-    ey_pts = _map_to_points(line_knots, ey_guess, xy, nrm_pts, u[:-1] / length)
+        # Tighten the two knots either side of an offending point by its
+        # overshoot (and a little more) and solve again from where we are.
+        over_k = -_window_min(s_pts, -over, u_ref, length, 1.01 * length / m)
+        under_k = -_window_min(s_pts, -under, u_ref, length, 1.01 * length / m)
+        lo, hi = _ordered(lo + under_k + BOUND_PAD_M * (under_k > 0),
+                          hi - over_k - BOUND_PAD_M * (over_k > 0))
     ey_pts = np.clip(ey_pts, lo_pts, hi_pts)
     return RacelineResult(
         ey=ey_pts,
-        iterations=it,
+        iterations=iterations,
         kappa2_integral=kappa2_integral(xy + ey_pts[:, None] * nrm_pts),
         converged=converged,
     )
+
+
