@@ -353,6 +353,32 @@ def discretize(A, B, E, dt):
     return phi[:n, :n], phi[:n, n : n + m], phi[:n, n + m :]
 
 
+def with_steering_lag(A, B, E, tau):
+    """Augments the error model with a first-order steering actuator.
+
+    State ``[x; delta]`` with ``d delta / dt = (u - delta) / tau``: the
+    command ``u`` reaches the road wheels through the lag, so an LQR designed
+    on this model keeps its bandwidth below what the actuator can follow
+    (the 4-state design ignores the lag and rings at high speed).
+
+    Args:
+      A: (n, n), B: (n, 1), E: (n, p) continuous-time model.
+      tau: () steering time constant, s.
+
+    Returns:
+      ``(A5, B5, E5)``: (n+1, n+1), (n+1, 1), (n+1, p).
+    """
+    n = A.shape[0]
+    dtype = _float_dtype(A, B, E, tau)
+    a, b, e, tau = (jnp.asarray(x, dtype) for x in (A, B, E, tau))
+    top = jnp.concatenate([a, b], axis=1)
+    bottom = jnp.concatenate([jnp.zeros((1, n), dtype), -jnp.ones((1, 1), dtype) / tau], axis=1)
+    a5 = jnp.concatenate([top, bottom], axis=0)
+    b5 = jnp.concatenate([jnp.zeros((n, 1), dtype), jnp.ones((1, 1), dtype) / tau], axis=0)
+    e5 = jnp.concatenate([e, jnp.zeros((1, e.shape[1]), dtype)], axis=0)
+    return a5, b5, e5
+
+
 # --------------------------------------------------------------------------
 # Feed-forward
 
@@ -451,7 +477,7 @@ def _per_speed(name, x, num_speeds, shared_shapes, per_speed_shapes, target_shap
     raise ValueError(f"{name} must have shape {allowed}, got {x.shape}")
 
 
-def build_gain_schedule(speeds, Q, R, dt, mass, lf, lr, iz, cf, cr, *, num_iters=SDA_ITERS):
+def build_gain_schedule(speeds, Q, R, dt, mass, lf, lr, iz, cf, cr, *, num_iters=SDA_ITERS, steer_tau=None):
     """LQR gains of the discretised lateral error model on a speed grid.
 
     Differentiable in every array argument (e.g. to learn ``Q``/``R`` per
@@ -468,6 +494,10 @@ def build_gain_schedule(speeds, Q, R, dt, mass, lf, lr, iz, cf, cr, *, num_iters
       iz: () yaw inertia, kg m^2.
       cf, cr: () axle cornering stiffnesses, N/rad.
       num_iters: doubling steps of each DARE solve (static).
+      steer_tau: None for the 4-state design, or the steering lag (s): the
+        model gains the actual road-wheel angle as a fifth state
+        (:func:`with_steering_lag`), Q is (5, 5) and each gain row has 5
+        entries, the last multiplying the actual steering angle.
 
     Returns:
       A ``GainSchedule``.
@@ -476,6 +506,7 @@ def build_gain_schedule(speeds, Q, R, dt, mass, lf, lr, iz, cf, cr, *, num_iters
     speeds, q, r, dt, mass, lf, lr, iz, cf, cr = (
         jnp.asarray(x, dtype) for x in (speeds, Q, R, dt, mass, lf, lr, iz, cf, cr)
     )
+    tau = None if steer_tau is None else jnp.asarray(steer_tau, dtype)
     if speeds.ndim != 1 or speeds.shape[0] < 1:
         raise ValueError(f"speeds must be a non-empty 1-D array, got shape {speeds.shape}")
     num_speeds = speeds.shape[0]
@@ -489,17 +520,19 @@ def build_gain_schedule(speeds, Q, R, dt, mass, lf, lr, iz, cf, cr, *, num_iters
             raise ValueError(f"speeds must be positive, got {speeds_host!r}")
         if not np.all(np.diff(speeds_host) > 0):
             raise ValueError(f"speeds must be strictly increasing, got {speeds_host!r}")
-    n = NUM_STATES
+    n = NUM_STATES + (0 if tau is None else 1)
     q = _per_speed("Q", q, num_speeds, [(n, n)], [(num_speeds, n, n)], (n, n))
     r = _per_speed("R", r, num_speeds, [(), (1, 1)], [(num_speeds,), (num_speeds, 1, 1)], (1, 1))
 
-    return _build_gain_schedule(speeds, q, r, dt, mass, lf, lr, iz, cf, cr, num_iters=int(num_iters))
+    return _build_gain_schedule(speeds, q, r, dt, mass, lf, lr, iz, cf, cr, tau, num_iters=int(num_iters))
 
 
 @functools.partial(jax.jit, static_argnames=("num_iters",))
-def _build_gain_schedule(speeds, q, r, dt, mass, lf, lr, iz, cf, cr, *, num_iters):
+def _build_gain_schedule(speeds, q, r, dt, mass, lf, lr, iz, cf, cr, tau, *, num_iters):
     def one(vx, q_s, r_s):
         a, b, e = lateral_error_model(vx, mass, lf, lr, iz, cf, cr)
+        if tau is not None:
+            a, b, e = with_steering_lag(a, b, e, tau)
         ad, bd, _ = discretize(a, b, e, dt)
         k, _ = dlqr(ad, bd, q_s, r_s, num_iters=num_iters)
         return k[0]

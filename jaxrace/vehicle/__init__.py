@@ -1,0 +1,61 @@
+"""Vehicle model: AV-21 parameters and the dynamic single-track model.
+
+`params` holds `VehicleParams` and what follows from them (g-g-v limits,
+cornering stiffness); `dynamics` the JAX model for one car (vmap for many);
+`reference` a slow NumPy float64 copy of the same model for tests and
+benchmarks.
+"""
+
+from jaxrace.vehicle.dynamics import (
+    DEFAULT_DT,
+    DEFAULT_SCHEME,
+    DEFAULT_SUBSTEPS,
+    SCHEMES,
+    CarState,
+    Controls,
+    Road,
+    derivatives,
+    flat_road,
+    make_state,
+    speed,
+    step,
+    world_velocity,
+)
+from jaxrace.vehicle.params import (
+    RANDOMIZED_FIELDS,
+    VehicleParams,
+    av21,
+    broadcast,
+    check_params,
+    cornering_stiffness,
+    drive_force_limit,
+    ggv_limits,
+    randomize,
+    resistance_accel,
+)
+
+__all__ = [
+    "DEFAULT_DT",
+    "DEFAULT_SCHEME",
+    "DEFAULT_SUBSTEPS",
+    "RANDOMIZED_FIELDS",
+    "SCHEMES",
+    "CarState",
+    "Controls",
+    "Road",
+    "VehicleParams",
+    "av21",
+    "broadcast",
+    "check_params",
+    "cornering_stiffness",
+    "derivatives",
+    "drive_force_limit",
+    "flat_road",
+    "ggv_limits",
+    "make_state",
+    "randomize",
+    "resistance_accel",
+    "speed",
+    "step",
+    "world_velocity",
+]

@@ -1,0 +1,478 @@
+"""Vehicle parameters: the Dallara AV-21 defaults and what follows from them.
+
+`VehicleParams` holds every physical figure of the car as a traced float32
+leaf. One car's leaves are scalars (``gear_ratios`` is ``(6,)``); give every
+leaf a leading car axis (`broadcast`, `randomize`) and the race vmaps over it,
+so cars can differ and domain randomisation is just sampling arrays.
+
+Sources are those of ``shared/reference/racing-facts.md`` section 3 (AWSIM =
+tier4/AWSIM RacingSim docs; BrianN92 = BrianN92/vehicle-models; AV24 block =
+the AV24 parameter block of the same family). Much of the real AV-21 set is
+confidential, so every figure is a team's estimate; where we chose a value
+ourselves the comment says why.
+
+Derived quantities used by planners (all on a flat road, no slipstream):
+
+* static axle loads ``Fz_f0 = m g lr / L``, ``Fz_r0 = m g lf / L``, plus the
+  aero downforce ``0.5 rho ClA_{f,r} v^2`` on each axle;
+* cornering stiffness ``C_alpha = B C (mu D) Fz`` (slope of the Magic Formula
+  at zero slip), `cornering_stiffness`;
+* the engine limit at the wheels ``F_eng(v) = max_i s_i(v) min(T_max G_i
+  G_fd eta / r_w, P_max eta / v)`` (best gear ``i``, soft rev limiter
+  ``s_i``), `drive_force_limit`;
+* the g-g-v limits of `ggv_limits` and the resistance of `resistance_accel`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+from flax import struct
+
+GRAVITY = 9.81  # m/s^2
+RPM_TO_RAD_S = 2.0 * math.pi / 60.0  # (rad/s) per rpm
+REV_LIMITER_BAND_RPM = 100.0  # rpm below redline over which drive fades to 0
+# Bound on the load transfer ratio mu_x * h / L used when the rear traction
+# limit is solved in closed form (see `rear_traction_limit`).
+MAX_TRANSFER_RATIO = 0.9
+
+
+@struct.dataclass
+class VehicleParams:
+    """Physical parameters of one car (float32 leaves, SI units).
+
+    Shapes: scalars for one car, ``gear_ratios`` is ``(num_gears,)``; with a
+    leading car axis every leaf gains it in front (``(num_cars,)`` and
+    ``(num_cars, num_gears)``).
+    """
+
+    # --- mass, geometry, inertia (racing-facts 3.1) ---
+    mass: jax.Array  # kg, total with driver-less kit. AWSIM 815.11
+    lf: jax.Array  # m, CoG to front axle. AWSIM 1.6785
+    lr: jax.Array  # m, CoG to rear axle. AWSIM 1.2933 (wheelbase 2.9718)
+    iz: jax.Array  # kg m^2, yaw inertia. BrianN92 / deep-dynamics / TUM 1000
+    length: jax.Array  # m, body rectangle length. BrianN92 AV21 block 4.9
+    width: jax.Array  # m, body rectangle width. BrianN92 AV21 block 1.8
+    wheel_radius: jax.Array  # m, loaded tyre radius. AWSIM 0.3
+    cog_height: jax.Array  # m, CoG above ground. BrianN92 AV21/AV24 0.275
+    # --- tyres (racing-facts 3.2) ---
+    mu: jax.Array  # -, road friction multiplier on every tyre peak. 1.0 nominal
+    b_f: jax.Array  # 1/rad, front lateral MF stiffness factor B. BrianN92 17.20
+    c_f: jax.Array  # -, front lateral MF shape factor C. BrianN92 1.672
+    d_f: jax.Array  # -, front lateral peak / Fz (load-normalised D). chosen 1.6
+    e_f: jax.Array  # -, front lateral MF curvature factor E. BrianN92 0.183
+    b_r: jax.Array  # 1/rad, rear lateral MF B. BrianN92 17.47
+    c_r: jax.Array  # -, rear lateral MF C. BrianN92 1.758
+    d_r: jax.Array  # -, rear lateral peak / Fz. chosen 1.6
+    e_r: jax.Array  # -, rear lateral MF E. BrianN92 -0.083
+    d_x: jax.Array  # -, longitudinal friction peak / Fz. BrianN92 MF_Long D 1.7
+    # --- aerodynamics (racing-facts 3.3) ---
+    cd_a: jax.Array  # m^2, drag coefficient times area. AWSIM 0.8581 (A=1)
+    cl_a_front: jax.Array  # m^2, front downforce ClA (positive). AWSIM 0.65
+    cl_a_rear: jax.Array  # m^2, rear downforce ClA (positive). AWSIM 1.18
+    rho: jax.Array  # kg/m^3, air density. ISA sea level 1.225
+    c_roll: jax.Array  # -, rolling resistance / Fz. textbook 0.015
+    # --- powertrain (racing-facts 3.4) ---
+    max_power_w: jax.Array  # W, engine peak power. Goodwood 450 PS = 336 kW
+    max_torque_nm: jax.Array  # N m, engine peak torque. AWSIM 566.91
+    redline_rpm: jax.Array  # rpm, engine speed limit. AWSIM 7500
+    gear_ratios: jax.Array  # (num_gears,), -, gearbox ratios 1..6. AWSIM
+    final_drive: jax.Array  # -, final drive ratio. AWSIM 3.0
+    driveline_eff: jax.Array  # -, engine-to-wheel efficiency. AV24 block 0.994
+    # --- brakes (racing-facts 3.4, 3.5) ---
+    max_brake_force: jax.Array  # N, brake system limit at the contact patches
+    brake_bias_front: jax.Array  # -, front share of brake force. AWSIM 0.54
+    # --- steering and actuators (racing-facts 3.5) ---
+    max_steer: jax.Array  # rad, road-wheel angle limit. AWSIM / AV24 0.279
+    max_steer_rate: jax.Array  # rad/s, road-wheel rate limit. chosen 1.0
+    steer_tau: jax.Array  # s, steering first-order lag. AWSIM 3 Hz -> 0.05
+    accel_tau: jax.Array  # s, longitudinal actuator lag. AWSIM 5 Hz -> 0.05
+    # --- numerics ---
+    v_blend_low: jax.Array  # m/s, below: pure kinematic bicycle
+    v_blend_high: jax.Array  # m/s, above: pure dynamic model
+
+    @property
+    def wheelbase(self) -> jax.Array:
+        """lf + lr (m)."""
+        return self.lf + self.lr
+
+
+def av21() -> VehicleParams:
+    """Default Dallara AV-21 parameters for one car (float32 scalar leaves).
+
+    Returns:
+        `VehicleParams` with scalar leaves and ``gear_ratios`` of shape (6,).
+    """
+    mass = 815.11  # AWSIM
+    f32 = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+    return VehicleParams(
+        mass=f32(mass),
+        lf=f32(1.6785),  # AWSIM
+        lr=f32(1.2933),  # AWSIM; puts 43.5 % of the weight on the front axle
+        iz=f32(1000.0),  # BrianN92, deep-dynamics nominal, TUM; AWSIM says 800
+        length=f32(4.9),  # BrianN92 AV21 block (AV24: 4.921 x 1.5815)
+        width=f32(1.8),  # BrianN92 AV21 block, wheels included
+        wheel_radius=f32(0.3),  # AWSIM; consistent with its gearing figures
+        cog_height=f32(0.275),  # BrianN92 AV21/AV24 blocks
+        # Road friction: BrianN92 identified 1.0489; we keep 1.0 as the
+        # nominal dry track so that Road.mu_scale reads as "grip vs nominal".
+        mu=f32(1.0),
+        # Lateral Magic Formula shape per axle from BrianN92's identified fit
+        # (MF_Lat, AV24 block); shifts Sh/Sv dropped so the car is symmetric.
+        b_f=f32(17.20),
+        c_f=f32(1.672),
+        e_f=f32(0.183),
+        b_r=f32(17.47),
+        c_r=f32(1.758),
+        e_r=f32(-0.083),
+        # Load-normalised lateral peak: chosen. The fit's D in newtons
+        # (2651 / 3452 N) over static axle loads is only about 0.8: that fit
+        # comes from oval laps far below the peak. Racing slicks peak near
+        # 1.5-1.8 (the same source's longitudinal D is 1.7, TUM's generic
+        # single-seater uses 1.7); 1.6 gives about 1.6 g mechanical grip and
+        # mild understeer, B C D = 46 / 49 per rad (front / rear).
+        d_f=f32(1.6),
+        d_r=f32(1.6),
+        d_x=f32(1.7),  # BrianN92 longitudinal MF D (friction coefficient)
+        cd_a=f32(0.8581),  # AWSIM Cd with A = 1 m^2
+        cl_a_front=f32(0.65),  # AWSIM Cl front -0.65 (downforce positive here)
+        cl_a_rear=f32(1.18),  # AWSIM Cl rear -1.18
+        rho=f32(1.225),  # ISA sea level, as used for AWSIM's derived figures
+        c_roll=f32(0.015),  # no AV-21 figure published; typical racing tyre
+        max_power_w=f32(336.0e3),  # 450 PS (Goodwood); AWSIM says 473 hp
+        max_torque_nm=f32(566.91),  # AWSIM
+        redline_rpm=f32(7500.0),  # AWSIM
+        gear_ratios=f32([2.9167, 1.8750, 1.3809, 1.1154, 0.9600, 0.8889]),
+        final_drive=f32(3.0),  # AWSIM, AV24 block
+        driveline_eff=f32(0.994),  # AV24 block
+        # BrianN92's decel limit 13.26 m/s^2 at this mass, as a force so a
+        # heavier car brakes less. Close to the tyres' own limit at low speed.
+        max_brake_force=f32(13.26 * mass),
+        brake_bias_front=f32(0.54),  # AWSIM
+        max_steer=f32(0.279),  # AWSIM, AV24 block: 240 deg motor / 15
+        # Rate: AWSIM's motor figure (500 deg/s / 15 = 0.58 rad/s) is the
+        # IAC oval setting. A road-course chicane at 40-50 m/s asks about
+        # 0.4-0.7 rad/s at the road wheel, and catching a slide more, so
+        # 0.58 would leave no margin. 1.0 rad/s keeps lock-to-lock at about
+        # 0.56 s, below the AV24 block's loose 3.2 rad/s.
+        max_steer_rate=f32(1.0),
+        # AWSIM: 3 Hz bandwidth (tau = 1 / (2 pi 3) = 0.053 s) plus 0.04 s
+        # pure delay; the delay is left to the driver's reaction model.
+        steer_tau=f32(0.05),
+        # AWSIM brake: 5 Hz and 0.04 s delay (tau about 0.03 s); engine
+        # response is slower, 0.05 s covers both.
+        accel_tau=f32(0.05),
+        # Kinematic blend band: below 3 m/s the tyre model is stiff
+        # (lateral eigenvalue about -820 / vx 1/s) and explicit integration
+        # at 10 ms would be unstable; by 6 m/s it is stable (see dynamics).
+        v_blend_low=f32(3.0),
+        v_blend_high=f32(6.0),
+    )
+
+
+def _num_gears(params: VehicleParams) -> int:
+    return params.gear_ratios.shape[-1]
+
+
+def broadcast(params: VehicleParams, num_cars: int) -> VehicleParams:
+    """Give every leaf a leading car axis of length ``num_cars``.
+
+    Args:
+        params: one car's parameters (scalar leaves, gear_ratios (G,)).
+        num_cars: number of cars, a positive Python int.
+
+    Returns:
+        `VehicleParams` with leaves of shape ``(num_cars,)`` (gear_ratios
+        ``(num_cars, G)``), all cars equal.
+    """
+    if not isinstance(num_cars, int) or isinstance(num_cars, bool) or num_cars < 1:
+        raise ValueError(f"num_cars must be a positive int, got {num_cars!r}")
+    if params.mass.ndim != 0:
+        raise ValueError(
+            f"broadcast expects one car's parameters (scalar mass), got mass of "
+            f"shape {params.mass.shape}"
+        )
+    return jax.tree.map(
+        lambda leaf: jnp.broadcast_to(
+            jnp.asarray(leaf, jnp.float32), (num_cars,) + jnp.shape(leaf)
+        ),
+        params,
+    )
+
+
+# Fields jittered by `randomize`: physical figures that differ between real
+# cars or are uncertain; geometry, gearing and numerics stay fixed.
+RANDOMIZED_FIELDS = (
+    "mass",
+    "iz",
+    "cog_height",
+    "mu",
+    "d_f",
+    "d_r",
+    "d_x",
+    "b_f",
+    "b_r",
+    "cd_a",
+    "cl_a_front",
+    "cl_a_rear",
+    "c_roll",
+    "max_power_w",
+    "max_torque_nm",
+    "max_brake_force",
+    "steer_tau",
+    "accel_tau",
+)
+
+
+def randomize(key: jax.Array, params: VehicleParams, scale) -> VehicleParams:
+    """Multiplicative uniform jitter of the `RANDOMIZED_FIELDS`.
+
+    Each selected leaf is multiplied elementwise by ``U(1 - scale, 1 + scale)``
+    (independent draws per field and per car); shapes are unchanged, so
+    broadcast first to make cars differ.
+
+    Args:
+        key: PRNG key.
+        params: parameters, any leading car axis.
+        scale: relative half-width, scalar in [0, 1) (e.g. 0.05 for +-5 %).
+
+    Returns:
+        `VehicleParams` of the same shapes and dtype.
+    """
+    if isinstance(scale, (int, float)) and not 0.0 <= scale < 1.0:
+        raise ValueError(f"scale must lie in [0, 1), got {scale!r}")
+    scale = jnp.asarray(scale, jnp.float32)
+    keys = jr.split(key, len(RANDOMIZED_FIELDS))
+    updates = {}
+    for k, name in zip(keys, RANDOMIZED_FIELDS):
+        leaf = getattr(params, name)
+        u = jr.uniform(k, jnp.shape(leaf), jnp.float32, -1.0, 1.0)
+        updates[name] = (leaf * (1.0 + scale * u)).astype(jnp.float32)
+    return params.replace(**updates)
+
+
+# Host-side validity ranges: (field, low, high), inclusive. The upper bounds
+# on max_steer and c_f/c_r are where dynamics.py's polynomials stay valid.
+_RANGES = (
+    ("mass", 1.0, 1e5),
+    ("lf", 1e-2, 10.0),
+    ("lr", 1e-2, 10.0),
+    ("iz", 1.0, 1e6),
+    ("length", 0.1, 30.0),
+    ("width", 0.1, 10.0),
+    ("wheel_radius", 0.05, 2.0),
+    ("cog_height", 0.0, 3.0),
+    ("mu", 0.0, 5.0),
+    ("b_f", 0.0, 100.0),
+    ("c_f", 0.0, 3.0),
+    ("d_f", 0.0, 5.0),
+    ("e_f", -10.0, 1.0),
+    ("b_r", 0.0, 100.0),
+    ("c_r", 0.0, 3.0),
+    ("d_r", 0.0, 5.0),
+    ("e_r", -10.0, 1.0),
+    ("d_x", 0.0, 5.0),
+    ("cd_a", 0.0, 10.0),
+    ("cl_a_front", -10.0, 20.0),
+    ("cl_a_rear", -10.0, 20.0),
+    ("rho", 0.0, 5.0),
+    ("c_roll", 0.0, 0.5),
+    ("max_power_w", 0.0, 1e8),
+    ("max_torque_nm", 0.0, 1e5),
+    ("redline_rpm", 100.0, 1e5),
+    ("gear_ratios", 1e-3, 100.0),
+    ("final_drive", 1e-3, 100.0),
+    ("driveline_eff", 0.0, 1.0),
+    ("max_brake_force", 0.0, 1e7),
+    ("brake_bias_front", 0.0, 1.0),
+    ("max_steer", 1e-3, 0.78),
+    ("max_steer_rate", 1e-3, 100.0),
+    ("steer_tau", 1e-3, 10.0),
+    ("accel_tau", 1e-3, 10.0),
+    ("v_blend_low", 0.5, 50.0),
+    ("v_blend_high", 0.5, 100.0),
+)
+
+
+def check_params(params: VehicleParams) -> VehicleParams:
+    """Validate parameters on the host; raise ValueError naming the bad field.
+
+    Call it where parameters enter (race set-up, CLI), not inside jit.
+
+    Returns:
+        ``params`` unchanged, so it can wrap an expression.
+    """
+    import numpy as np  # host-side only
+
+    for name, low, high in _RANGES:
+        value = np.asarray(getattr(params, name))
+        if not np.all(np.isfinite(value)):
+            raise ValueError(f"VehicleParams.{name} must be finite, got {value}")
+        if np.any(value < low) or np.any(value > high):
+            raise ValueError(
+                f"VehicleParams.{name} must lie in [{low}, {high}], got "
+                f"min {value.min()} max {value.max()}"
+            )
+    if np.any(np.asarray(params.v_blend_high) <= np.asarray(params.v_blend_low)):
+        raise ValueError("VehicleParams.v_blend_high must exceed v_blend_low")
+    shape = np.shape(params.mass)
+    for f in dataclasses.fields(params):
+        leaf_shape = np.shape(getattr(params, f.name))
+        want = shape + ((params.gear_ratios.shape[-1],) if f.name == "gear_ratios" else ())
+        if leaf_shape != want:
+            raise ValueError(
+                f"VehicleParams.{f.name} has shape {leaf_shape}, expected {want} "
+                f"(every leaf shares the car axis of mass, {shape})"
+            )
+    return params
+
+
+def aero_forces(params: VehicleParams, vx, drag_scale=1.0, downforce_scale=1.0):
+    """Aero drag and per-axle downforce (N) at forward speed ``vx`` (m/s).
+
+    ``F_drag = 0.5 rho CdA vx^2 drag_scale``;
+    ``F_down_{f,r} = 0.5 rho ClA_{f,r} vx^2 downforce_scale``.
+    """
+    q = 0.5 * params.rho * vx * vx
+    return (
+        q * params.cd_a * drag_scale,
+        q * params.cl_a_front * downforce_scale,
+        q * params.cl_a_rear * downforce_scale,
+    )
+
+
+def drive_force_limit(params: VehicleParams, vx):
+    """Most drive force the engine can put at the wheels at ``vx`` (N).
+
+    Automatic best gear: for each gear ``i`` the engine turns at
+    ``w_i = vx G_i G_fd / r_w`` and gives ``min(T_max G_i G_fd eta / r_w,
+    P_max eta / vx)`` (flat torque up to the power corner, then flat power),
+    faded to zero over the last `REV_LIMITER_BAND_RPM` below redline; the
+    best gear is the largest of these. No engine braking: a zero request
+    gives zero force.
+
+    Args:
+        params: one car's parameters (or broadcastable leaves).
+        vx: forward speed (m/s), >= 0.
+
+    Returns:
+        Force (N), same shape as ``vx``.
+    """
+    eta = params.driveline_eff
+    wheel_to_engine = params.final_drive / params.wheel_radius  # (rad/s)/(m/s)
+    omega_red = params.redline_rpm * RPM_TO_RAD_S
+    band = REV_LIMITER_BAND_RPM * RPM_TO_RAD_S
+    # P / vx is unbounded at standstill; double-where keeps the division off
+    # vx <= 0 so neither the value nor its gradient becomes inf/NaN.
+    moving = vx > 1e-3
+    f_power = jnp.where(moving, params.max_power_w * eta / jnp.where(moving, vx, 1.0), 1e9)
+    best = jnp.zeros_like(vx * eta)
+    for i in range(_num_gears(params)):  # static unroll: stays one fused loop
+        g = params.gear_ratios[..., i]
+        f_torque = params.max_torque_nm * g * wheel_to_engine * eta
+        omega = vx * g * wheel_to_engine
+        fade = jnp.clip((omega_red - omega) / band, 0.0, 1.0)
+        best = jnp.maximum(best, fade * jnp.minimum(f_torque, f_power))
+    return best
+
+
+def rear_traction_limit(params: VehicleParams, fz_r0, mu_x):
+    """Rear drive force the tyres allow, load transfer included (N).
+
+    With ``Fz_r = Fz_r0 + F h / L`` and ``F <= mu_x Fz_r``:
+    ``F_max = mu_x Fz_r0 / (1 - mu_x h / L)``.
+    """
+    ratio = jnp.minimum(mu_x * params.cog_height / params.wheelbase, MAX_TRANSFER_RATIO)
+    return mu_x * fz_r0 / (1.0 - ratio)
+
+
+def cornering_stiffness(params: VehicleParams):
+    """Front and rear axle cornering stiffness at static load (N/rad).
+
+    ``C_alpha = B C (mu D) Fz_static`` (slope of the Magic Formula at zero
+    slip), with ``Fz_f = m g lr / L`` and ``Fz_r = m g lf / L``; no downforce.
+
+    Returns:
+        ``(cf, cr)``, each of the shape of ``params.mass``.
+    """
+    wheelbase = params.wheelbase
+    fz_f = params.mass * GRAVITY * params.lr / wheelbase
+    fz_r = params.mass * GRAVITY * params.lf / wheelbase
+    cf = params.b_f * params.c_f * params.mu * params.d_f * fz_f
+    cr = params.b_r * params.c_r * params.mu * params.d_r * fz_r
+    return cf, cr
+
+
+def ggv_limits(params: VehicleParams, v, mu_scale=1.0):
+    """Acceleration limits at speed ``v`` on a flat road (m/s^2, all >= 0).
+
+    The same force laws as `jaxrace.vehicle.dynamics`, in steady state:
+
+    * ``ax_drive_max = min(F_eng(v), mu_x Fz_r0 / (1 - mu_x h / L)) / m``:
+      engine (best gear, power, torque, rev limit) or rear traction with
+      load transfer;
+    * ``ax_brake_max``: deceleration magnitude, the brake force split by the
+      front bias, each axle capped by its grip ``mu_x Fz`` (load transfer
+      from the braking force itself);
+    * ``ay_max = min(mu D_f Fz_f L / lr, mu D_r Fz_r L / lf) / m``: the axle
+      that saturates first when the lateral force is shared as yaw balance
+      requires (``F_f lf = F_r lr``);
+
+    with ``Fz`` the static axle loads plus aero downforce at ``v`` and
+    ``mu_x = mu mu_scale d_x``. Aero drag and rolling resistance are NOT
+    subtracted: the net forward acceleration is ``ax - resistance_accel(v)``.
+    The model's combined limit is a friction ellipse per axle, so
+    ``(ax / ax_max)^2 + (ay / ay_max)^2 <= 1`` is the planner's envelope.
+
+    Args:
+        params: one car's parameters (or leaves broadcastable with ``v``).
+        v: speed (m/s), any shape.
+        mu_scale: friction multiplier (Road.mu_scale).
+
+    Returns:
+        ``(ax_drive_max, ax_brake_max, ay_max)``, each of the shape of ``v``.
+    """
+    v = jnp.maximum(jnp.asarray(v, jnp.float32), 0.0)
+    mu_scale = jnp.asarray(mu_scale, jnp.float32)
+    m = params.mass
+    wheelbase = params.wheelbase
+    _, df_f, df_r = aero_forces(params, v)
+    fz_f = m * GRAVITY * params.lr / wheelbase + df_f
+    fz_r = m * GRAVITY * params.lf / wheelbase + df_r
+    mu_x = params.mu * mu_scale * params.d_x
+    k = params.cog_height / wheelbase
+
+    f_drive = jnp.minimum(drive_force_limit(params, v), rear_traction_limit(params, fz_r, mu_x))
+
+    # Brakes, as the dynamics computes them: transfer from the brake force
+    # capped by total grip, then each axle clipped to its own grip.
+    bias = params.brake_bias_front
+    f_b = params.max_brake_force
+    f_lt = jnp.minimum(f_b, mu_x * (fz_f + fz_r))
+    fz_fb = fz_f + f_lt * k
+    fz_rb = jnp.maximum(fz_r - f_lt * k, 0.0)
+    f_brake = jnp.minimum(bias * f_b, mu_x * fz_fb) + jnp.minimum(
+        (1.0 - bias) * f_b, mu_x * fz_rb
+    )
+
+    mu_l = params.mu * mu_scale
+    ay = jnp.minimum(
+        mu_l * params.d_f * fz_f * wheelbase / params.lr,
+        mu_l * params.d_r * fz_r * wheelbase / params.lf,
+    )
+    return f_drive / m, f_brake / m, ay / m
+
+
+def resistance_accel(params: VehicleParams, v, drag_scale=1.0):
+    """Deceleration from aero drag and rolling resistance at ``v`` (m/s^2).
+
+    ``(0.5 rho CdA v^2 drag_scale + c_roll (m g + F_down)) / m`` on a flat
+    road; what `ggv_limits` leaves out.
+    """
+    v = jnp.asarray(v, jnp.float32)
+    drag, df_f, df_r = aero_forces(params, v, drag_scale)
+    return (drag + params.c_roll * (params.mass * GRAVITY + df_f + df_r)) / params.mass
