@@ -31,7 +31,9 @@ def ggv_from_vehicle(params=None) -> GGVLimits:
     first sees when the lateral force is shared as yaw balance requires
     (min(ClA_f L / lr, ClA_r L / lf)): the AV-21 carries 36 % of its
     downforce but 44 % of its weight on the front, so the front axle limits
-    high-speed cornering; power is at the wheels (times the driveline
+    high-speed cornering; rolling resistance is folded into the drag (its
+    downforce part, c_roll * 0.5 rho ClA v^2) and into the power (its weight
+    part, c_roll m g at top speed); power is at the wheels (times the driveline
     efficiency); the top speed is the rev limit in top gear; the low-speed
     drive limit and the brake limit come from the same force laws as the
     dynamics (:func:`jaxrace.vehicle.params.ggv_limits`).
@@ -46,10 +48,11 @@ def ggv_from_vehicle(params=None) -> GGVLimits:
     v_rev = f(p.redline_rpm) * 2 * math.pi / 60 * f(p.wheel_radius) / (top_gear * f(p.final_drive))
     return GGVLimits(
         mass=f(p.mass), g=GRAVITY, mu=f(p.mu) * min(f(p.d_f), f(p.d_r)),
-        drag_coeff=0.5 * f(p.rho) * f(p.cd_a),
+        drag_coeff=0.5 * f(p.rho) * (f(p.cd_a) + f(p.c_roll) * (f(p.cl_a_front) + f(p.cl_a_rear))),
         downforce_coeff=0.5 * f(p.rho) * min(f(p.cl_a_front) * wheelbase / f(p.lr),
                                              f(p.cl_a_rear) * wheelbase / f(p.lf)),
-        power_w=f(p.max_power_w) * f(p.driveline_eff), max_drive_accel=f(drive0),
+        power_w=f(p.max_power_w) * f(p.driveline_eff) - f(p.c_roll) * f(p.mass) * GRAVITY * v_rev,
+        max_drive_accel=f(drive0),
         max_brake_accel=f(p.max_brake_force) / f(p.mass), v_max=v_rev, p=2.0)
 
 
