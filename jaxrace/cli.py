@@ -80,7 +80,154 @@ def _add_tracks(sub):
     p_exp.set_defaults(func=_cmd_tracks_export)
 
 
-COMMANDS = [_add_tracks]
+def _race_table(out: dict) -> str:
+    rows = [
+        ("races x cars", f"{out['races']} x {out['cars']}"),
+        ("driver / track", f"{out['driver']} / {out['track']}"),
+        ("car-hours simulated", f"{out['car_hours']:.3f}"),
+        ("laps completed", f"{out['laps_completed']:.0f}"),
+        ("mean / best lap (s)", f"{out['mean_lap_s']:.3f} / {out['best_lap_s']:.3f}"),
+        ("tracking error to race line (m)", f"{out['tracking_error_m']:.3f}"),
+        ("overtakes per car per 10 laps", f"{out['overtakes_per_car_per_10_laps']:.3f}"),
+        ("contacts (caused) / car-hour caused", f"{out['contacts']} ({out['contacts_caused']}) / "
+                                                f"{out['contacts_caused_per_car_hour']:.2f}"),
+        ("contact speed mean / max (m/s)", f"{out['contact_speed_mean_mps']:.2f} / {out['contact_speed_max_mps']:.2f}"),
+        ("drafts / overtake attempts / defends / yields / avoids",
+         f"{out['drafts']} / {out['overtake_attempts']} / {out['defends']} / {out['yields']} / {out['avoids']}"),
+        ("off track (wall contact) s / spins", f"{out['off_track_s']:.2f} / {out['spins']}"),
+        ("non-finite states", f"{out['non_finite']}"),
+        ("wall clock (s) / car-steps per s", f"{out['wall_s']:.1f} / {out['car_steps_per_s']:.0f}"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+def _cmd_race(args) -> int:
+    from jaxrace.eval.races import run_races
+    from jaxrace.track.io import get_track
+
+    if args.png and not args.png.lower().endswith(".png"):
+        raise JaxraceError(f"--png must name a .png file, got {args.png!r}")
+    track = get_track(args.track)
+    out, _ = run_races(track, driver=args.driver, num_races=args.races, num_cars=args.cars, laps=args.laps,
+                       start=args.start, seed=args.seed, randomize=args.randomize, progress=not args.json)
+    if args.png:
+        _race_picture(track, args, out)
+    if args.json:
+        print(json.dumps(out, sort_keys=True))
+    else:
+        print(_race_table(out))
+        if args.png:
+            print(f"wrote {args.png}")
+    return 0
+
+
+def _race_picture(track, args, out):
+    import jax
+    import jax.random as jr
+
+    from jaxrace.drivers.registry import make_driver
+    from jaxrace.eval.races import race_steps
+    from jaxrace.race.grid import race_batch
+    from jaxrace.race.rollout import rollout
+    from jaxrace.viz.race_plot import save_race_png
+
+    params, state = race_batch(jr.PRNGKey(args.seed), track, 1, args.cars, args.cars, args.start)
+    params = params.replace(vehicle=jax.tree_util.tree_map(lambda a: a[0], params.vehicle), mu_scale=params.mu_scale[0])
+    state = jax.tree_util.tree_map(lambda a: a[0], state)
+    drv = make_driver(args.driver, track)
+    dstate = drv.init(jr.PRNGKey(args.seed + 1), params, state)
+    steps = min(race_steps(track, args.laps, 0.01), 6000)
+    _, rec = jax.jit(lambda p, s, d, k: rollout(p, s, drv, d, k, steps))(params, state, dstate, jr.PRNGKey(2))
+    save_race_png(track, rec, args.png, title=f"{track.name}: {args.cars} x {args.driver}, first {steps // 100} s")
+
+
+def _add_race(sub):
+    from jaxrace.drivers.registry import names
+    from jaxrace.race.grid import START_KINDS
+
+    p = sub.add_parser("race", help="race batches of cars and print race metrics")
+    p.add_argument("--track", default="lvms", help="lvms (default), procedural:<seed> or a track CSV")
+    p.add_argument("--cars", type=int, default=11, help="cars per race (default 11)")
+    p.add_argument("--laps", type=int, default=5, help="laps to race (default 5)")
+    p.add_argument("--races", type=int, default=256, help="races run in parallel (default 256)")
+    p.add_argument("--driver", default="expert", choices=names(), help="driver for every car (default expert)")
+    p.add_argument("--start", default="rolling", choices=START_KINDS, help="race start (default rolling)")
+    p.add_argument("--randomize", type=float, default=0.0, help="relative jitter of vehicle parameters")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--png", help="also save a picture of one race here")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.set_defaults(func=_cmd_race)
+
+
+def _cmd_generate(args) -> int:
+    import pathlib
+
+    from jaxrace.data.generate import GenerateConfig, generate
+
+    config = GenerateConfig(hours=args.hours, track=args.track, max_cars=args.cars, seed=args.seed,
+                            races_per_shard=args.races_per_shard, episode_steps=args.episode_steps,
+                            randomize=args.randomize)
+    manifest = generate(args.out, config, progress=not args.quiet)
+    totals = manifest["totals"]
+    print(f"wrote {pathlib.Path(args.out).resolve()}: {totals['shards']} shards, {totals['races']} races, "
+          f"{totals['samples']} samples = {totals['car_hours']:.3f} car-hours, {totals['bytes'] / 1e6:.1f} MB "
+          f"({manifest['extra']['generation_s']:.1f} s)")
+    print(_inspect_text(args.out))
+    return 0
+
+
+def _inspect_text(folder) -> str:
+    from jaxrace.data.store import Dataset
+
+    ds = Dataset(folder)
+    summary = ds.summary()
+    lines = [f"dataset {folder}"]
+    for key, value in summary.items():
+        if isinstance(value, dict):
+            inner = ", ".join(f"{k}: {v}" for k, v in value.items())
+            lines.append(f"  {key}: {inner}")
+        elif isinstance(value, float):
+            lines.append(f"  {key}: {value:.4g}")
+        else:
+            lines.append(f"  {key}: {value}")
+    return "\n".join(lines)
+
+
+def _cmd_inspect(args) -> int:
+    if args.json:
+        from jaxrace.data.store import Dataset
+
+        print(json.dumps(Dataset(args.folder, verify=args.verify).summary(), sort_keys=True, default=str))
+    else:
+        if args.verify:
+            from jaxrace.data.store import Dataset
+
+            Dataset(args.folder, verify=True)
+        print(_inspect_text(args.folder))
+    return 0
+
+
+def _add_data(sub):
+    p = sub.add_parser("generate", help="generate a demonstration dataset from batched expert races")
+    p.add_argument("--hours", type=float, default=0.5, help="car-hours of 100 Hz driving (default 0.5)")
+    p.add_argument("--out", default="data/lvms", help="dataset folder (default data/lvms)")
+    p.add_argument("--track", default="lvms", help="lvms (default), procedural:<seed> or a track CSV")
+    p.add_argument("--cars", type=int, default=11, help="most cars per race (default 11)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--races-per-shard", type=int, default=512, help="races per jitted chunk and shard")
+    p.add_argument("--episode-steps", type=int, default=1000, help="steps per race (100 Hz)")
+    p.add_argument("--randomize", type=float, default=0.0, help="relative jitter of vehicle parameters")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_generate)
+    q = sub.add_parser("inspect", help="summarise a dataset folder")
+    q.add_argument("folder")
+    q.add_argument("--verify", action="store_true", help="check every shard's checksum")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=_cmd_inspect)
+
+
+COMMANDS = [_add_tracks, _add_race, _add_data]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -143,8 +143,12 @@ def update_metrics(m: RaceMetrics, params: RaceParams, old: RaceState, new: Race
 
 
 def metrics_rollout(params: RaceParams, state: RaceState, driver: Driver, driver_state, key, num_steps: int,
-                    config: RaceConfig = RaceConfig()):
-    """Runs one race for ``num_steps`` and returns (final state, RaceMetrics)."""
+                    config: RaceConfig = RaceConfig(), metrics: RaceMetrics | None = None, step0=0):
+    """Runs one race for ``num_steps`` and returns (final state, driver state, RaceMetrics).
+
+    ``metrics`` and ``step0`` continue an earlier chunk (per-step keys are
+    ``fold_in(key, step0 + i)``, so chunked runs equal one long run).
+    """
 
     def body(carry, i):
         race, dstate, m = carry
@@ -154,18 +158,21 @@ def metrics_rollout(params: RaceParams, state: RaceState, driver: Driver, driver
         m = update_metrics(m, params, race, new, tactic.astype(jnp.int32), config.dt)
         return (new, dstate, m), None
 
-    carry = (state, driver_state, init_metrics(state))
-    (state, _, metrics), _ = jax.lax.scan(body, carry, jnp.arange(num_steps))
-    return state, metrics
+    carry = (state, driver_state, init_metrics(state) if metrics is None else metrics)
+    (state, driver_state, metrics), _ = jax.lax.scan(body, carry, step0 + jnp.arange(num_steps))
+    return state, driver_state, metrics
 
 
-@functools.partial(jax.jit, static_argnames=("driver", "num_steps", "config"))
+@functools.partial(jax.jit, static_argnames=("driver", "num_steps", "config"), donate_argnums=(1, 3, 5))
 def batched_metrics_rollout(params: RaceParams, state: RaceState, driver: Driver, driver_state, keys,
-                            num_steps: int, config: RaceConfig = RaceConfig()):
-    """:func:`metrics_rollout` over a batch of races sharing a track."""
+                            metrics: RaceMetrics | None = None, step0=0, *, num_steps: int,
+                            config: RaceConfig = RaceConfig()):
+    """:func:`metrics_rollout` over a batch of races sharing a track (chunkable)."""
     fn = functools.partial(metrics_rollout, driver=driver, num_steps=num_steps, config=config)
-    return jax.vmap(lambda p, s, d, k: fn(p, s, driver_state=d, key=k),
-                    in_axes=(params_axes(params), 0, 0, 0))(params, state, driver_state, keys)
+    if metrics is None:
+        metrics = jax.vmap(init_metrics)(state)
+    return jax.vmap(lambda p, s, d, k, m: fn(p, s, driver_state=d, key=k, metrics=m, step0=step0),
+                    in_axes=(params_axes(params), 0, 0, 0, 0))(params, state, driver_state, keys, metrics)
 
 
 def summarize(metrics: RaceMetrics, state: RaceState, dt: float) -> dict:

@@ -1,0 +1,283 @@
+"""Demonstration datasets from batched expert races.
+
+Every car of every race is a demonstrator seen from its own seat, so "hours"
+are car-hours at 100 Hz: 60 h = 21.6 M samples.
+
+One shard = one jitted chunk: ``races_per_shard`` races of ``episode_steps``
+steps with ``max_cars`` slots. Each race is a rolling start of a pack at a
+random place on the track (gaps, offsets and speeds drawn; see
+:func:`jaxrace.race.grid.random_pack`), so even short episodes hold drafting,
+overtaking and yielding; the field size is 1 (a solo lap) with probability
+``solo_fraction`` and otherwise uniform in 2..max_cars. Personalities are
+drawn per car, and vehicle parameters and road friction are optionally
+randomised.
+
+Per car and step the shard keeps the state the expert acted on (pose,
+velocities, yaw rate, steering, Frenet s/ey/epsi, laps, the last contact
+and wall flags), the expert's commands and tactic, and the forward
+controller's commands on the same state at look-ahead 4, 10, 15 and 24 m.
+
+Determinism: shard k's races are a pure function of (seed, k) and the
+configuration; nothing depends on wall-clock time, the device count or the
+order shards are written in, so a resumed or sharded run writes the same
+bytes. A shard is written under a temporary name and renamed when complete;
+a rerun skips the shards that exist and verify.
+
+Devices: the race axis is sharded over all local devices with
+``jax.sharding`` (a 1-D mesh); with ``jax.distributed`` each process takes
+the shards k with k % process_count == process_index and process 0 writes
+the manifest listing them all.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import functools
+import math
+import pathlib
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+
+from jaxrace.control.forward import (
+    RCP_LOOKAHEADS_M,
+    ForwardConfig,
+    forward_commands,
+    make_forward_controller,
+    raceline_reference,
+)
+from jaxrace.data import store
+from jaxrace.data.format import CAR_FIELDS, SAMPLES_PER_CAR_HOUR
+from jaxrace.drivers.expert import expert_driver
+from jaxrace.errors import JaxraceError
+from jaxrace.race.grid import random_pack
+from jaxrace.race.rollout import params_axes
+from jaxrace.race.state import RaceConfig, RaceParams
+from jaxrace.race.step import race_step
+from jaxrace.track.io import get_track
+from jaxrace.vehicle.params import av21, broadcast, randomize
+
+
+@dataclasses.dataclass(frozen=True)
+class GenerateConfig:
+    """What ``jaxrace generate`` makes (all of it goes into the manifest)."""
+
+    hours: float = 0.5
+    track: str = "lvms"
+    max_cars: int = 11
+    solo_fraction: float = 0.15
+    races_per_shard: int = 512
+    episode_steps: int = 1000
+    seed: int = 0
+    randomize: float = 0.0
+    mu_range: tuple[float, float] = (1.0, 1.0)
+    speed_range: tuple[float, float] = (45.0, 80.0)
+
+    def validate(self):
+        if not self.hours > 0:
+            raise JaxraceError(f"--hours must be positive, got {self.hours}")
+        if not 1 <= self.max_cars <= 32:
+            raise JaxraceError(f"--cars must be between 1 and 32, got {self.max_cars}")
+        if self.races_per_shard < 1 or self.episode_steps < 10:
+            raise JaxraceError("races per shard must be >= 1 and episode steps >= 10")
+        if not 0.0 <= self.solo_fraction <= 1.0:
+            raise JaxraceError(f"solo fraction must be in [0, 1], got {self.solo_fraction}")
+
+    @property
+    def expected_cars(self) -> float:
+        multi = (2 + self.max_cars) / 2 if self.max_cars > 1 else 1.0
+        return self.solo_fraction * 1.0 + (1 - self.solo_fraction) * multi
+
+    def num_shards(self) -> int:
+        per_shard = self.races_per_shard * self.episode_steps * self.expected_cars
+        return max(1, math.ceil(self.hours * SAMPLES_PER_CAR_HOUR / per_shard))
+
+    def sized(self) -> "GenerateConfig":
+        """The same configuration with fewer races per shard when one shard would overshoot the hours."""
+        need = math.ceil(self.hours * SAMPLES_PER_CAR_HOUR / (self.episode_steps * self.expected_cars))
+        return dataclasses.replace(self, races_per_shard=max(1, min(self.races_per_shard, need)))
+
+
+def _shard_races(config: GenerateConfig, track, key):
+    """Race params, initial states and field sizes of one shard (pure in the key)."""
+    r, c = config.races_per_shard, config.max_cars
+    k_n, k_solo, k_veh, k_mu, k_start, k_drv = jr.split(key, 6)
+    solo = jr.uniform(k_solo, (r,)) < config.solo_fraction
+    n = jnp.where(solo, 1, jr.randint(k_n, (r,), 2, c + 1)) if c > 1 else jnp.ones(r, jnp.int32)
+    base = broadcast(av21(), c)
+    if config.randomize > 0:
+        veh = jax.vmap(lambda k: randomize(k, base, config.randomize))(jr.split(k_veh, r))
+    else:
+        veh = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (r,) + x.shape), base)
+    mu = jr.uniform(k_mu, (r, 1), minval=config.mu_range[0], maxval=config.mu_range[1]) * jnp.ones((1, c))
+    params = RaceParams(track=track, vehicle=veh, mu_scale=mu)
+
+    def one(k, v, m, nc):
+        p = RaceParams(track=track, vehicle=v, mu_scale=m)
+        return random_pack(k, p, nc, c, speed_min=config.speed_range[0], speed_max=config.speed_range[1])
+
+    states = jax.vmap(one)(jr.split(k_start, r), veh, mu, n)
+    return params, states, n, jr.split(k_drv, r)
+
+
+def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceConfig()):
+    """The jitted function that simulates one shard and returns its records."""
+    drv = expert_driver(track)
+    ref = raceline_reference(track)
+    fcfg = ForwardConfig()
+    fctrl = make_forward_controller(av21(), fcfg)
+
+    def one_race(params: RaceParams, state, key):
+        dstate = drv.init(jr.fold_in(key, 0), params, state)
+
+        def body(carry, i):
+            race, ds = carry
+            controls, ds = drv.act(ds, params, race, jr.fold_in(key, i + 1))
+            fwd = jax.vmap(lambda veh, car, s, ey, epsi: forward_commands(
+                fctrl, fcfg, veh, track, ref, car, s, ey, epsi, RCP_LOOKAHEADS_M))(
+                params.vehicle, race.cars, race.s, race.ey, race.epsi)
+            cars = race.cars
+            out = {
+                "x": cars.x, "y": cars.y, "yaw": cars.yaw, "vx": cars.vx, "vy": cars.vy, "r": cars.r,
+                "steer": cars.steer, "ax": cars.ax, "steer_cmd": controls.steer, "accel_cmd": controls.accel,
+                "fwd_steer": fwd[0], "fwd_accel": fwd[1], "s": race.s, "ey": race.ey, "epsi": race.epsi,
+                "laps": race.laps.astype(jnp.int16),
+                "contact": jnp.where(race.contact.in_contact, race.contact.partner, -1).astype(jnp.int8),
+                "contact_speed": race.contact.rel_speed, "wall": race.wall_contact.astype(jnp.uint8),
+                "tactic": ds.tactic.astype(jnp.int8), "active": race.active.astype(jnp.uint8),
+            }
+            new, _ = race_step(params, race, controls, race_config)
+            swaps = jnp.sum((race.s[:, None] < race.s[None, :]) & (new.s[:, None] > new.s[None, :])
+                            & race.active[:, None] & race.active[None, :])
+            return (new, ds), (out, swaps)
+
+        (_, ds), (rec, swaps) = jax.lax.scan(body, (state, dstate), jnp.arange(config.episode_steps))
+        return rec, jnp.sum(swaps), ds.personality
+
+    @jax.jit
+    def chunk(params, states, keys):
+        return jax.vmap(one_race, in_axes=(params_axes(params), 0, 0))(params, states, keys)
+
+    return chunk
+
+
+def _to_host(rec):
+    # (T, R, C) from the scan inside vmap comes out as (R, T, C): vmap is outermost.
+    return {k: np.asarray(v) for k, v in rec.items()}
+
+
+def _shared_meta(track):
+    return {"name": track.name, "length_m": float(track.length),
+            "xy": np.asarray(track.xy), "w_left": np.asarray(track.w_left),
+            "w_right": np.asarray(track.w_right), "bank": np.asarray(track.bank),
+            "heading": np.asarray(track.heading), "curvature": np.asarray(track.curvature),
+            "raceline_ey": np.asarray(track.raceline_ey), "raceline_v": np.asarray(track.raceline_v)}
+
+
+def _race_meta(config, shard, n, swaps, pers, params):
+    metas = []
+    n = np.asarray(n)
+    swaps = np.asarray(swaps)
+    pers = jax.tree_util.tree_map(np.asarray, pers)
+    mass = np.asarray(params.vehicle.mass)
+    mu = np.asarray(params.mu_scale)
+    for k in range(n.shape[0]):
+        c = int(n[k])
+        metas.append({
+            "track": config.track, "id": f"{shard}/{k}", "seed": config.seed, "cars": c,
+            "overtakes": int(swaps[k]),
+            "personality": {f.name: getattr(pers, f.name)[k, :c].round(4).tolist()
+                            for f in dataclasses.fields(pers)},
+            "vehicle_mass": mass[k, :c].round(3).tolist(), "mu_scale": [float(mu[k, 0])],
+        })
+    return metas
+
+
+def _mesh_put(tree):
+    """Shards the leading (race) axis of every leaf over all local devices."""
+    devices = jax.local_devices()
+    if len(devices) == 1:
+        return tree
+    mesh = jax.sharding.Mesh(np.array(devices), ("races",))
+    spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("races"))
+    return jax.tree_util.tree_map(lambda x: jax.device_put(x, spec) if np.ndim(x) >= 1 else x, tree)
+
+
+def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=print) -> dict:
+    """Generates (or resumes) a dataset in ``out_dir``; returns the manifest dict."""
+    config.validate()
+    config = config.sized()
+    out = pathlib.Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise JaxraceError(f"{out}: exists and is not a folder")
+    manifest_path = out / "manifest.json"
+    if manifest_path.exists():
+        old = store.load_manifest(out)
+        if old.get("config") != _config_dict(config):
+            raise JaxraceError(f"{out}: holds a dataset made with another configuration; "
+                               "choose another --out or delete it")
+    out.mkdir(parents=True, exist_ok=True)
+    track = get_track(config.track)
+    num_shards = config.num_shards()
+    pid, nproc = jax.process_index(), jax.process_count()
+    mine = [k for k in range(num_shards) if k % nproc == pid]
+    done = store.complete_shards(out)
+    todo = [k for k in mine if k not in done]
+    t0 = time.perf_counter()
+    chunk = make_chunk_fn(config, track)
+    base_key = jr.PRNGKey(config.seed)
+    samples_done = 0
+    target = config.hours * SAMPLES_PER_CAR_HOUR
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+    pending = []
+
+    def write(k, rec, metas):
+        return store.write_shard(store.shard_path(out, k), rec, metas, _shared_meta(track))
+
+    for j, k in enumerate(todo):
+        params, states, n, keys = _shard_races(config, track, jr.fold_in(base_key, k))
+        params_s, states_s, keys_s = _mesh_put((params, states, keys))
+        rec, swaps, pers = chunk(params_s, states_s, keys_s)
+        rec = _to_host(rec)
+        metas = _race_meta(config, k, n, swaps, pers, params)
+        # Compression and the file write run in a thread while the next chunk computes.
+        pending.append(pool.submit(write, k, rec, metas))
+        samples_done += int(rec["active"].sum(dtype=np.int64))
+        if progress:
+            el = time.perf_counter() - t0
+            rate = samples_done / max(el, 1e-9)
+            left = (len(todo) - j - 1) * (samples_done / (j + 1)) / max(rate, 1e-9)
+            print(f"\rgenerating shard {j + 1}/{len(todo)}  {samples_done / 1e6:6.2f} M samples  "
+                  f"{samples_done / SAMPLES_PER_CAR_HOUR:6.2f} car-h  {rate / 1e3:7.1f} k samples/s  "
+                  f"ETA {left:5.0f} s", end="", file=sys.stderr, flush=True)
+    for f in pending:
+        f.result()
+    pool.shutdown()
+    if progress and todo:
+        print(file=sys.stderr)
+    if nproc > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices("jaxrace-generate-shards")
+    manifest = None
+    if pid == 0:
+        infos = [store.shard_info(store.shard_path(out, k)) for k in range(num_shards)]
+        store.write_manifest(out, _config_dict(config), infos, extra={
+            "seeds": {"base": config.seed, "shard_key": "fold_in(PRNGKey(seed), shard)"},
+            "target_samples": int(target), "processes": nproc,
+            "devices_per_process": len(jax.local_devices()),
+            "generation_s": round(time.perf_counter() - t0, 2)})
+        manifest = store.load_manifest(out)
+    return manifest
+
+
+def _config_dict(config: GenerateConfig) -> dict:
+    d = dataclasses.asdict(config)
+    d["mu_range"] = list(d["mu_range"])
+    d["speed_range"] = list(d["speed_range"])
+    return d

@@ -1,0 +1,255 @@
+"""Batched training loader: shuffled samples -> jitted features, prefetched.
+
+The races of a split are decoded once, packed as NumPy float32 and put on
+the device as one :class:`~jaxrace.data.features.RaceArrays` with the races
+stacked in time (race k occupies rows ``k * T .. k * T + T - 1``). A sample
+is a (row, car) pair; the valid ones (full past and future inside the race,
+ego active, optionally a scene) are listed once on the host. Each epoch is a
+permutation of them drawn from ``numpy.random.default_rng((seed, epoch))``;
+a batch is B consecutive entries of it (the ragged end is dropped, or padded
+with ``weight`` 0), and its features are one jitted call
+(:func:`~jaxrace.data.features.batch_features`) that gathers every window by
+index from the device arrays. No per-sample Python work.
+
+Prefetch. JAX dispatch is asynchronous: calling the jitted extractor returns
+at once and the computation runs on XLA's threads. The loader keeps
+``prefetch`` batches dispatched ahead of the one it hands out (double
+buffering for prefetch=1), so features for the next batches are computed while
+the consumer works on the current one; nothing needs a Python thread.
+
+Determinism: the sample order depends only on (seed, epoch) and the race ids;
+motion dropout draws from ``fold_in(fold_in(PRNGKey(seed), epoch), batch)``.
+"""
+
+from __future__ import annotations
+
+import collections
+from typing import Iterator, Sequence
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+from flax import struct
+
+from jaxrace.data import features as Fe
+from jaxrace.data.store import Dataset
+from jaxrace.errors import JaxraceError
+
+
+@struct.dataclass
+class Batch:
+    """One batch of B samples.
+
+    Attributes:
+      tpp: TPPFeatures with a leading B axis (None for kind "rcp").
+      rcp: RCPFeatures with a leading B axis (None for kind "tpp").
+      race: (B,) int32 global race ids (as in the Dataset), host NumPy.
+      t: (B,) int32 step within the race, host NumPy.
+      car: (B,) int32 ego car slot, host NumPy.
+      weight: (B,) float32, 1 for a real sample, 0 for padding, host NumPy
+        (only the last batch of an epoch with drop_last=False has padding).
+    """
+
+    tpp: Fe.TPPFeatures | None
+    rcp: Fe.RCPFeatures | None
+    race: jnp.ndarray
+    t: jnp.ndarray
+    car: jnp.ndarray
+    weight: jnp.ndarray
+
+
+def _same_track(a: dict, b: dict) -> bool:
+    if a.get("name") != b.get("name") or np.shape(a.get("xy")) != np.shape(b.get("xy")):
+        return False
+    return bool(np.array_equal(np.asarray(a["xy"]), np.asarray(b["xy"]))
+                and np.array_equal(np.asarray(a.get("raceline_ey")), np.asarray(b.get("raceline_ey"))))
+
+
+class Loader:
+    """Shuffled, fixed-shape feature batches over a set of races.
+
+    Args:
+      dataset: an open :class:`~jaxrace.data.store.Dataset`.
+      race_ids: global race ids to draw from (e.g. one side of
+        :func:`jaxrace.data.split`).
+      config: feature settings (the window lengths also decide validity).
+      batch_size: B, samples per batch.
+      seed: sample order and motion dropout seed.
+      kind: "tpp", "rcp" or "both". "rcp" samples every active car-step;
+        "tpp" and "both" only those with a full past and future.
+      shuffle: permute the samples each epoch (False: race, t, car order).
+      dropout: apply ``config.motion_dropout`` (True for training, False
+        for evaluation).
+      scene: None, "solo" or "four_player": keep only samples of that scene.
+      drop_last: drop the ragged end of an epoch (fixed shapes either way:
+        False pads the last batch, ``weight`` 0).
+      prefetch: batches dispatched ahead of the one handed out.
+
+    Raises:
+      JaxraceError: bad arguments, races on different tracks, no valid sample.
+    """
+
+    def __init__(self, dataset: Dataset, race_ids: Sequence[int], config: Fe.FeatureConfig = Fe.FeatureConfig(),
+                 *, batch_size: int = 512, seed: int = 0, kind: str = "tpp", shuffle: bool = True,
+                 dropout: bool = True, scene: str | None = None, drop_last: bool = True, prefetch: int = 2):
+        if not isinstance(config, Fe.FeatureConfig):
+            raise JaxraceError(f"config must be a FeatureConfig, got {type(config).__name__}")
+        if kind not in Fe.KINDS:
+            raise JaxraceError(f"kind must be one of {Fe.KINDS}, got {kind!r}")
+        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+            raise JaxraceError(f"batch_size must be a positive integer, got {batch_size!r}")
+        if isinstance(prefetch, bool) or not isinstance(prefetch, (int, np.integer)) or prefetch < 0:
+            raise JaxraceError(f"prefetch must be an integer >= 0, got {prefetch!r}")
+        if scene is not None and scene not in Fe.SCENES:
+            raise JaxraceError(f"unknown scene {scene!r}; choose one of {sorted(Fe.SCENES)}")
+        ids = np.asarray(race_ids, dtype=np.int64).reshape(-1)
+        if ids.size == 0:
+            raise JaxraceError("race_ids is empty")
+        if len(np.unique(ids)) != ids.size:
+            raise JaxraceError("race_ids lists a race more than once")
+        bad = ids[(ids < 0) | (ids >= len(dataset))]
+        if bad.size:
+            raise JaxraceError(f"race id {int(bad[0])} out of range: {dataset.folder} holds {len(dataset)} races")
+        self.dataset = dataset
+        self.config = config
+        self.batch_size = int(batch_size)
+        self.seed = int(seed)
+        self.kind = kind
+        self.shuffle = bool(shuffle)
+        self.dropout = bool(dropout) and config.motion_dropout > 0 and kind != "rcp"
+        self.scene = scene
+        self.drop_last = bool(drop_last)
+        self.prefetch = int(prefetch)
+        self.race_ids = np.sort(ids)  # sorted: each shard is decoded once
+        self._next_epoch = 0
+        self._build()
+
+    def _build(self):
+        ds, cfg = self.dataset, self.config
+        rcp = self.kind != "tpp"
+        shared0, checked = None, set()
+        packed, masks = [], []
+        for k in self.race_ids:
+            shard = ds.locate(int(k))[0]
+            if shard not in checked:  # every race of a shard shares its track
+                shared = ds.track(int(k))
+                if shared0 is None:
+                    shared0 = shared
+                elif not _same_track(shared0, shared):
+                    raise JaxraceError(f"race {int(k)} is on track {shared.get('name')!r}, race "
+                                       f"{int(self.race_ids[0])} on {shared0.get('name')!r}: a Loader "
+                                       "takes races of one track")
+                checked.add(shard)
+            rec = ds.race(int(k))
+            h = Fe.host_race_arrays(rec, rcp=rcp)
+            del rec
+            if self.kind == "rcp":
+                mask = h["pose"][..., 4] > 0.5
+            else:
+                mask = Fe.valid_mask({"active": h["pose"][..., 4]}, cfg)
+            if self.scene is not None:
+                mask = mask & Fe.scene_mask({"x": h["pose"][..., 0], "y": h["pose"][..., 1],
+                                             "active": h["pose"][..., 4]}, self.scene)
+            packed.append(h)
+            masks.append(mask)
+        t_len = max(h["pose"].shape[0] for h in packed)
+        num_cars = max(h["pose"].shape[1] for h in packed)
+
+        def stack(name):
+            if packed[0][name] is None:
+                return None
+            out = np.zeros((t_len * len(packed), num_cars) + packed[0][name].shape[2:], np.float32)
+            for j, h in enumerate(packed):
+                a = h[name]
+                out[j * t_len:j * t_len + a.shape[0], :a.shape[1]] = a
+                h[name] = None  # free as we go
+            return out
+
+        rows, cars, race_of = [], [], []
+        for j, mask in enumerate(masks):
+            t, c = np.nonzero(mask)
+            rows.append(t.astype(np.int64) + j * t_len)
+            cars.append(c)
+            race_of.append(np.full(t.shape, j))
+        self._rows = np.concatenate(rows).astype(np.int32)
+        self._cars = np.concatenate(cars).astype(np.int32)
+        self._race_index = np.concatenate(race_of).astype(np.int32)
+        self._t_len = t_len
+        if self._rows.size == 0:
+            raise JaxraceError(f"no valid samples in {len(packed)} races (kind {self.kind!r}, scene "
+                               f"{self.scene!r}, past {cfg.past_steps} + future {cfg.future_steps} steps)")
+        if self.drop_last and self._rows.size < self.batch_size:
+            raise JaxraceError(f"{self._rows.size} valid samples make no full batch of {self.batch_size}")
+        pose, s_arr, rcp_arr = stack("pose"), stack("s"), stack("rcp")
+        self.track = Fe.track_from_shared(shared0)
+        self.races = Fe.RaceArrays(pose=jnp.asarray(pose), s=jnp.asarray(s_arr),
+                                   rcp=None if rcp_arr is None else jnp.asarray(rcp_arr))
+        self._race_ids32 = self.race_ids.astype(np.int32)
+        self._base_key = jr.PRNGKey(self.seed)
+
+    # Sizes.
+
+    @property
+    def num_samples(self) -> int:
+        """Valid samples over all races (one epoch, before dropping the ragged end)."""
+        return int(self._rows.size)
+
+    def __len__(self) -> int:
+        """Batches per epoch."""
+        n, b = self.num_samples, self.batch_size
+        return n // b if self.drop_last else -(-n // b)
+
+    @property
+    def device_bytes(self) -> int:
+        return sum(int(a.nbytes) for a in jax.tree_util.tree_leaves(self.races))
+
+    # Batches.
+
+    def order(self, epoch: int) -> np.ndarray:
+        """Sample order of ``epoch`` (indices into the valid-sample list)."""
+        n = self.num_samples
+        if not self.shuffle:
+            return np.arange(n)
+        return np.random.default_rng((self.seed, int(epoch))).permutation(n)
+
+    def _dispatch(self, idx: np.ndarray, weight: np.ndarray, key) -> Batch:
+        rows, cars = self._rows[idx], self._cars[idx]
+        tpp, rcp = Fe.batch_features(self.config, self.track, self.races, rows, cars,
+                                     key if self.dropout else None, kind=self.kind)
+        ri = self._race_index[idx]
+        t = rows - ri * self._t_len
+        return Batch(tpp=tpp, rcp=rcp, race=self._race_ids32[ri], t=t, car=cars, weight=weight)
+
+    def epoch(self, epoch: int = 0) -> Iterator[Batch]:
+        """The batches of ``epoch``, ``prefetch`` dispatched ahead."""
+        order = self.order(epoch)
+        b = self.batch_size
+        num = len(self)
+        ekey = jr.fold_in(self._base_key, int(epoch))
+        ones = np.ones(b, np.float32)
+        pending: collections.deque[Batch] = collections.deque()
+        for i in range(num):
+            idx = order[i * b:(i + 1) * b]
+            weight = ones
+            if idx.size < b:  # drop_last=False: pad the last batch
+                weight = np.concatenate([ones[:idx.size], np.zeros(b - idx.size, np.float32)])
+                idx = np.concatenate([idx, np.resize(order, b - idx.size)])
+            pending.append(self._dispatch(idx, weight, jr.fold_in(ekey, i)))
+            if len(pending) > self.prefetch:
+                yield pending.popleft()
+        while pending:
+            yield pending.popleft()
+
+    def __iter__(self) -> Iterator[Batch]:
+        """The next epoch (0 the first time, then 1, 2, ...)."""
+        e = self._next_epoch
+        self._next_epoch += 1
+        return self.epoch(e)
+
+    def stream(self, start_epoch: int = 0) -> Iterator[Batch]:
+        """Endless batches, epoch after epoch."""
+        e = start_epoch
+        while True:
+            yield from self.epoch(e)
+            e += 1

@@ -1,0 +1,799 @@
+"""Dataset storage: MCAP shards, the manifest, and reading them back.
+
+A dataset is a folder::
+
+    manifest.json          format version, package version, configuration,
+                           seeds, per-shard file/races/samples/bytes/sha256, totals
+    shard-00000.mcap       a block of R races x T steps x C car slots
+    shard-00001.mcap
+    ...
+
+Shard layout (MCAP, zstd chunk compression, chunks of ``CHUNK_SIZE``):
+
+* metadata record ``jaxrace``: format and package version, races, steps,
+  cars, samples, dt, the record field table (JSON). It comes first, so a
+  foreign MCAP file is told apart by its summary alone.
+* ``/jaxrace/shared`` (protobuf ``jaxrace.v1.SharedArrays``): one message,
+  the track geometry arrays and JSON scalars shared by the shard's races.
+* ``/jaxrace/races`` (JSON, JSON schema ``jaxrace.v1.Race``): one small
+  message per race, ``{"race", "meta", "stats"}``, sequence = race index.
+* ``/jaxrace/car_steps`` (protobuf ``jaxrace.v1.CarSteps``): one message per
+  race and block of steps, every record field of all car slots, about
+  ``MESSAGE_BYTES`` raw; log time = simulation time of the block's first step,
+  sequence = race index.
+
+Why one channel for all car fields rather than one per field group: every
+consumer (feature computation, replay) needs all fields of a race at once, so
+a race arrives as one message and one decode; messages stay near 1 MiB for
+any number of cars; and there is one schema to read. Field-major arrays
+inside the message keep each field's bytes together for the compressor
+(per-field, (C, T) order compressed no better in measurements).
+
+Compression: zstd level 3, the level mcap-python's writer uses for chunks
+(``zstandard.compress`` default), so no writer internals are patched. On
+racing trajectories level 1 compresses about 1.4x faster (730 vs 520 MB/s on
+one core) but writes 2.7 % more bytes; compression is about 40 % of the write
+time, so level 1 would save about a tenth of it. Float records leave little
+for any level: the low mantissa bytes are noise (ratio about 1.27).
+zstandard releases the GIL while compressing, as do hashlib, zlib.crc32,
+NumPy casts and file writes (about 80 % of the write time), so
+:func:`write_shard` in a background thread overlaps with JAX work.
+
+Writes are atomic: a shard goes to ``<name>.tmp``, is fsynced and renamed
+over the final name, so a kill at any moment leaves the complete shard or
+nothing under the final name. Same inputs give byte-identical shards (no
+clock anywhere, sorted JSON, fixed chunk size and level).
+"""
+
+from __future__ import annotations
+
+import collections
+import copy
+import hashlib
+import io
+import json
+import math
+import os
+import pathlib
+import re
+import struct
+import zlib
+from typing import Any, Iterator, NamedTuple, Sequence
+
+import mcap
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.reader import SeekingReader
+from mcap.writer import CompressionType, Writer
+
+import jaxrace
+from jaxrace.data import format as F
+from jaxrace.errors import JaxraceError
+
+TOPIC_SHARED = "/jaxrace/shared"
+TOPIC_RACES = "/jaxrace/races"
+TOPIC_CARS = "/jaxrace/car_steps"
+METADATA_NAME = "jaxrace"
+CHUNK_SIZE = 1 << 20  # bytes of uncompressed records per MCAP chunk (a chunk closes past this)
+MESSAGE_BYTES = 1 << 20  # target raw size of one CarSteps message
+ZSTD_LEVEL = 3  # mcap-python compresses chunks with zstandard.compress(data), level 3
+MANIFEST_NAME = "manifest.json"
+DATASET_FORMAT = "jaxrace-dataset"
+_SHARD_RE = re.compile(r"shard-(\d{5,})\.mcap")
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+_FOOTER_BYTES = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_start, crc
+_DATA_END_BYTES = 1 + 8 + 4  # opcode, length, data_section_crc
+
+
+class ShardInfo(NamedTuple):
+    """What the manifest records about one written shard."""
+
+    path: str
+    races: int
+    samples: int  # active car-steps (records with active != 0)
+    bytes: int
+    sha256: str
+
+
+class Shard(NamedTuple):
+    """A decoded shard.
+
+    Attributes:
+      records: field name -> array (R, T, C, *shape) of the field's dtype.
+      race_meta: R per-race metadata dicts, as written.
+      race_stats: R dicts computed when writing: active_cars, active_samples,
+        laps, contact_samples, wall_samples.
+      shared: the shared metadata: name -> array or JSON value.
+      header: the shard's ``jaxrace`` metadata record (strings).
+    """
+
+    records: dict[str, np.ndarray]
+    race_meta: list[dict]
+    race_stats: list[dict]
+    shared: dict[str, Any]
+    header: dict[str, str]
+
+
+def shard_path(folder, index: int) -> pathlib.Path:
+    """Final path of shard ``index`` in a dataset folder: ``shard-00042.mcap``."""
+    if index < 0:
+        raise JaxraceError(f"shard index must be >= 0, got {index}")
+    return pathlib.Path(folder) / f"shard-{index:05d}.mcap"
+
+
+# ---------------------------------------------------------------------------
+# Writing.
+
+
+def _cast(name: str, a: np.ndarray, spec: F.FieldSpec) -> np.ndarray:
+    dt = spec.np_dtype
+    if a.dtype.kind not in "biuf":
+        raise JaxraceError(f"record field {name!r}: unsupported dtype {a.dtype}")
+    if a.dtype == dt:
+        return np.asarray(a, order="C")
+    if dt.kind == "f":
+        with np.errstate(over="ignore"):  # overflow is reported below, naming the field
+            out = np.asarray(a, dtype=dt, order="C")
+        if a.dtype.kind == "f" and not np.isfinite(out).all() and (np.isfinite(a) & ~np.isfinite(out)).any():
+            raise JaxraceError(f"record field {name!r}: values beyond the range of {dt.name} "
+                               f"(max {np.finfo(dt).max})")
+        return out
+    if a.dtype.kind == "f" and not np.array_equal(a, np.trunc(a)):
+        raise JaxraceError(f"record field {name!r}: non-integer values for an {dt.name} field")
+    lo, hi = a.min(), a.max()
+    info = np.iinfo(dt)
+    if lo < info.min or hi > info.max:
+        raise JaxraceError(f"record field {name!r}: values in [{lo}, {hi}] do not fit {dt.name}")
+    return np.asarray(a, dtype=dt, order="C")
+
+
+def _prepare_records(records) -> dict[str, np.ndarray]:
+    if not isinstance(records, dict):
+        raise JaxraceError(f"records must be a dict of arrays, got {type(records).__name__}")
+    missing = [n for n in F.CAR_FIELDS if n not in records]
+    unknown = sorted(set(records) - set(F.CAR_FIELDS))
+    if missing or unknown:
+        raise JaxraceError(f"records do not match format {F.FORMAT_VERSION}: missing fields {missing}, "
+                           f"unknown fields {unknown}")
+    lead = None
+    out = {}
+    for name, spec in F.CAR_FIELDS.items():
+        a = np.asarray(records[name])
+        if a.ndim != 3 + len(spec.shape) or a.shape[3:] != spec.shape:
+            raise JaxraceError(f"record field {name!r}: shape {a.shape}, expected (races, steps, cars)"
+                               f"{'+' + str(spec.shape) if spec.shape else ''}")
+        if lead is None:
+            lead = a.shape[:3]
+            if min(lead) < 1:
+                raise JaxraceError(f"records need at least one race, step and car, got shape {lead}")
+        elif a.shape[:3] != lead:
+            raise JaxraceError(f"record field {name!r}: leading shape {a.shape[:3]}, "
+                               f"field {next(iter(F.CAR_FIELDS))!r} has {lead}")
+        out[name] = _cast(name, a, spec)
+    return out
+
+
+def _race_stats(rec: dict[str, np.ndarray]) -> list[dict[str, int]]:
+    active = rec["active"] != 0  # (R, T, C)
+    car_active = active.any(axis=1)  # (R, C)
+    laps = rec["laps"].astype(np.int64)
+    completed = np.clip(laps.max(axis=1) - laps[:, 0], 0, None) * car_active
+    stats = {
+        "active_cars": car_active.sum(axis=1),
+        "active_samples": active.sum(axis=(1, 2)),
+        "laps": completed.sum(axis=1),
+        "contact_samples": ((rec["contact"] >= 0) & active).sum(axis=(1, 2)),
+        "wall_samples": ((rec["wall"] != 0) & active).sum(axis=(1, 2)),
+    }
+    num_races = active.shape[0]
+    return [{k: int(v[i]) for k, v in stats.items()} for i in range(num_races)]
+
+
+def _steps_per_message(num_steps: int, num_cars: int) -> int:
+    max_steps = max(1, MESSAGE_BYTES // (num_cars * F.RAW_BYTES_PER_SAMPLE))
+    num_blocks = math.ceil(num_steps / max_steps)
+    return math.ceil(num_steps / num_blocks)
+
+
+class _HashingStream:
+    """File wrapper for the MCAP writer: hashes and counts what it writes."""
+
+    def __init__(self, fh):
+        self._fh = fh
+        self.sha256 = hashlib.sha256()
+        self.count = 0
+
+    def write(self, data) -> int:
+        self.sha256.update(data)
+        self.count += len(data)
+        return self._fh.write(data)
+
+    def tell(self) -> int:
+        return self._fh.tell()
+
+
+def _fsync_dir(folder: pathlib.Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_shard(path, records: dict, race_meta: Sequence[dict], shared_meta: dict, *,
+                dt: float = 1.0 / F.SAMPLE_RATE_HZ) -> ShardInfo:
+    """Writes one shard atomically (``path + ".tmp"``, fsync, rename).
+
+    Args:
+      path: final file name, usually :func:`shard_path`.
+      records: every :data:`~jaxrace.data.format.CAR_FIELDS` name -> array
+        (R, T, C, *shape); cast to the field's dtype (integers are range
+        checked, float16 fields overflow checked).
+      race_meta: R JSON-able dicts (track name, seeds, active cars, vehicle
+        and driver parameters as lists, summary metrics). NumPy values become
+        JSON numbers and lists, non-finite floats null. ``summary()`` reads
+        ``"track"`` and sums every numeric value.
+      shared_meta: name -> NumPy array (track geometry: ``xy`` (N, 2),
+        ``w_left``, ``w_right``, ``bank``, ``raceline_ey``, ``raceline_v``,
+        stored with their own dtype) or a JSON-able value (e.g. the track name).
+      dt: simulation step, s (message log times are ``step * dt`` in ns).
+
+    Returns:
+      ShardInfo(path, races, samples = active car-steps, bytes, sha256).
+    """
+    path = pathlib.Path(path)
+    rec = _prepare_records(records)
+    num_races, num_steps, num_cars = rec["x"].shape[:3]
+    race_meta = list(race_meta)
+    if len(race_meta) != num_races:
+        raise JaxraceError(f"{len(race_meta)} race metadata dicts for {num_races} races")
+    if not isinstance(shared_meta, dict):
+        raise JaxraceError(f"shared_meta must be a dict, got {type(shared_meta).__name__}")
+    stats = _race_stats(rec)
+    race_json = []
+    for k, meta in enumerate(race_meta):
+        if not isinstance(meta, dict):
+            raise JaxraceError(f"race metadata {k} must be a dict, got {type(meta).__name__}")
+        try:
+            race_json.append(F.dumps({"race": k, "meta": meta, "stats": stats[k]}).encode())
+        except (JaxraceError, TypeError, ValueError) as e:
+            raise JaxraceError(f"race metadata {k}: {e}") from e
+    shared_bytes = F.encode_shared(shared_meta)
+    samples = sum(s["active_samples"] for s in stats)
+    block = _steps_per_message(num_steps, num_cars)
+    header = {
+        "format_version": str(F.FORMAT_VERSION),
+        "package_version": jaxrace.__version__,
+        "races": str(num_races),
+        "steps": str(num_steps),
+        "cars": str(num_cars),
+        "samples": str(samples),
+        "steps_per_message": str(block),
+        "dt": repr(float(dt)),
+        "fields": F.dumps(F.field_table()),
+    }
+    schema_data = F.descriptor_set()
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "wb") as fh:
+            out = _HashingStream(fh)
+            w = Writer(out, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD, enable_data_crcs=True)
+            w.start(profile="", library=f"jaxrace {jaxrace.__version__}; mcap-python {mcap.__version__}")
+            w.add_metadata(METADATA_NAME, header)
+            sid_cars = w.register_schema(F.CAR_STEPS_SCHEMA, "protobuf", schema_data)
+            sid_shared = w.register_schema(F.SHARED_SCHEMA, "protobuf", schema_data)
+            sid_race = w.register_schema(F.RACE_SCHEMA, "jsonschema", F.dumps(F.RACE_JSON_SCHEMA).encode())
+            ch_shared = w.register_channel(TOPIC_SHARED, "protobuf", sid_shared, metadata={})
+            ch_races = w.register_channel(TOPIC_RACES, "json", sid_race, metadata={})
+            ch_cars = w.register_channel(TOPIC_CARS, "protobuf", sid_cars,
+                                         metadata={"fields": header["fields"], "dt": header["dt"]})
+            w.add_message(ch_shared, log_time=0, data=shared_bytes, publish_time=0, sequence=0)
+            for k, data in enumerate(race_json):
+                w.add_message(ch_races, log_time=0, data=data, publish_time=0, sequence=k)
+            for k in range(num_races):
+                for t0 in range(0, num_steps, block):
+                    t1 = min(t0 + block, num_steps)
+                    data = F.encode_car_steps(k, t0, dt, {n: a[k, t0:t1] for n, a in rec.items()})
+                    t_ns = int(round(t0 * dt * 1e9))
+                    w.add_message(ch_cars, log_time=t_ns, data=data, publish_time=t_ns, sequence=k)
+            w.finish()
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # an error, not a kill: leave nothing behind
+        raise
+    _fsync_dir(path.parent)
+    return ShardInfo(str(path), num_races, samples, out.count, out.sha256.hexdigest())
+
+
+# ---------------------------------------------------------------------------
+# Reading.
+
+
+def _check_structure(path, data: bytes) -> None:
+    """Magic at both ends, footer, summary CRC and data-section CRC."""
+    if len(data) < 8 or data[:8] != _MCAP_MAGIC:
+        raise JaxraceError(f"{path}: not an MCAP file (no MCAP magic at the start)")
+    if len(data) < 2 * 8 + _FOOTER_BYTES or data[-8:] != _MCAP_MAGIC:
+        raise JaxraceError(f"{path}: truncated MCAP file (no MCAP magic at the end)")
+    view = memoryview(data)
+    foot = len(data) - 8 - _FOOTER_BYTES
+    opcode, length, summary_start, _, summary_crc = struct.unpack_from("<BQQQI", data, foot)
+    if opcode != Opcode.FOOTER or length != _FOOTER_BYTES - 9:
+        raise JaxraceError(f"{path}: corrupt MCAP file (bad footer)")
+    if not 8 + _DATA_END_BYTES <= summary_start <= foot:
+        raise JaxraceError(f"{path}: not a jaxrace shard (MCAP file without a summary section)")
+    if summary_crc and zlib.crc32(view[summary_start:len(data) - 8 - 4]) != summary_crc:
+        raise JaxraceError(f"{path}: corrupt MCAP file (summary CRC mismatch)")
+    end = summary_start - _DATA_END_BYTES
+    opcode, length, data_crc = struct.unpack_from("<BQI", data, end)
+    if opcode != Opcode.DATA_END or length != 4:
+        raise JaxraceError(f"{path}: corrupt MCAP file (no data-end record before the summary)")
+    if data_crc and zlib.crc32(view[:end]) != data_crc:
+        raise JaxraceError(f"{path}: corrupt MCAP file (data section CRC mismatch)")
+
+
+def _read_bytes(path, sha256: str | None = None, size: int | None = None) -> bytes:
+    try:
+        data = pathlib.Path(path).read_bytes()
+    except FileNotFoundError:
+        raise JaxraceError(f"{path}: shard file is missing") from None
+    except OSError as e:
+        raise JaxraceError(f"{path}: cannot read shard: {e}") from e
+    if size is not None and len(data) != size:
+        raise JaxraceError(f"{path}: shard has {len(data)} bytes, the manifest lists {size} "
+                           f"({'truncated' if len(data) < size else 'changed'})")
+    if sha256 is not None:
+        actual = hashlib.sha256(data).hexdigest()
+        if actual != sha256:
+            raise JaxraceError(f"{path}: sha256 checksum mismatch (file {actual}, manifest {sha256})")
+    _check_structure(path, data)
+    return data
+
+
+class _Opened(NamedTuple):
+    reader: SeekingReader
+    header: dict[str, str]
+    num_races: int
+    num_steps: int
+    num_cars: int
+
+
+def _open(path, data: bytes) -> _Opened:
+    reader = SeekingReader(io.BytesIO(data), validate_crcs=True)
+    summary = reader.get_summary()
+    header = None
+    for m in reader.iter_metadata():
+        if m.name == METADATA_NAME:
+            header = dict(m.metadata)
+    if header is None or summary is None:
+        raise JaxraceError(f"{path}: an MCAP file but not a jaxrace shard (no '{METADATA_NAME}' metadata)")
+    version = header.get("format_version")
+    if version != str(F.FORMAT_VERSION):
+        raise JaxraceError(f"{path}: jaxrace shard of format version {version}, this jaxrace "
+                           f"{jaxrace.__version__} reads version {F.FORMAT_VERSION}")
+    topics = {c.topic: c for c in summary.channels.values()}
+    for topic in (TOPIC_SHARED, TOPIC_RACES, TOPIC_CARS):
+        if topic not in topics:
+            raise JaxraceError(f"{path}: jaxrace shard without channel {topic}")
+    num_races, num_steps, num_cars = (int(header[k]) for k in ("races", "steps", "cars"))
+    counts = summary.statistics.channel_message_counts if summary.statistics else {}
+    block = int(header["steps_per_message"])
+    expect = {TOPIC_SHARED: 1, TOPIC_RACES: num_races,
+              TOPIC_CARS: num_races * math.ceil(num_steps / block)}
+    for topic, n in expect.items():
+        if counts.get(topics[topic].id, 0) != n:
+            raise JaxraceError(f"{path}: channel {topic} has {counts.get(topics[topic].id, 0)} "
+                               f"messages, expected {n}")
+    return _Opened(reader, header, num_races, num_steps, num_cars)
+
+
+def _wrap_errors(path, fn, *args):
+    """Runs fn; any parse failure becomes a JaxraceError naming the file."""
+    try:
+        return fn(*args)
+    except JaxraceError as e:
+        if str(path) in str(e):
+            raise
+        raise JaxraceError(f"{path}: {e}") from e
+    except (McapError, ValueError, KeyError, IndexError, struct.error, EOFError,
+            MemoryError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise JaxraceError(f"{path}: corrupt jaxrace shard ({type(e).__name__}: {e})") from e
+    except Exception as e:  # zstd and other decoder errors have their own types
+        raise JaxraceError(f"{path}: corrupt jaxrace shard ({type(e).__name__}: {e})") from e
+
+
+def _decode_meta(path, data: bytes) -> tuple[dict[str, str], list[dict], list[dict], dict[str, Any]]:
+    def run():
+        op = _open(path, data)
+        race_meta: list[Any] = [None] * op.num_races
+        race_stats: list[Any] = [None] * op.num_races
+        shared = None
+        for _, channel, message in op.reader.iter_messages(topics=[TOPIC_SHARED, TOPIC_RACES],
+                                                            log_time_order=False):
+            if channel.topic == TOPIC_SHARED:
+                shared = F.decode_shared(message.data)
+            else:
+                obj = json.loads(message.data)
+                k = obj["race"]
+                race_meta[k], race_stats[k] = obj["meta"], obj["stats"]
+        if shared is None or any(m is None for m in race_meta):
+            raise JaxraceError(f"{path}: shard lacks shared or per-race metadata")
+        return op.header, race_meta, race_stats, shared
+    return _wrap_errors(path, run)
+
+
+def _decode_records(path, data: bytes) -> dict[str, np.ndarray]:
+    def run():
+        op = _open(path, data)
+        R, T, C = op.num_races, op.num_steps, op.num_cars
+        out = {n: np.empty((R, T, C) + f.shape, f.np_dtype) for n, f in F.CAR_FIELDS.items()}
+        covered = np.zeros(R, np.int64)
+        for _, _, message in op.reader.iter_messages(topics=[TOPIC_CARS], log_time_order=False):
+            head, arrays = F.decode_car_steps(message.data)
+            k, t0, n = head["race"], head["step_start"], head["num_steps"]
+            if set(arrays) != set(F.CAR_FIELDS) or not (k < R and t0 + n <= T and head["num_cars"] == C):
+                raise JaxraceError(f"{path}: CarSteps message (race {k}, steps {t0}+{n}) does not fit the "
+                                   f"shard ({R} races, {T} steps, {C} cars, fields {sorted(arrays)})")
+            for name, a in arrays.items():
+                spec = F.CAR_FIELDS[name]
+                if a.dtype != spec.np_dtype or a.shape != (n, C) + spec.shape:
+                    raise JaxraceError(f"{path}: field {name!r} stored as {a.dtype.str}{a.shape}, format "
+                                       f"{F.FORMAT_VERSION} has {spec.dtype}{(n, C) + spec.shape}")
+                out[name][k, t0:t0 + n] = a
+            covered[k] += n
+        if not np.all(covered == T):
+            bad = int(np.flatnonzero(covered != T)[0])
+            raise JaxraceError(f"{path}: race {bad} has {covered[bad]} of {T} steps")
+        return out
+    return _wrap_errors(path, run)
+
+
+def read_shard(path, *, sha256: str | None = None, size: int | None = None) -> Shard:
+    """Reads and decodes a whole shard, checking it on the way.
+
+    Args:
+      path: the shard file.
+      sha256, size: expected checksum and length (from a manifest), if known.
+
+    Raises:
+      JaxraceError naming the file: missing, truncated, checksum mismatch,
+      not MCAP, not a jaxrace shard, another format version, corrupt.
+    """
+    data = _read_bytes(path, sha256, size)
+    header, race_meta, race_stats, shared = _decode_meta(path, data)
+    return Shard(_decode_records(path, data), race_meta, race_stats, shared, header)
+
+
+def shard_info(path, *, sha256: str | None = None) -> ShardInfo:
+    """Checks a written shard and returns its ShardInfo (for a resumed run's manifest).
+
+    Checks the MCAP structure (magic, footer, summary and data-section CRCs),
+    the jaxrace metadata and message counts, and ``sha256`` if given. Does not
+    decompress the records (the data-section CRC covers their bytes).
+    """
+    data = _read_bytes(path)
+    digest = hashlib.sha256(data).hexdigest()
+    if sha256 is not None and digest != sha256:
+        raise JaxraceError(f"{path}: sha256 checksum mismatch (file {digest}, expected {sha256})")
+    op = _wrap_errors(path, _open, path, data)
+    return ShardInfo(str(path), op.num_races, int(op.header["samples"]), len(data), digest)
+
+
+def complete_shards(folder) -> set[int]:
+    """Indices of shards that exist under their final name and check out.
+
+    A shard counts when :func:`shard_info` accepts it and, if ``manifest.json``
+    lists it, its sha256 matches. Stale ``.tmp`` files are ignored (the next
+    :func:`write_shard` overwrites them).
+    """
+    folder = pathlib.Path(folder)
+    expected: dict[str, str] = {}
+    try:
+        manifest = json.loads((folder / MANIFEST_NAME).read_text())
+        expected = {s["file"]: s["sha256"] for s in manifest["shards"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    done = set()
+    for p in sorted(folder.glob("shard-*.mcap")):
+        m = _SHARD_RE.fullmatch(p.name)
+        if m is None or not p.is_file():
+            continue
+        try:
+            shard_info(p, sha256=expected.get(p.name))
+        except JaxraceError:
+            continue
+        done.add(int(m.group(1)))
+    return done
+
+
+# ---------------------------------------------------------------------------
+# Manifest.
+
+
+def _atomic_write_text(path: pathlib.Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def write_manifest(folder, config: dict, shards: Sequence[ShardInfo], extra: dict | None = None) -> pathlib.Path:
+    """Writes ``manifest.json`` atomically.
+
+    Args:
+      folder: the dataset folder.
+      config: the full generation configuration (JSON-able).
+      shards: ShardInfo of every shard, in order.
+      extra: anything else to keep (under ``"extra"``); ``extra["seeds"]``,
+        else ``config["seeds"]`` or ``config["seed"]``, is also stored as
+        ``"seeds"``.
+
+    Returns:
+      The manifest path.
+    """
+    folder = pathlib.Path(folder)
+    extra = dict(extra or {})
+    entries = []
+    for s in shards:
+        s = ShardInfo(*s)
+        entries.append({"file": pathlib.Path(s.path).name, "races": int(s.races), "samples": int(s.samples),
+                        "bytes": int(s.bytes), "sha256": s.sha256})
+    names = [e["file"] for e in entries]
+    if len(set(names)) != len(names):
+        raise JaxraceError(f"manifest for {folder}: shard listed twice in {names}")
+    samples = sum(e["samples"] for e in entries)
+    manifest = {
+        "format": DATASET_FORMAT,
+        "format_version": F.FORMAT_VERSION,
+        "package_version": jaxrace.__version__,
+        "sample_rate_hz": F.SAMPLE_RATE_HZ,
+        "config": config,
+        "seeds": extra.get("seeds", config.get("seeds", config.get("seed"))),
+        "shards": entries,
+        "totals": {
+            "shards": len(entries),
+            "races": sum(e["races"] for e in entries),
+            "samples": samples,
+            "car_hours": samples / F.SAMPLES_PER_CAR_HOUR,
+            "bytes": sum(e["bytes"] for e in entries),
+        },
+        "fields": F.field_table(),
+        "extra": extra,
+    }
+    path = folder / MANIFEST_NAME
+    folder.mkdir(parents=True, exist_ok=True)
+    _atomic_write_text(path, F.dumps(manifest, indent=1) + "\n")
+    return path
+
+
+def load_manifest(folder) -> dict:
+    """Reads and checks ``manifest.json``; errors name the file."""
+    path = pathlib.Path(folder) / MANIFEST_NAME
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise JaxraceError(f"{path}: no dataset manifest (is {folder} a jaxrace dataset folder?)") from None
+    except (OSError, ValueError) as e:
+        raise JaxraceError(f"{path}: unreadable dataset manifest ({e})") from e
+    if not isinstance(manifest, dict) or manifest.get("format") != DATASET_FORMAT:
+        raise JaxraceError(f"{path}: not a jaxrace dataset manifest")
+    version = manifest.get("format_version")
+    if version != F.FORMAT_VERSION:
+        raise JaxraceError(f"{path}: dataset format version {version}, this jaxrace "
+                           f"{jaxrace.__version__} reads version {F.FORMAT_VERSION}")
+    try:
+        for s in manifest["shards"]:
+            s["file"], s["races"], s["samples"], s["bytes"], s["sha256"]  # noqa: B018
+        manifest["totals"]["samples"], manifest["totals"]["car_hours"], manifest["totals"]["bytes"]  # noqa: B018
+    except (KeyError, TypeError) as e:
+        raise JaxraceError(f"{path}: malformed manifest, missing {e}") from e
+    return manifest
+
+
+# ---------------------------------------------------------------------------
+# Dataset.
+
+
+def _numeric_leaves(obj: dict, prefix: str = "") -> Iterator[tuple[str, float]]:
+    for key, value in obj.items():
+        if isinstance(value, dict):
+            yield from _numeric_leaves(value, f"{prefix}{key}.")
+        elif isinstance(value, (int, float)) and not isinstance(value, bool) and "seed" not in key.lower():
+            yield prefix + key, value
+
+
+class Dataset:
+    """A dataset folder opened for reading.
+
+    Opening reads and checks the manifest and that every listed shard exists
+    with the listed size; a shard's sha256 is checked when it is first read
+    (or all at once with ``verify=True``). Races are numbered 0..len-1 across
+    shards in manifest order. At most one decoded shard is cached; the small
+    per-race and shared metadata of every shard read is kept.
+    """
+
+    def __init__(self, folder, verify: bool = False):
+        self.folder = pathlib.Path(folder)
+        self.manifest = load_manifest(self.folder)
+        self._entries = self.manifest["shards"]
+        for e in self._entries:
+            p = self.folder / e["file"]
+            if not p.is_file():
+                raise JaxraceError(f"{p}: shard listed in {self.folder / MANIFEST_NAME} is missing")
+            size = p.stat().st_size
+            if size != e["bytes"]:
+                raise JaxraceError(f"{p}: shard has {size} bytes, the manifest lists {e['bytes']} "
+                                   f"({'truncated' if size < e['bytes'] else 'changed'})")
+        self._first_race = np.concatenate([[0], np.cumsum([e["races"] for e in self._entries])]).astype(np.int64)
+        self._verified: set[int] = set()
+        self._meta: dict[int, tuple[dict, list, list, dict]] = {}
+        self._cache: tuple[int, Shard] | None = None
+        if verify:
+            for i in range(self.num_shards):
+                self._data(i)
+
+    @property
+    def num_races(self) -> int:
+        return int(self._first_race[-1])
+
+    @property
+    def num_shards(self) -> int:
+        return len(self._entries)
+
+    @property
+    def car_hours(self) -> float:
+        return self.manifest["totals"]["car_hours"]
+
+    def __len__(self) -> int:
+        return self.num_races
+
+    def shard_file(self, index: int) -> pathlib.Path:
+        return self.folder / self._entries[index]["file"]
+
+    def locate(self, race: int) -> tuple[int, int]:
+        """(shard index, race index within the shard) of global race ``race``."""
+        if not -self.num_races <= race < self.num_races:
+            raise JaxraceError(f"race {race} out of range: {self.folder} holds {self.num_races} races")
+        race %= self.num_races
+        shard = int(np.searchsorted(self._first_race, race, side="right") - 1)
+        return shard, race - int(self._first_race[shard])
+
+    def _data(self, i: int) -> bytes:
+        e = self._entries[i]
+        sha = None if i in self._verified else e["sha256"]
+        data = _read_bytes(self.shard_file(i), sha, e["bytes"])
+        self._verified.add(i)
+        return data
+
+    def _shard_meta(self, i: int, data: bytes | None = None):
+        if i not in self._meta:
+            path = self.shard_file(i)
+            header, race_meta, race_stats, shared = _decode_meta(path, data or self._data(i))
+            if int(header["races"]) != self._entries[i]["races"]:
+                raise JaxraceError(f"{path}: holds {header['races']} races, the manifest lists "
+                                   f"{self._entries[i]['races']}")
+            self._meta[i] = (header, race_meta, race_stats, shared)
+        return self._meta[i]
+
+    def shard(self, i: int) -> Shard:
+        """Decoded shard ``i`` (cached: the arrays are shared, do not modify them)."""
+        if not 0 <= i < self.num_shards:
+            raise JaxraceError(f"shard {i} out of range: {self.folder} has {self.num_shards} shards")
+        if self._cache is not None and self._cache[0] == i:
+            return self._cache[1]
+        self._cache = None  # drop the old shard before decoding the new one
+        data = self._data(i)
+        header, race_meta, race_stats, shared = self._shard_meta(i, data)
+        shard = Shard(_decode_records(self.shard_file(i), data), race_meta, race_stats, shared, header)
+        self._cache = (i, shard)
+        return shard
+
+    def iter_shards(self) -> Iterator[Shard]:
+        """Decoded shards in order, one at a time."""
+        for i in range(self.num_shards):
+            yield self.shard(i)
+
+    def race(self, k: int) -> dict[str, Any]:
+        """Race ``k``: field name -> array (T, C, *shape) (copies), plus ``"meta"``."""
+        i, j = self.locate(k)
+        shard = self.shard(i)
+        out: dict[str, Any] = {name: a[j].copy() for name, a in shard.records.items()}
+        out["meta"] = copy.deepcopy(shard.race_meta[j])
+        return out
+
+    def race_meta(self, k: int) -> dict:
+        """Metadata of race ``k`` without decoding its records."""
+        i, j = self.locate(k)
+        return copy.deepcopy(self._shard_meta(i)[1][j])
+
+    def track(self, race: int = 0) -> dict[str, Any]:
+        """Shared metadata (track geometry arrays and scalars) of the shard holding ``race``."""
+        shared = self._shard_meta(self.locate(race)[0])[3]
+        return {k: (v.copy() if isinstance(v, np.ndarray) else copy.deepcopy(v)) for k, v in shared.items()}
+
+    def summary(self) -> dict[str, Any]:
+        """Totals over the dataset (reads every shard's metadata, not its records).
+
+        Returns:
+          dict: car_hours, samples, races, shards, bytes (on disk, shards),
+          cars_per_race {active cars: races}, tracks {name: races},
+          total_laps (completed by active cars), contact_samples,
+          wall_samples, metrics {key: sum} over every numeric value in the
+          race metadata (nested keys joined with '.', keys with 'seed' left out).
+        """
+        cars = collections.Counter()
+        tracks = collections.Counter()
+        metrics: dict[str, float] = collections.defaultdict(float)
+        laps = contacts = walls = 0
+        for i in range(self.num_shards):
+            _, race_meta, race_stats, shared = self._shard_meta(i)
+            default_track = shared.get("name", shared.get("track", "unknown"))
+            for meta, stats in zip(race_meta, race_stats):
+                cars[stats["active_cars"]] += 1
+                laps += stats["laps"]
+                contacts += stats["contact_samples"]
+                walls += stats["wall_samples"]
+                tracks[str(meta.get("track", default_track))] += 1
+                for key, value in _numeric_leaves(meta):
+                    metrics[key] += value
+        totals = self.manifest["totals"]
+        return {
+            "car_hours": totals["car_hours"],
+            "samples": totals["samples"],
+            "races": self.num_races,
+            "shards": self.num_shards,
+            "bytes": totals["bytes"],
+            "cars_per_race": dict(sorted(cars.items())),
+            "tracks": dict(sorted(tracks.items())),
+            "total_laps": laps,
+            "contact_samples": contacts,
+            "wall_samples": walls,
+            "metrics": dict(sorted(metrics.items())),
+        }
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    x = (x + np.uint64(0x9E3779B97F4A7C15)).astype(np.uint64)
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+def split(ds: Dataset | int, val_fraction: float = 0.2, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Train/validation split by whole races, deterministic in (race id, seed).
+
+    Each race gets a hash of (seed, race id); the round(val_fraction * n)
+    races with the smallest hashes are validation. A race's rank does not
+    depend on how the dataset was read, and growing the dataset moves few races.
+
+    Args:
+      ds: a Dataset, or the number of races.
+      val_fraction: share of races for validation, in [0, 1].
+      seed: split seed.
+
+    Returns:
+      (train_race_ids, val_race_ids), sorted int64 arrays.
+    """
+    if not 0.0 <= val_fraction <= 1.0:
+        raise JaxraceError(f"val_fraction must be in [0, 1], got {val_fraction}")
+    n = len(ds) if isinstance(ds, Dataset) else int(ds)
+    ids = np.arange(n, dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        key = _splitmix64(np.array([seed & 0xFFFFFFFFFFFFFFFF], dtype=np.uint64))
+        h = _splitmix64(ids ^ key)
+    order = np.argsort(h, kind="stable")
+    num_val = int(round(val_fraction * n))
+    return np.sort(order[num_val:]).astype(np.int64), np.sort(order[:num_val]).astype(np.int64)

@@ -1,0 +1,139 @@
+"""Drivers: the registry contract, forward-controller tracking, expert tactics on scripted scenes."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import pytest
+
+from jaxrace.drivers import builtin_ai_personality, expert_driver, make_driver, names
+from jaxrace.drivers.expert import Personality
+from jaxrace.errors import JaxraceError
+from jaxrace.race.grid import init_state, race_params
+from jaxrace.race.rollout import rollout
+from jaxrace.track import builtin_track
+from jaxrace.track.frenet import interp_periodic
+from jaxrace.vehicle.params import av21
+
+
+@functools.lru_cache(maxsize=None)
+def _track(name="lvms"):
+    return builtin_track(name)
+
+
+def _run(track, driver, state, params, steps, key=0):
+    dstate = driver.init(jr.PRNGKey(key), params, state)
+    fn = jax.jit(lambda p, s, d, k: rollout(p, s, driver, d, k, steps))
+    carry, rec = fn(params, state, dstate, jr.PRNGKey(key + 1))
+    return carry, jax.tree_util.tree_map(np.asarray, rec)
+
+
+def _raceline_state(track, params, s, speed, offset=None):
+    s = jnp.asarray(s, jnp.float32)
+    ey = interp_periodic(track, track.raceline_ey, s) + (0.0 if offset is None else jnp.asarray(offset))
+    return init_state(params, s, ey, jnp.asarray(speed, jnp.float32), jnp.ones(s.shape, bool))
+
+
+@pytest.mark.parametrize("name", names())
+def test_every_registered_driver_keeps_the_contract(name):
+    track = _track()
+    params = race_params(track, av21(), 3)
+    state = _raceline_state(track, params, [100.0, 70.0, 40.0], [60.0, 60.0, 60.0], [0.0, 2.5, 5.0])
+    driver = make_driver(name, track)
+    carry, rec = _run(track, driver, state, params, 300)
+    assert rec.steer_cmd.shape == (300, 3)
+    for field in ("x", "y", "vx", "steer_cmd", "accel_cmd"):
+        assert np.isfinite(getattr(rec, field)).all(), field
+    assert np.all(np.asarray(carry.race.s) > np.asarray(state.s) + 150.0)  # everyone drove on
+    assert not rec.wall.any()
+
+
+def test_unknown_driver_names_the_choices():
+    with pytest.raises(JaxraceError, match="unknown driver 'nobody'.*expert"):
+        make_driver("nobody", _track())
+
+
+def _tracking(track, name, steps=2000, speed=70.0):
+    params = race_params(track, av21(), 1)
+    state = _raceline_state(track, params, [30.0], [speed])
+    driver = make_driver(name, track, **({"personality": lambda k, n: builtin_ai_personality(n)}
+                                          if name == "expert" else {}))
+    carry, rec = _run(track, driver, state, params, steps)
+    rl = np.interp(rec.s[:, 0] % float(track.length), np.arange(track.num_points) * float(track.ds),
+                   np.asarray(track.raceline_ey))
+    err = np.abs(rec.ey[:, 0] - rl)[300:]
+    return err, carry, rec
+
+
+@pytest.mark.parametrize("track_name, mean_bound", [("lvms", 0.45), ("procedural:1", 0.2)])
+def test_forward_controller_tracks_the_race_line(track_name, mean_bound):
+    err, _, rec = _tracking(_track(track_name), "forward")
+    assert err.mean() < mean_bound
+    assert err.max() < 1.0
+    assert not rec.wall.any()
+
+
+def test_expert_is_more_precise_and_faster_than_the_forward_controller_on_the_oval():
+    track = _track()
+    err_f, carry_f, _ = _tracking(track, "forward", steps=3000, speed=80.0)
+    err_e, carry_e, _ = _tracking(track, "expert", steps=3000, speed=80.0)
+    assert err_e.mean() < 0.75 * err_f.mean()
+    assert float(carry_e.race.s[0]) > float(carry_f.race.s[0]) + 10.0  # more progress in 30 s
+
+
+def _two_car_personality(margin_other):
+    p = builtin_ai_personality(2)
+    return p.replace(speed_margin=jnp.array([0.0, margin_other], jnp.float32), noise=jnp.zeros(2))
+
+
+def test_a_slower_car_ahead_gets_overtaken_without_contact():
+    track = _track()
+    params = race_params(track, av21(), 2)
+    state = _raceline_state(track, params, [100.0, 160.0], [70.0, 60.0])
+    driver = expert_driver(track, personality=_two_car_personality(-0.6))  # 0.4 x its grip speed: about 55 m/s
+    carry, rec = _run(track, driver, state, params, 2500)
+    assert float(carry.race.s[0]) > float(carry.race.s[1]) + 10.0  # car 0 got by
+    assert (rec.contact < 0).all()
+    assert {2, 3} & set(np.unique(rec.tactic[:, 0]).tolist())  # it chose an overtaking side
+
+
+def test_a_stopped_car_is_avoided():
+    track = _track()
+    params = race_params(track, av21(), 2)
+    state = _raceline_state(track, params, [100.0, 300.0], [60.0, 0.0])
+    driver = expert_driver(track, personality=_two_car_personality(-1.0))  # car 1 targets zero speed
+    carry, rec = _run(track, driver, state, params, 1200)
+    assert float(carry.race.s[0]) > 400.0
+    assert (rec.contact < 0).all()
+    assert rec.vx[:, 1].max() < 1.0
+
+
+def test_a_car_alongside_is_given_room():
+    track = _track()
+    params = race_params(track, av21(), 2)
+    # side by side on the front stretch, the car on the left slightly faster
+    state = init_state(params, jnp.array([50.0, 50.0]), jnp.array([2.0, -1.5]), jnp.array([70.0, 69.0]),
+                       jnp.ones(2, bool))
+    driver = expert_driver(track, personality=_two_car_personality(0.0))
+    _, rec = _run(track, driver, state, params, 600)
+    alongside = np.abs(rec.s[:, 0] - rec.s[:, 1]) < 5.0
+    gap = np.abs(rec.ey[:, 0] - rec.ey[:, 1]) - float(av21().width)
+    assert alongside.any()
+    assert gap[alongside].min() > 0.4
+    assert (rec.contact < 0).all()
+
+
+def test_personality_sampling_is_deterministic_and_in_range():
+    from jaxrace.drivers.expert import PERSONALITY_RANGES, sample_personality
+
+    a = sample_personality(jr.PRNGKey(3), 50)
+    b = sample_personality(jr.PRNGKey(3), 50)
+    for name, (lo, hi) in PERSONALITY_RANGES.items():
+        va, vb = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        np.testing.assert_array_equal(va, vb)
+        assert va.min() >= lo and va.max() <= hi
+    assert isinstance(a, Personality)

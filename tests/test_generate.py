@@ -1,0 +1,143 @@
+"""Dataset generation: contents, determinism, resume after SIGKILL, sharding, the CLI."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from jaxrace.cli import main
+from jaxrace.data import Dataset
+from jaxrace.data.generate import GenerateConfig, generate
+
+# Two small shards: 6 races x 150 steps each.
+SMALL = GenerateConfig(hours=0.02, races_per_shard=6, episode_steps=150, seed=3)
+SMALL_ARGS = ["--hours", "0.02", "--races-per-shard", "6", "--episode-steps", "150", "--seed", "3", "--quiet"]
+
+
+def _digests(folder):
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(pathlib.Path(folder).glob("*.mcap"))}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref")
+    manifest = generate(out, SMALL, progress=False)
+    return out, manifest
+
+
+def test_dataset_holds_what_the_manifest_says(reference):
+    out, manifest = reference
+    assert SMALL.num_shards() == 2 and manifest["totals"]["shards"] == 2
+    ds = Dataset(out, verify=True)
+    assert ds.num_races == 12
+    race = ds.race(0)
+    active = race["active"].astype(bool)
+    assert race["x"].shape == (150, 11)
+    assert race["fwd_steer"].shape == (150, 11, 4)
+    n = int(race["meta"]["cars"])
+    assert active[:, :n].all() and not active[:, n:].any()
+    # The logged state is consistent with the commands the expert took on it:
+    # speed changes follow the acceleration command's sign on average.
+    assert np.isfinite(race["x"][:, :n]).all()
+    dv = np.diff(race["vx"][:, :n], axis=0)
+    assert np.corrcoef(dv.ravel(), race["ax"][:-1, :n].ravel())[0, 1] > 0.2
+    # Progress is continuous (no jumps beyond one step at 100 m/s).
+    assert np.abs(np.diff(race["s"][:, :n], axis=0)).max() < 1.2
+    samples = sum(int(ds.race(k)["active"].sum()) for k in range(ds.num_races))
+    assert samples == manifest["totals"]["samples"]
+    assert abs(manifest["totals"]["car_hours"] - samples / 360000) < 1e-9
+
+
+def test_same_seed_gives_the_same_bytes_and_another_seed_does_not(reference, tmp_path):
+    out, _ = reference
+    again = generate(tmp_path / "again", SMALL, progress=False)
+    assert _digests(tmp_path / "again") == _digests(out)
+    assert again["totals"] == reference[1]["totals"]
+    import dataclasses
+
+    other = tmp_path / "other"
+    generate(other, dataclasses.replace(SMALL, seed=4), progress=False)
+    assert _digests(other) != _digests(out)
+
+
+def test_a_killed_run_resumes_to_the_same_dataset(reference, tmp_path):
+    out, _ = reference
+    target = tmp_path / "killed"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    cmd = [sys.executable, "-m", "jaxrace.cli", "generate", "--out", str(target)] + SMALL_ARGS
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while time.time() < deadline and not list(target.glob("shard-00000.mcap*")):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (target / "manifest.json").exists()
+    rc = main(["generate", "--out", str(target)] + SMALL_ARGS)
+    assert rc == 0
+    assert _digests(target) == _digests(out)
+
+
+def test_a_corrupt_shard_is_rewritten_on_rerun(reference, tmp_path):
+    out, _ = reference
+    target = tmp_path / "corrupt"
+    generate(target, SMALL, progress=False)
+    shard = target / "shard-00001.mcap"
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    generate(target, SMALL, progress=False)
+    assert _digests(target) == _digests(out)
+
+
+def test_another_configuration_in_the_same_folder_is_refused(reference):
+    out, _ = reference
+    import dataclasses
+
+    from jaxrace.errors import JaxraceError
+
+    with pytest.raises(JaxraceError, match="another configuration"):
+        generate(out, dataclasses.replace(SMALL, seed=99), progress=False)
+
+
+def test_sharded_over_two_host_devices_equals_one_device(reference, tmp_path):
+    out, _ = reference
+    target = tmp_path / "two_devices"
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", PYTHONUNBUFFERED="1")
+    code = ("import jax; assert len(jax.local_devices()) == 2; from jaxrace.cli import main; "
+            f"raise SystemExit(main(['generate', '--out', {str(target)!r}] + {SMALL_ARGS!r}))")
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, timeout=600)
+    # The same races: states bit for bit; commands to float rounding (XLA
+    # fuses the partitioned program differently, a few differ by one ulp).
+    one, two = Dataset(out), Dataset(target)
+    for k in range(one.num_races):
+        a, b = one.race(k), two.race(k)
+        for field in ("x", "y", "yaw", "vx", "vy", "s", "ey", "laps", "contact", "tactic", "active"):
+            np.testing.assert_array_equal(a[field], b[field], err_msg=field)
+        for field in ("steer_cmd", "accel_cmd", "fwd_steer", "fwd_accel"):
+            np.testing.assert_allclose(a[field], b[field], rtol=1e-6, atol=1e-6, err_msg=field)
+    manifest = json.loads((target / "manifest.json").read_text())
+    assert manifest["extra"]["devices_per_process"] == 2
+
+
+def test_inspect_prints_a_summary_and_bad_folders_fail_cleanly(reference, tmp_path, capsys):
+    out, _ = reference
+    assert main(["inspect", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "car_hours" in text and "races: 12" in text
+    assert main(["inspect", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["races"] == 12
+    assert main(["inspect", str(tmp_path / "nothing")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("jaxrace: error:") and "nothing" in err
+    assert main(["generate", "--out", str(tmp_path / "x"), "--hours", "-1", "--quiet"]) == 2
+    assert "--hours must be positive" in capsys.readouterr().err
