@@ -187,9 +187,13 @@ def error_state(track: Track, ref: Reference, car: CarState, s, ey, epsi, lookah
 
 
 def forward_steer(ctrl: ForwardController, track: Track, ref: Reference, car: CarState, s, ey, epsi,
-                  lookahead):
-    """Steer command of one car at look-ahead distance ``lookahead`` (m)."""
-    x, kappa_ref = error_state(track, ref, car, s, ey, epsi, lookahead)
+                  lookahead, offset=0.0):
+    """Steer command of one car at look-ahead distance ``lookahead`` (m).
+
+    ``offset`` (m) tracks the reference shifted sideways (the lane a car
+    actually follows, e.g. an expert's tactical offset from the race line).
+    """
+    x, kappa_ref = error_state(track, ref, car, s, ey, epsi, lookahead, offset)
     return lqr_steer(ctrl, car, x, kappa_ref, kappa_ref)
 
 
@@ -279,9 +283,9 @@ def forward_control(ctrl: ForwardController, config: ForwardConfig, vehicle: Veh
 
 
 def forward_commands(ctrl: ForwardController, config: ForwardConfig, vehicle: VehicleParams, track: Track,
-                     ref: Reference, car: CarState, s, ey, epsi, lookaheads=RCP_LOOKAHEADS_M):
+                     ref: Reference, car: CarState, s, ey, epsi, lookaheads=RCP_LOOKAHEADS_M, offset=0.0):
     """Steer at each look-ahead (len(lookaheads),) and the accel command, on one state."""
-    steer = jnp.stack([forward_steer(ctrl, track, ref, car, s, ey, epsi, d) for d in lookaheads])
+    steer = jnp.stack([forward_steer(ctrl, track, ref, car, s, ey, epsi, d, offset) for d in lookaheads])
     return steer, forward_accel(config, vehicle, track, ref, car, s)
 
 

@@ -19,8 +19,9 @@ stride k = past_interval_s * 100 steps:
   (j = 1..A, A = ahead_m / ahead_step_m) of the race line
   (ey = raceline_ey(s)), the left edge (ey = w_left(s)) and the right edge
   (ey = -w_right(s)), each the map of :func:`jaxrace.track.frenet.from_frenet`
-  (evaluated by :func:`lines_ahead`); channels :data:`ENV_CHANNELS`. Without the race line (``use_raceline=False``,
-  the ablation) the first two channels are left out: (A, 4).
+  (evaluated by :func:`lines_ahead`); channels :data:`ENV_CHANNELS`. Without
+  the race line (``use_raceline=False``, the ablation) the first two channels
+  are left out: (A, 4).
 * ``opponents`` (K, P, 4): the K nearest other active cars whose centre is
   within ``opponent_range_m`` of the ego at time t, nearest first, over the
   same past steps and channels as ``ego_past``; ``opponents_mask`` (K,) is 1
@@ -459,10 +460,14 @@ def neighbour_count(race, radius_m: float) -> np.ndarray:
         _check_race(race, ("x", "y", "active"))
         xy = np.stack([np.asarray(race["x"], np.float64), np.asarray(race["y"], np.float64)], -1)
     active = _active(race)
-    d2 = np.sum((xy[:, :, None, :] - xy[:, None, :, :]) ** 2, axis=-1)  # (T, C, C)
-    near = (d2 <= radius_m * radius_m) & active[:, None, :] & active[:, :, None]
-    near &= ~np.eye(active.shape[1], dtype=bool)[None]
-    return near.sum(axis=-1)
+    other = ~np.eye(active.shape[1], dtype=bool)[None]
+    out = np.zeros(active.shape, np.int64)
+    for t0 in range(0, active.shape[0], 4096):  # (rows, C, C) pair distances, bounded memory
+        p, a = xy[t0:t0 + 4096], active[t0:t0 + 4096]
+        d2 = np.sum((p[:, :, None, :] - p[:, None, :, :]) ** 2, axis=-1)
+        near = (d2 <= radius_m * radius_m) & a[:, None, :] & a[:, :, None] & other
+        out[t0:t0 + 4096] = near.sum(axis=-1)
+    return out
 
 
 def solo_mask(race, radius_m: float = SOLO_RADIUS_M) -> np.ndarray:

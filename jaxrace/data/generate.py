@@ -15,7 +15,10 @@ randomised.
 Per car and step the shard keeps the state the expert acted on (pose,
 velocities, yaw rate, steering, Frenet s/ey/epsi, laps, the last contact
 and wall flags), the expert's commands and tactic, and the forward
-controller's commands on the same state at look-ahead 4, 10, 15 and 24 m.
+controller's commands on the same state at look-ahead 4, 10, 15 and 24 m,
+tracking the lane the expert follows (the race line shifted by the expert's
+current tactical offset), so that expert minus forward is a residual of
+control, not of the choice of lane.
 
 Determinism: shard k's races are a pure function of (seed, k) and the
 configuration; nothing depends on wall-clock time, the device count or the
@@ -138,9 +141,11 @@ def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceC
         def body(carry, i):
             race, ds = carry
             controls, ds = drv.act(ds, params, race, jr.fold_in(key, i + 1))
-            fwd = jax.vmap(lambda veh, car, s, ey, epsi: forward_commands(
-                fctrl, fcfg, veh, track, ref, car, s, ey, epsi, RCP_LOOKAHEADS_M))(
-                params.vehicle, race.cars, race.s, race.ey, race.epsi)
+            # The forward controller on the same state, tracking the lane the
+            # expert follows (the race line shifted by its tactical offset).
+            fwd = jax.vmap(lambda veh, car, s, ey, epsi, off: forward_commands(
+                fctrl, fcfg, veh, track, ref, car, s, ey, epsi, RCP_LOOKAHEADS_M, off))(
+                params.vehicle, race.cars, race.s, race.ey, race.epsi, ds.offset)
             cars = race.cars
             out = {
                 "x": cars.x, "y": cars.y, "yaw": cars.yaw, "vx": cars.vx, "vy": cars.vy, "r": cars.r,

@@ -63,7 +63,7 @@ from jaxrace.control.forward import (
 from jaxrace.track.frenet import interp_periodic, wrap_progress
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import Controls
-from jaxrace.vehicle.params import VehicleParams, av21, resistance_accel
+from jaxrace.vehicle.params import VehicleParams, av21, drive_force_limit, resistance_accel
 
 FOLLOW, DRAFT, OVERTAKE_LEFT, OVERTAKE_RIGHT, DEFEND, YIELD, AVOID = range(7)
 TACTICS = ("follow", "draft", "overtake_left", "overtake_right", "defend", "yield", "avoid")
@@ -123,7 +123,7 @@ class ExpertConfig:
     perception_m: float = 120.0
     draft_m: float = 70.0
     overtake_gap_m: float = 14.0  # bumper gap that triggers a pass, plus 12 m * aggression
-    pass_clearance_m: float = 2.0  # lateral gap to the passed car
+    pass_clearance_m: float = 1.5  # lateral gap to the passed car
     edge_margin_m: float = 1.2  # kept from the track edge by the target
     hold_s: float = 0.6
     defend_m: float = 30.0
@@ -341,8 +341,13 @@ def tactical_layer(config: ExpertConfig, params, state, ds_: ExpertState, ref):
     passed = ds_.target_car
     passed_c = jnp.clip(passed, 0, c - 1)
     rel_passed = jnp.take_along_axis(gap, passed_c[:, None], 1)[:, 0]
+    side_now = jnp.where(ds_.tactic == OVERTAKE_LEFT, 1.0, -1.0)
+    room_now = room(side_now, ey[passed_c], s[passed_c])
+    # A pass goes on while the passed car is near and the chosen side still
+    # has room (the race line can close it, e.g. at a turn's apex); otherwise
+    # it is abandoned and the car drops back into line.
     keep_pass = passing_now & (passed >= 0) & (rel_passed > -10.0 - veh.length) & (rel_passed < 40.0) & (
-        state.active[passed_c])
+        state.active[passed_c]) & (room_now > -1.5)
     calm = jnp.where(has_attacker, 0.0, ds_.calm + config.dt)
     defended = ds_.defended & (calm < config.rearm_s)
     want_defend = has_attacker & ~defended & ~has_lead
@@ -462,6 +467,8 @@ def skilled_control(config: ExpertConfig, ctrl, params, state, ref, grip, offset
         accel = ax_ff + config.speed_gain * (v_t - vx) + resistance_accel(veh, vx)
         brake, drive = grip_budget(veh, vx, vx * car.r, interp_periodic(track, track.bank, s),
                                    config.grip_usage)
+        # Flat out means what the engine can give, not more.
+        drive = jnp.minimum(drive, drive_force_limit(veh, vx) / veh.mass)
         return steer, jnp.clip(accel, -brake, drive)
 
     return jax.vmap(one)(params.vehicle, state.cars, state.s, state.ey, state.epsi, offset, v_cap,

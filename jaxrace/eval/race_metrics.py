@@ -163,7 +163,7 @@ def metrics_rollout(params: RaceParams, state: RaceState, driver: Driver, driver
     return state, driver_state, metrics
 
 
-@functools.partial(jax.jit, static_argnames=("driver", "num_steps", "config"), donate_argnums=(1, 3, 5))
+@functools.partial(jax.jit, static_argnames=("driver", "num_steps", "config"))
 def batched_metrics_rollout(params: RaceParams, state: RaceState, driver: Driver, driver_state, keys,
                             metrics: RaceMetrics | None = None, step0=0, *, num_steps: int,
                             config: RaceConfig = RaceConfig()):

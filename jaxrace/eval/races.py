@@ -51,9 +51,6 @@ def run_races(track, *, driver: str = "expert", num_races: int = 256, num_cars: 
     drv = make_driver(driver, track)
     dstate = jax.vmap(lambda k, s: drv.init(k, params, s))(jr.split(k_drv, num_races), state)
     keys = jr.split(k_run, num_races)
-    # The chunks donate their carry; give each leaf its own buffer first
-    # (freshly built states share some, e.g. s and s_start).
-    state, dstate = jax.tree_util.tree_map(jnp.copy, (state, dstate))
     metrics = None
     t0 = time.perf_counter()
     compile_s = None
