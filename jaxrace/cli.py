@@ -227,7 +227,47 @@ def _add_data(sub):
     q.set_defaults(func=_cmd_inspect)
 
 
-COMMANDS = [_add_tracks, _add_race, _add_data]
+def _cmd_replay(args) -> int:
+    from jaxrace.data.store import Dataset
+    from jaxrace.viz.race_plot import save_race_png
+    from jaxrace.viz.replay import _track_from_shared, write_replay_gif, write_replay_mcap
+
+    if not (args.out or args.png or args.gif):
+        raise JaxraceError("give --out RACE.mcap, --png PATH.png and/or --gif PATH.gif")
+    ds = Dataset(args.folder)
+    if not 0 <= args.race < ds.num_races:
+        raise JaxraceError(f"--race must be in 0..{ds.num_races - 1}, got {args.race}")
+    race = ds.race(args.race)
+    shared = ds.track()
+    if args.out:
+        if not args.out.endswith(".mcap"):
+            raise JaxraceError(f"--out must name a .mcap file, got {args.out!r}")
+        print(f"wrote {write_replay_mcap(race, shared, args.out, rate_hz=args.rate)}")
+    if args.png:
+        from types import SimpleNamespace
+
+        rec = SimpleNamespace(x=race["x"], y=race["y"], active=race["active"].astype(bool),
+                              contact=race["contact"])
+        save_race_png(_track_from_shared(shared), rec, args.png,
+                      title=f"{args.folder} race {args.race}: {race['x'].shape[0] / 100:.0f} s, x = contact")
+        print(f"wrote {args.png}")
+    if args.gif:
+        print(f"wrote {write_replay_gif(race, shared, args.gif)}")
+    return 0
+
+
+def _add_replay(sub):
+    p = sub.add_parser("replay", help="replay a dataset race as Foxglove MCAP, PNG or GIF")
+    p.add_argument("folder")
+    p.add_argument("--race", type=int, default=0)
+    p.add_argument("--out", help="Foxglove replay .mcap")
+    p.add_argument("--rate", type=float, default=25.0, help="replay rate, Hz (default 25)")
+    p.add_argument("--png", help="picture of the race")
+    p.add_argument("--gif", help="animated GIF of the race")
+    p.set_defaults(func=_cmd_replay)
+
+
+COMMANDS = [_add_tracks, _add_race, _add_data, _add_replay]
 
 
 def build_parser() -> argparse.ArgumentParser:

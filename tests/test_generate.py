@@ -141,3 +141,25 @@ def test_inspect_prints_a_summary_and_bad_folders_fail_cleanly(reference, tmp_pa
     assert err.startswith("jaxrace: error:") and "nothing" in err
     assert main(["generate", "--out", str(tmp_path / "x"), "--hours", "-1", "--quiet"]) == 2
     assert "--hours must be positive" in capsys.readouterr().err
+
+
+def test_replay_writes_a_foxglove_mcap_and_pictures(reference, tmp_path, capsys):
+    from mcap.reader import make_reader
+
+    out, _ = reference
+    mcap_path = tmp_path / "race.mcap"
+    assert main(["replay", str(out), "--race", "1", "--out", str(mcap_path), "--png", str(tmp_path / "r.png"),
+                 "--gif", str(tmp_path / "r.gif")]) == 0
+    with open(mcap_path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+        assert topics == {"/scene": "foxglove.SceneUpdate", "/track": "foxglove.SceneUpdate",
+                          "/telemetry": "jaxrace.Telemetry"}
+        times = [m.log_time for _, _, m in reader.iter_messages(topics=["/scene"])]
+    assert len(times) == 150 // 4 + 1  # 25 Hz from 100 Hz
+    assert times == sorted(times) and times[1] - times[0] == 40_000_000
+    assert (tmp_path / "r.png").read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "r.gif").read_bytes()[:3] == b"GIF"
+    assert main(["replay", str(out), "--race", "99", "--out", str(tmp_path / "x.mcap")]) == 2
+    assert "--race must be in 0..11" in capsys.readouterr().err
