@@ -93,6 +93,7 @@ class GenerateConfig:
 
     @property
     def expected_cars(self) -> float:
+        """Mean active cars per race (solo with ``solo_fraction``, else uniform 2..max_cars)."""
         multi = (2 + self.max_cars) / 2 if self.max_cars > 1 else 1.0
         return self.solo_fraction * 1.0 + (1 - self.solo_fraction) * multi
 
@@ -101,9 +102,14 @@ class GenerateConfig:
         return max(1, math.ceil(self.hours * SAMPLES_PER_CAR_HOUR / per_shard))
 
     def sized(self) -> "GenerateConfig":
-        """The same configuration with fewer races per shard when one shard would overshoot the hours."""
+        """The same configuration with the races spread evenly over the shards.
+
+        The shard count is what ``races_per_shard`` needs for the hours; the
+        races per shard are then cut so the last shard is not mostly surplus.
+        """
         need = math.ceil(self.hours * SAMPLES_PER_CAR_HOUR / (self.episode_steps * self.expected_cars))
-        return dataclasses.replace(self, races_per_shard=max(1, min(self.races_per_shard, need)))
+        per_shard = math.ceil(need / self.num_shards())
+        return dataclasses.replace(self, races_per_shard=max(1, min(self.races_per_shard, per_shard)))
 
 
 def _shard_races(config: GenerateConfig, track, key):
@@ -203,14 +209,28 @@ def _race_meta(config, shard, n, swaps, pers, params):
     return metas
 
 
-def _mesh_put(tree):
-    """Shards the leading (race) axis of every leaf over all local devices."""
+def _mesh_put(tree, num_races: int):
+    """Shards the leading (race) axis of every leaf over all local devices.
+
+    The race axis is padded (repeating the last race) to a multiple of the
+    device count; the caller drops the padding, so what a shard holds does
+    not depend on how many devices made it.
+    """
     devices = jax.local_devices()
     if len(devices) == 1:
         return tree
+    pad = -num_races % len(devices)
     mesh = jax.sharding.Mesh(np.array(devices), ("races",))
     spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("races"))
-    return jax.tree_util.tree_map(lambda x: jax.device_put(x, spec) if np.ndim(x) >= 1 else x, tree)
+
+    def put(x):
+        if np.ndim(x) < 1 or np.shape(x)[0] != num_races:
+            return x
+        if pad:
+            x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)], axis=0)
+        return jax.device_put(x, spec)
+
+    return jax.tree_util.tree_map(put, tree)
 
 
 def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=print) -> dict:
@@ -246,8 +266,10 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
 
     for j, k in enumerate(todo):
         params, states, n, keys = _shard_races(config, track, jr.fold_in(base_key, k))
-        params_s, states_s, keys_s = _mesh_put((params, states, keys))
-        rec, swaps, pers = chunk(params_s, states_s, keys_s)
+        r = config.races_per_shard
+        params_s, states_s, keys_s = _mesh_put((params.replace(track=None), states, keys), r)
+        rec, swaps, pers = chunk(params_s.replace(track=track), states_s, keys_s)
+        rec, swaps, pers = jax.tree_util.tree_map(lambda x: x[:r], (rec, swaps, pers))
         rec = _to_host(rec)
         metas = _race_meta(config, k, n, swaps, pers, params)
         # Compression and the file write run in a thread while the next chunk computes.
