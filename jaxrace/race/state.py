@@ -43,6 +43,10 @@ class RaceConfig:
       dt: control and logging period, s (100 Hz).
       substeps: physics sub-steps per period.
       slipstream, collision, walls: interaction settings (each can be disabled).
+      retire_spun: a car that has spun and stopped (|epsi| > 0.6 rad at under
+        2 m/s) retires: it becomes inactive where it is, out of everyone's
+        way, as a crashed car leaves a real race (no reverse gear: it could
+        not turn round on the track anyway).
     """
 
     dt: float = 0.01
@@ -50,6 +54,7 @@ class RaceConfig:
     slipstream: SlipstreamConfig = SlipstreamConfig()
     collision: CollisionConfig = CollisionConfig()
     walls: WallConfig = WallConfig()
+    retire_spun: bool = True
 
 
 @struct.dataclass

@@ -61,12 +61,26 @@ _WINDOW = WINDOW_BACK + WINDOW_AHEAD + 1  # points searched by the local Frenet 
 # Batching: per-car stages on all cars of all races at once
 
 
+def _materialise(tree, one):
+    """``tree`` computed once, into memory.
+
+    XLA:CPU fuses a cheap producer into every consumer and repeats it there:
+    the Frenet and wall maths would run again for each output field and for
+    each of the C x C pairs of the rank count (3-4x the cost of the step).
+    It does not repeat a division, so every float leaf is divided by ``one``,
+    exactly 1.0 but known only at run time (x / 1 = x exactly).
+    ``optimization_barrier`` does not prevent this on CPU.
+    """
+    return jax.tree.map(lambda x: x / one if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+
+
 def _per_car(fn, shared, *cars):
     """Calls ``fn(shared, *cars)``; under vmap over races, once on the flattened cars.
 
     ``fn`` must treat cars independently: every leaf of ``cars`` has a leading
     car axis (C,), car i's outputs (leading axis C) depend only on car i's
-    inputs and on ``shared`` (the track), which is the same for all races.
+    inputs and on ``shared`` (the track rows), which is the same for all
+    races. The outputs are materialised (:func:`_materialise`).
     Vmapped over B races, ``fn`` runs once on B * C cars (a free reshape), so
     its arrays have no short minor axis. When ``shared`` itself is batched (a
     track per race), it falls back to a plain vmap. Reverse-mode gradients go
@@ -77,7 +91,9 @@ def _per_car(fn, shared, *cars):
 
     def core(*xs):
         sh, cs = jax.tree.unflatten(treedef, xs)
-        return fn(sh, *cs)
+        out = fn(sh, *cs)
+        passed = set(map(id, xs))  # inputs handed through unchanged need no copy
+        return jax.tree.map(lambda y: y if id(y) in passed else _materialise(y, sh.one), out)
 
     def rule(axis_size, in_batched, *xs):
         if any(in_batched[:num_shared]):
@@ -162,12 +178,14 @@ class _TrackRows(NamedTuple):
     points: (N + 2, 8) [x, y, n_x, n_y, heading, w_left, w_right, bank], row r
       = point (r - 1) mod N (n the unit left normal).
     length, ds: () lap length and point spacing, m.
+    one: () exactly 1.0, known only at run time (for :func:`_materialise`).
     """
 
     window: jnp.ndarray
     points: jnp.ndarray
     length: jnp.ndarray
     ds: jnp.ndarray
+    one: jnp.ndarray
 
 
 def _track_rows(track: Track) -> _TrackRows:
@@ -178,7 +196,8 @@ def _track_rows(track: Track) -> _TrackRows:
         [track.xy, normals, jnp.stack([track.heading, track.w_left, track.w_right, track.bank], axis=-1)],
         axis=1)
     points = jnp.concatenate([pts[n - 1:], pts, pts[:1]], axis=0)
-    return _TrackRows(window=window, points=points, length=track.length, ds=track.ds)
+    one = jax.lax.stop_gradient(track.ds / track.ds)
+    return _TrackRows(window=window, points=points, length=track.length, ds=track.ds, one=one)
 
 
 def _num_points(rows: _TrackRows) -> int:
@@ -234,7 +253,7 @@ def _on_segment(p, c_i, c_j, n_i, n_j):
     d = w - t[:, None] * e
     ey = d[:, 0] * n_hat[:, 0] + d[:, 1] * n_hat[:, 1]
     resid = d - ey[:, None] * n_hat
-    return t, ey, resid[:, 0] ** 2 + resid[:, 1] ** 2
+    return t, ey, resid[:, 0] ** 2 + resid[:, 1] ** 2, n_hat
 
 
 # ---------------------------------------------------------------------------
@@ -263,7 +282,12 @@ def _apply_contact(_, stepped: CarState, pos, vel, omega, in_contact):
 
 
 def _frenet(rows: _TrackRows, cars: CarState, s_hint):
-    """World -> Frenet searching the window around ``s_hint``, as ``frenet.frenet_local``."""
+    """World -> Frenet searching the window around ``s_hint``, as ``frenet.frenet_local``.
+
+    Returns (s, ey, epsi, n_hat, w_left, w_right): also, at the foot, the
+    unit normal (cars, 2) along which ey is measured (so the point at offset
+    ey' on the same s is p + (ey' - ey) n_hat) and the edge distances.
+    """
     n = _num_points(rows)
     p = jnp.stack([cars.x, cars.y], axis=-1)
     s_mod = _mod(s_hint, rows.length)
@@ -279,8 +303,9 @@ def _frenet(rows: _TrackRows, cars: CarState, s_hint):
     k = (i0 + w - WINDOW_BACK) % n
     pts = _rows(rows.points, k, 3)  # points k - 1, k, k + 1
     c_, n_, h_ = pts[:, :, 0:2], pts[:, :, 2:4], pts[:, :, 4]
-    t0, ey0, r0 = _on_segment(p, c_[:, 0], c_[:, 1], n_[:, 0], n_[:, 1])
-    t1, ey1, r1 = _on_segment(p, c_[:, 1], c_[:, 2], n_[:, 1], n_[:, 2])
+    t0, ey0, r0, nh0 = _on_segment(p, c_[:, 0], c_[:, 1], n_[:, 0], n_[:, 1])
+    t1, ey1, r1, nh1 = _on_segment(p, c_[:, 1], c_[:, 2], n_[:, 1], n_[:, 2])
+    r0, r1 = _materialise((r0, r1), rows.one)  # every output depends on the choice
     first = r0 < r1
     seg = jnp.where(first, (k - 1) % n, k)
     t = jnp.where(first, t0, t1)
@@ -292,35 +317,43 @@ def _frenet(rows: _TrackRows, cars: CarState, s_hint):
     epsi = _wrap_angle(cars.yaw - heading)
     length = rows.length
     s = s_hint + (_mod(s_local - s_mod + 0.5 * length, length) - 0.5 * length)
-    return s, ey, epsi
+    n_hat = jnp.where(first[:, None], nh0, nh1)
+    edge = lambda col: (jnp.where(first, pts[:, 0, col], pts[:, 1, col]) * (1.0 - t)  # noqa: E731
+                        + jnp.where(first, pts[:, 1, col], pts[:, 2, col]) * t)
+    return s, ey, epsi, n_hat, edge(5), edge(6)
 
 
-def _walls(config: WallConfig, rows: _TrackRows, length, width, cars: CarState, s, ey, epsi):
-    """Clamps cars inside the track edges; returns (cars, ey, hit, speed into the wall)."""
-    sin_e, cos_e = sincos(epsi)[::-1]
+def _walls(config: WallConfig, one, length, width, cars: CarState, ey, epsi, n_hat, w_left, w_right):
+    """Clamps cars inside the track edges; returns (cars, ey, hit, speed into the wall).
+
+    ``n_hat``, ``w_left``, ``w_right``: the normal and edges at the car's
+    Frenet foot (:func:`_frenet`); a clamped car moves along ``n_hat`` to the
+    limit at the same s. The wall's normal and tangent in the body frame are
+    (sin epsi, cos epsi) and (cos epsi, -sin epsi) (the road-left normal
+    (-sin psi, cos psi) seen from a car at yaw psi + epsi), so the bounce
+    needs no world-frame round trip.
+    """
+    # (materialised: every output below would repeat this)
+    cos_e, sin_e = _materialise(sincos(epsi), one)
     extent = 0.5 * (length * jnp.abs(sin_e) + width * jnp.abs(cos_e))
-    _, t, pts = _segment_at(rows, s)
-    upper = _interp(pts, t, 5) - extent
-    lower = -(_interp(pts, t, 6) - extent)
+    upper = w_left - extent
+    lower = -(w_right - extent)
     ey_clamped = jnp.clip(ey, lower, upper)
-    hit = ey_clamped != ey
-    xy_wall, heading = _from_frenet(pts, t, ey_clamped)
-    cos_h, sin_h = sincos(heading)
-    n_left = jnp.stack([-sin_h, cos_h], axis=-1)
-    tangent = jnp.stack([cos_h, sin_h], axis=-1)
-    vel = _world_velocity(cars)
-    v_n = jnp.sum(vel * n_left, axis=-1)
-    v_t = jnp.sum(vel * tangent, axis=-1)
     side = jnp.where(ey > upper, 1.0, -1.0)  # +1 at the left wall
+    ey_clamped, side = _materialise((ey_clamped, side), one)
+    hit = ey_clamped != ey
+    v_n = cars.vx * sin_e + cars.vy * cos_e
+    v_t = cars.vx * cos_e - cars.vy * sin_e
     into = jnp.maximum(side * v_n, 0.0)  # speed toward the wall
     e, mu = config.restitution, config.friction
     v_n_new = v_n - side * (1.0 + e) * into
     v_t_new = jnp.sign(v_t) * jnp.maximum(jnp.abs(v_t) - mu * (1.0 + e) * into, 0.0)
-    vel_new = v_n_new[:, None] * n_left + v_t_new[:, None] * tangent
-    vx, vy = _body_velocity(vel_new, cars.yaw)
+    vx = v_n_new * sin_e + v_t_new * cos_e
+    vy = v_n_new * cos_e - v_t_new * sin_e
+    shift = ey_clamped - ey
     cars = cars.replace(
-        x=jnp.where(hit, xy_wall[:, 0], cars.x),
-        y=jnp.where(hit, xy_wall[:, 1], cars.y),
+        x=jnp.where(hit, cars.x + shift * n_hat[:, 0], cars.x),
+        y=jnp.where(hit, cars.y + shift * n_hat[:, 1], cars.y),
         vx=jnp.where(hit, jnp.maximum(vx, 0.0), cars.vx),
         vy=jnp.where(hit, vy, cars.vy),
         r=jnp.where(hit, 0.5 * cars.r, cars.r),
@@ -352,10 +385,11 @@ def _track_update(config: RaceConfig, rows: _TrackRows, veh_length, veh_width, s
                   stepped: CarState, t):
     """Frenet, walls, inactive cars and laps, per car; ``state`` holds per-car leaves only."""
     # frenet
-    s, ey, epsi = _frenet(rows, stepped, state.s)
+    s, ey, epsi, n_hat, w_left, w_right = _materialise(_frenet(rows, stepped, state.s), rows.one)
     # walls
     if config.walls.enabled:
-        stepped, ey, wall_hit, wall_speed = _walls(config.walls, rows, veh_length, veh_width, stepped, s, ey, epsi)
+        stepped, ey, wall_hit, wall_speed = _materialise(
+            _walls(config.walls, rows.one, veh_length, veh_width, stepped, ey, epsi, n_hat, w_left, w_right), rows.one)
     else:
         wall_hit = jnp.zeros_like(state.active)
         wall_speed = jnp.zeros_like(s)
@@ -367,6 +401,10 @@ def _track_update(config: RaceConfig, rows: _TrackRows, veh_length, veh_width, s
     # bookkeeping: laps and lap times
     laps = _laps(config.dt, rows.length, state, s, t)
     return stepped, s, ey, epsi, wall_hit & active, wall_speed, laps
+
+
+RETIRE_EPSI = 0.6  # rad: turned across the track ...
+RETIRE_SPEED = 2.0  # m/s: ... and stopped
 
 
 def _rank_kernel(s, active, batched=False):
@@ -420,27 +458,32 @@ def race_step(params: RaceParams, state: RaceState, controls: Controls,
     road = Road(bank=bank, epsi=state.epsi, mu_scale=params.mu_scale,
                 drag_scale=drag_scale, downforce_scale=downforce_scale)
     # dynamics
-    stepped, pos, vel = _per_car(functools.partial(_dynamics, config.dt, config.substeps), (),
+    stepped, pos, vel = _per_car(functools.partial(_dynamics, config.dt, config.substeps), rows,
                                  veh, cars, controls, road)
     # collisions
     pos, vel, omega, contact = resolve_collisions(
         config.collision, pos, stepped.yaw, vel, stepped.r, veh.mass, veh.iz, veh.length, veh.width, active)
-    stepped = _per_car(_apply_contact, (), stepped, pos, vel, omega, contact.in_contact)
+    stepped = _per_car(_apply_contact, rows, stepped, pos, vel, omega, contact.in_contact)
     # frenet, walls, laps (per car)
     per_car_state = state.replace(contact=None, t=None)
     t = jnp.broadcast_to(state.t, active.shape)
     stepped, s, ey, epsi, wall_hit, wall_speed, laps = _per_car(
         functools.partial(_track_update, config), rows, veh.length, veh.width, per_car_state, stepped, t)
     num_laps, last_cross_t, last_lap_s, best_lap_s = laps
+    # retirements: spun and stopped cars leave the race
+    new_active = active
+    if config.retire_spun:
+        new_active = active & ~((jnp.abs(epsi) > RETIRE_EPSI) & (stepped.vx < RETIRE_SPEED))
 
     new_state = state.replace(
+        active=new_active,
         cars=stepped,
         s=s, ey=ey, epsi=epsi,
         laps=num_laps,
         last_cross_t=last_cross_t,
         last_lap_s=last_lap_s,
         best_lap_s=best_lap_s,
-        rank=_ranks(s, active),
+        rank=_ranks(s, new_active),
         contact=contact,
         wall_contact=wall_hit,
         wall_speed=wall_speed,

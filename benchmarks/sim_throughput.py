@@ -1,0 +1,162 @@
+"""Simulator throughput: car-steps per second of the full race step, JAX vs NumPy.
+
+One car-step is one car advanced by one 0.01 s step of the whole model on the
+LVMS oval: road lookup, slipstream, the vehicle model, car-car collisions,
+the Frenet update, walls, laps and ranks. For each configuration (B races of
+C cars) the program builds a random pack (grid.race_batch, start "pack": cars
+side by side and nose to tail) and gives every car its own constant steer and
+throttle, so that cars draft, touch each other and scrape the walls. It then
+
+* compiles one jitted ``lax.scan`` of ``--steps`` vmapped race steps with the
+  race state donated (``compile_s``, timed apart),
+* runs it ``--repeats`` times from the same start after ``block_until_ready``
+  and keeps the best time (``car_steps_per_s``; the median is reported too),
+* runs the same start through the NumPy reference
+  (:func:`jaxrace.race.reference.reference_race_step`, float64) for a few steps
+  (``numpy_car_steps_per_s``) and reports ``ratio`` = JAX / NumPy.
+
+Prints one JSON line per configuration with at least ``races``, ``cars``,
+``steps``, ``car_steps_per_s``, ``compile_s``, ``numpy_car_steps_per_s``,
+``ratio``, ``device``, ``dt``, ``substeps``; also ``ns_per_car_step``,
+``median_car_steps_per_s``, ``contact_frac`` / ``wall_frac`` (share of car
+slots in a car-car / wall contact in the last step), ``numpy_steps`` and the
+host's ``cpu_count``. Absolute numbers on a shared CPU drift with the load;
+compare within one run.
+
+Usage:
+  python benchmarks/sim_throughput.py                     # races 64..8192 x cars 1, 4, 11
+  python benchmarks/sim_throughput.py --races 4096 --cars 11
+  python benchmarks/sim_throughput.py --quick             # a small set
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+
+from jaxrace.race import grid
+from jaxrace.race import reference as ref
+from jaxrace.race.rollout import params_axes
+from jaxrace.race.state import RaceConfig
+from jaxrace.race.step import race_step
+from jaxrace.track import builtin_track
+from jaxrace.vehicle.dynamics import Controls
+
+FULL_RACES = (64, 256, 1024, 4096, 8192)
+FULL_CARS = (1, 4, 11)
+QUICK = ((64, 11), (1024, 4), (1024, 11))
+
+
+def workload(track, num_races: int, num_cars: int, seed: int = 0):
+    """Batched params, a random-pack start and per-car constant controls (B, C)."""
+    key, k_steer, k_accel = jr.split(jr.PRNGKey(seed), 3)
+    params, state = grid.race_batch(key, track, num_races, num_cars, num_cars, start="pack")
+    controls = Controls(
+        steer=jr.uniform(k_steer, (num_races, num_cars), minval=-0.004, maxval=0.004),
+        accel=jr.uniform(k_accel, (num_races, num_cars), minval=0.0, maxval=4.0),
+    )
+    return params, state, controls
+
+
+def make_run(params, num_steps: int, config: RaceConfig):
+    step = jax.vmap(race_step, in_axes=(params_axes(params), 0, 0, None))
+
+    def run(params, state, controls):
+        def body(state, _):
+            state, _ = step(params, state, controls, config)
+            return state, None
+
+        return jax.lax.scan(body, state, None, length=num_steps)[0]
+
+    return jax.jit(run, donate_argnums=(1,))
+
+
+def measure(track, num_races: int, num_cars: int, num_steps: int, repeats: int, numpy_steps: int,
+            config: RaceConfig = RaceConfig()) -> dict:
+    params, state0, controls = workload(track, num_races, num_cars)
+    run = make_run(params, num_steps, config)
+    fresh = lambda: jax.block_until_ready(jax.tree.map(jnp.copy, state0))  # noqa: E731
+    t0 = time.perf_counter()
+    compiled = run.lower(params, fresh(), controls).compile()
+    compile_s = time.perf_counter() - t0
+    final = jax.block_until_ready(compiled(params, fresh(), controls))  # warm-up
+    times = []
+    for _ in range(repeats):
+        state = fresh()
+        t0 = time.perf_counter()
+        final = jax.block_until_ready(compiled(params, state, controls))
+        times.append(time.perf_counter() - t0)
+    car_steps = num_races * num_cars * num_steps
+    best, median = min(times), statistics.median(times)
+
+    rec = {
+        "races": num_races, "cars": num_cars, "steps": num_steps,
+        "car_steps_per_s": car_steps / best,
+        "median_car_steps_per_s": car_steps / median,
+        "ns_per_car_step": 1e9 * best / car_steps,
+        "compile_s": compile_s,
+        "repeats": repeats,
+        "contact_frac": float(jnp.mean(final.contact.in_contact)),
+        "wall_frac": float(jnp.mean(final.wall_contact)),
+    }
+    if numpy_steps > 0:
+        state = ref.to_numpy(state0)
+        ref.reference_race_step(params, state, controls, config)  # first call (imports, caches)
+        t0 = time.perf_counter()
+        for _ in range(numpy_steps):
+            state, _ = ref.reference_race_step(params, state, controls, config)
+        numpy_s = time.perf_counter() - t0
+        rec["numpy_car_steps_per_s"] = num_races * num_cars * numpy_steps / numpy_s
+        rec["ratio"] = rec["car_steps_per_s"] / rec["numpy_car_steps_per_s"]
+    else:
+        rec["numpy_car_steps_per_s"] = None
+        rec["ratio"] = None
+    rec.update(numpy_steps=numpy_steps, device=jax.devices()[0].device_kind, platform=jax.default_backend(),
+               cpu_count=os.cpu_count(), dt=config.dt, substeps=config.substeps, track=track.name,
+               jax=jax.__version__)
+    return rec
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--races", type=int, help="one configuration: number of races B")
+    ap.add_argument("--cars", type=int, help="one configuration: cars per race C")
+    ap.add_argument("--quick", action="store_true", help=f"a small set {QUICK}")
+    ap.add_argument("--steps", type=int, default=200, help="steps per jitted scan")
+    ap.add_argument("--repeats", type=int, default=5, help="timed runs per configuration (best is reported)")
+    ap.add_argument("--numpy-steps", type=int, default=None,
+                    help="NumPy reference steps per configuration (default: 3, 1 above 2e4 cars; 0 skips)")
+    ap.add_argument("--track", default="lvms")
+    args = ap.parse_args()
+    if (args.races is None) != (args.cars is None):
+        ap.error("--races and --cars go together")
+    for name in ("steps", "repeats"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.races is not None:
+        if args.races < 1 or args.cars < 1:
+            ap.error(f"--races and --cars must be >= 1, got {args.races} and {args.cars}")
+        configs = [(args.races, args.cars)]
+    elif args.quick:
+        configs = list(QUICK)
+    else:
+        configs = [(b, c) for c in FULL_CARS for b in FULL_RACES]
+    track = builtin_track(args.track)
+    for num_races, num_cars in configs:
+        numpy_steps = args.numpy_steps
+        if numpy_steps is None:
+            numpy_steps = 3 if num_races * num_cars <= 20000 else 1
+        rec = measure(track, num_races, num_cars, args.steps, args.repeats, numpy_steps)
+        print(json.dumps(rec), flush=True)
+
+
+if __name__ == "__main__":
+    main()
