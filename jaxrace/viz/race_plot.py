@@ -6,7 +6,7 @@ import pathlib
 
 import numpy as np
 
-from jaxrace.viz.track_plot import _mpl, draw_track
+from jaxrace.viz.track_plot import _mpl, draw_track, save_figure
 
 
 def save_race_png(track, records, path, *, title=None, every=5) -> pathlib.Path:
@@ -27,11 +27,4 @@ def save_race_png(track, records, path, *, title=None, every=5) -> pathlib.Path:
             ax.plot(x[hit, c], y[hit, c], "x", ms=5, color="k")
     ax.legend(loc="upper right", fontsize=7, ncol=2)
     ax.set_title(title or f"{track.name}: {x.shape[0] * 0.01:.0f} s, x = contact")
-    fig.tight_layout()
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    return save_figure(fig, path)

@@ -78,6 +78,12 @@ def save_track_png(track, path, *, title=None) -> pathlib.Path:
     lap_text = f", race line lap {lap:.2f} s" if np.isfinite(lap) else ""
     ax.set_title(title or f"{track.name}: {float(track.length):.0f} m{lap_text}")
     ax.margins(0.04)
+    return save_figure(fig, path)
+
+
+def save_figure(fig, path) -> pathlib.Path:
+    """Saves and closes a figure atomically (a temporary name, then rename)."""
+    plt = _mpl()
     fig.tight_layout()
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
