@@ -441,6 +441,13 @@ def test_loader_shapes_order_and_determinism(tiny):
     assert not np.array_equal(next(loader.epoch(1)).t, batches[0].t)
     drops = np.concatenate([np.asarray(b.tpp.past_dropped) for b in batches])
     assert 0.1 < drops.mean() < 0.4
+    # Starting mid-epoch gives the same later batches (dropout keys included).
+    late = list(loader.epoch(0, start=2))
+    assert len(late) == len(batches) - 2
+    np.testing.assert_array_equal(late[0].t, batches[2].t)
+    np.testing.assert_array_equal(late[0].tpp.past_dropped, batches[2].tpp.past_dropped)
+    with pytest.raises(JaxraceError, match="start must be an integer >= 0"):
+        next(loader.epoch(0, start=-1))
     # Iterating twice gives epochs 0 and 1.
     it0, it1 = next(iter(loader)), next(iter(loader))
     np.testing.assert_array_equal(it0.t, batches[0].t)

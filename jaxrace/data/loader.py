@@ -221,15 +221,21 @@ class Loader:
         t = rows - ri * self._t_len
         return Batch(tpp=tpp, rcp=rcp, race=self._race_ids32[ri], t=t, car=cars, weight=weight)
 
-    def epoch(self, epoch: int = 0) -> Iterator[Batch]:
-        """The batches of ``epoch``, ``prefetch`` dispatched ahead."""
+    def epoch(self, epoch: int = 0, start: int = 0) -> Iterator[Batch]:
+        """The batches of ``epoch`` from batch index ``start`` on, ``prefetch`` dispatched ahead.
+
+        Batch i is the same whatever ``start`` is (a resumed run skips the
+        batches it already trained on without computing them).
+        """
+        if isinstance(start, bool) or not isinstance(start, (int, np.integer)) or start < 0:
+            raise JaxraceError(f"start must be an integer >= 0, got {start!r}")
         order = self.order(epoch)
         b = self.batch_size
         num = len(self)
         ekey = jr.fold_in(self._base_key, int(epoch))
         ones = np.ones(b, np.float32)
         pending: collections.deque[Batch] = collections.deque()
-        for i in range(num):
+        for i in range(int(start), num):
             idx = order[i * b:(i + 1) * b]
             weight = ones
             if idx.size < b:  # drop_last=False: pad the last batch

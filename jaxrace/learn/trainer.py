@@ -1,0 +1,489 @@
+"""The training harness shared by every model: optimiser, jitted steps, runs.
+
+One function, :func:`fit`, trains any pytree of parameters on a stream of
+batches and leaves a run folder behind::
+
+    run_dir/
+      config.json        the caller's configuration (``run_config``), checked on resume
+      metrics.jsonl      one JSON object per line: train lines every ``log_every``
+                         steps, ``"split": "val"`` lines at each evaluation
+      checkpoints/<step> orbax checkpoints of {params, opt_state, step}
+
+The train step is ``jax.value_and_grad`` of the caller's ``loss_fn`` followed
+by the optax update, jitted with the parameters and optimiser state donated.
+With ``steps_per_call = k`` one jitted call runs k steps under ``lax.scan``
+over k stacked batches (fewer dispatches for small models). Chunks never
+straddle a log, evaluation or checkpoint step, and their boundaries depend
+only on the global step, so a run resumed from any checkpoint makes the same
+calls on the same batches with the same keys (``fold_in(PRNGKey(seed),
+step)``) as an uninterrupted run, and ends with the same parameters.
+
+Host syncs happen only at log, evaluation and checkpoint steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from typing import Any, Callable, Iterator, Mapping
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import optax
+
+from jaxrace.errors import JaxraceError
+
+PyTree = Any
+LossFn = Callable[[PyTree, Any, jax.Array], tuple[jax.Array, Mapping[str, jax.Array]]]
+
+
+# ---------------------------------------------------------------------------
+# Optimiser.
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    """AdamW with global-norm clipping, linear warm-up and cosine decay.
+
+    Attributes:
+      lr: peak learning rate.
+      weight_decay: AdamW decoupled weight decay.
+      warmup_steps: linear warm-up from 0 to ``lr`` (capped at a tenth of the run).
+      clip_norm: global gradient norm clip (0 disables).
+      end_lr_ratio: final learning rate as a fraction of ``lr``.
+      b1, b2: Adam moment decay rates.
+    """
+
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    clip_norm: float = 1.0
+    end_lr_ratio: float = 0.01
+    b1: float = 0.9
+    b2: float = 0.999
+
+    def __post_init__(self):
+        for name in ("lr", "weight_decay", "clip_norm", "end_lr_ratio"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
+                raise JaxraceError(f"OptimConfig.{name} must be a finite number >= 0, got {v!r}")
+        if self.lr == 0:
+            raise JaxraceError("OptimConfig.lr must be > 0")
+        if not isinstance(self.warmup_steps, int) or self.warmup_steps < 0:
+            raise JaxraceError(f"OptimConfig.warmup_steps must be an integer >= 0, got {self.warmup_steps!r}")
+
+
+def learning_rate(config: OptimConfig, total_steps: int) -> optax.Schedule:
+    """The schedule of :func:`make_optimizer` (step -> learning rate)."""
+    total = max(int(total_steps), 1)
+    warmup = min(config.warmup_steps, total // 10)
+    return optax.warmup_cosine_decay_schedule(
+        init_value=0.0 if warmup else config.lr, peak_value=config.lr, warmup_steps=warmup,
+        decay_steps=total, end_value=config.lr * config.end_lr_ratio)
+
+
+def make_optimizer(config: OptimConfig, total_steps: int) -> optax.GradientTransformation:
+    """Clip by global norm, then AdamW on :func:`learning_rate`."""
+    parts = []
+    if config.clip_norm > 0:
+        parts.append(optax.clip_by_global_norm(config.clip_norm))
+    parts.append(optax.adamw(learning_rate(config, total_steps), b1=config.b1, b2=config.b2,
+                             weight_decay=config.weight_decay))
+    return optax.chain(*parts)
+
+
+# ---------------------------------------------------------------------------
+# Run folder pieces.
+
+
+class MetricsLog:
+    """Append-only JSON-lines file, flushed per line.
+
+    ``truncate(step)`` drops lines logged after ``step`` (used on resume, so
+    the file of a resumed run equals that of an uninterrupted one, except
+    the wall-clock fields).
+    """
+
+    def __init__(self, path: str):
+        self.path = path
+
+    def truncate(self, step: int) -> None:
+        if not os.path.exists(self.path):
+            return
+        with open(self.path) as f:
+            lines = [ln for ln in f if ln.strip()]
+        keep = []
+        for ln in lines:
+            try:
+                rec = json.loads(ln)
+            except json.JSONDecodeError:  # a line cut by a kill
+                continue
+            if int(rec.get("step", 0)) <= step:
+                keep.append(json.dumps(rec) + "\n")
+        tmp = self.path + ".tmp"
+        with open(tmp, "w") as f:
+            f.writelines(keep)
+        os.replace(tmp, self.path)
+
+    def write(self, record: Mapping[str, Any]) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps(_jsonable(record)) + "\n")
+
+
+def read_metrics(run_dir: str) -> list[dict]:
+    """The records of ``run_dir/metrics.jsonl`` in order."""
+    path = os.path.join(run_dir, "metrics.jsonl")
+    if not os.path.exists(path):
+        raise JaxraceError(f"{run_dir}: no metrics.jsonl (not a training run folder)")
+    with open(path) as f:
+        return [json.loads(ln) for ln in f if ln.strip()]
+
+
+def _jsonable(x):
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        x = {f.name: getattr(x, f.name) for f in dataclasses.fields(x)}
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.ndarray, jax.Array)) and np.ndim(x) == 0:
+        x = np.asarray(x).item()
+    if isinstance(x, (np.floating, np.integer)):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return str(x)
+    return x
+
+
+class Progress:
+    """A one-line progress bar on stderr: redrawn in place on a terminal,
+    a plain line every ``every`` fraction otherwise (logs stay short)."""
+
+    def __init__(self, total: int, desc: str = "train", enabled: bool = True, every: float = 0.1,
+                 stream=None):
+        self.total = max(int(total), 1)
+        self.desc = desc
+        self.enabled = enabled
+        self.stream = stream or sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.every = every
+        self._next = 0.0
+        self.t0 = time.perf_counter()
+
+    def update(self, done: int, **fields) -> None:
+        if not self.enabled:
+            return
+        frac = min(done / self.total, 1.0)
+        if not self.tty and frac < self._next and done < self.total:
+            return
+        self._next = frac + self.every
+        elapsed = time.perf_counter() - self.t0
+        eta = elapsed / frac * (1 - frac) if frac > 0 else float("nan")
+        bar = "#" * int(frac * 20)
+        extra = " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in fields.items())
+        line = f"{self.desc} [{bar:<20}] {done}/{self.total} {elapsed:.0f}s eta {eta:.0f}s {extra}"
+        self.stream.write(("\r" + line) if self.tty else (line + "\n"))
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled and self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+class Checkpointer:
+    """Orbax checkpoints of a pytree under ``directory/<step>``, synchronous.
+
+    Args:
+      directory: the checkpoints folder (created).
+      max_to_keep: newest checkpoints kept.
+    """
+
+    def __init__(self, directory: str, max_to_keep: int = 2):
+        import orbax.checkpoint as ocp
+
+        self._ocp = ocp
+        self.directory = os.path.abspath(directory)
+        self.manager = ocp.CheckpointManager(
+            self.directory,
+            options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, enable_async_checkpointing=False,
+                                                 create=True))
+
+    def latest_step(self) -> int | None:
+        return self.manager.latest_step()
+
+    def save(self, step: int, tree: PyTree) -> None:
+        self.manager.save(int(step), args=self._ocp.args.StandardSave(tree), force=True)
+        self.manager.wait_until_finished()
+
+    def restore(self, step: int, like: PyTree) -> PyTree:
+        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), jnp.asarray(x).dtype), like)
+        return self.manager.restore(int(step), args=self._ocp.args.StandardRestore(abstract))
+
+    def close(self) -> None:
+        self.manager.close()
+
+
+def save_params(path: str, params: PyTree) -> None:
+    """Write a parameter pytree to the orbax folder ``path`` (replaced if present)."""
+    import orbax.checkpoint as ocp
+
+    ckpt = ocp.StandardCheckpointer()
+    ckpt.save(os.path.abspath(path), params, force=True)
+    ckpt.wait_until_finished()
+    ckpt.close()
+
+
+def load_params(path: str, like: PyTree) -> PyTree:
+    """Read a pytree written by :func:`save_params`, shaped like ``like``.
+
+    Raises:
+      JaxraceError: ``path`` is missing or does not match ``like``.
+    """
+    import orbax.checkpoint as ocp
+
+    if not os.path.isdir(path):
+        raise JaxraceError(f"{path}: no such checkpoint folder")
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), jnp.asarray(x).dtype), like)
+    ckpt = ocp.StandardCheckpointer()
+    try:
+        return ckpt.restore(os.path.abspath(path), abstract)
+    except (ValueError, KeyError, TypeError) as e:
+        raise JaxraceError(f"{path}: checkpoint does not match the model ({str(e).splitlines()[0]})") from e
+    finally:
+        ckpt.close()
+
+
+# ---------------------------------------------------------------------------
+# Batches.
+
+
+def loader_batches(loader) -> Callable[[int], Iterator[Any]]:
+    """Adapt a :class:`jaxrace.data.loader.Loader` to :func:`fit`'s ``batches``.
+
+    Global step n is batch ``n % len(loader)`` of epoch ``n // len(loader)``,
+    so a resumed run sees exactly the batches an uninterrupted run sees.
+    """
+    per_epoch = len(loader)
+    if per_epoch == 0:
+        raise JaxraceError(f"the loader has {loader.num_samples} samples, fewer than one batch of {loader.batch_size}")
+
+    def batches(start_step: int):
+        epoch, i = divmod(int(start_step), per_epoch)
+        while True:
+            yield from loader.epoch(epoch, start=i)
+            epoch, i = epoch + 1, 0
+
+    return batches
+
+
+def _batch_size(batch) -> int:
+    for leaf in jax.tree_util.tree_leaves(batch):
+        if np.ndim(leaf) >= 1:
+            return int(np.shape(leaf)[0])
+    return 1
+
+
+# ---------------------------------------------------------------------------
+# fit.
+
+
+@dataclasses.dataclass(frozen=True)
+class FitConfig:
+    """How :func:`fit` runs.
+
+    Attributes:
+      steps: total optimiser steps.
+      seed: the step keys are ``fold_in(PRNGKey(seed), step)``.
+      optim: optimiser settings.
+      eval_every: evaluate every this many steps (0: only at the end).
+      checkpoint_every: checkpoint every this many steps (0: at each
+        evaluation and at the end).
+      log_every: a train line in metrics.jsonl every this many steps.
+      steps_per_call: optimiser steps per jitted call (lax.scan).
+      progress: draw a progress bar on stderr.
+      max_to_keep: checkpoints kept.
+    """
+
+    steps: int
+    seed: int = 0
+    optim: OptimConfig = OptimConfig()
+    eval_every: int = 0
+    checkpoint_every: int = 0
+    log_every: int = 50
+    steps_per_call: int = 1
+    progress: bool = True
+    max_to_keep: int = 2
+
+    def __post_init__(self):
+        for name in ("steps", "log_every", "steps_per_call", "max_to_keep"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise JaxraceError(f"FitConfig.{name} must be a positive integer, got {v!r}")
+        for name in ("eval_every", "checkpoint_every", "seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise JaxraceError(f"FitConfig.{name} must be an integer >= 0, got {v!r}")
+
+
+@dataclasses.dataclass
+class FitResult:
+    """What :func:`fit` returns: the final parameters, the step reached, and
+    every record it logged in this process (train and val lines)."""
+
+    params: PyTree
+    step: int
+    history: list[dict]
+
+
+def _boundaries(cfg: FitConfig) -> Callable[[int], int]:
+    """step -> the end of the jitted chunk that starts at ``step``."""
+    marks = [cfg.steps_per_call, cfg.log_every]
+    if cfg.eval_every:
+        marks.append(cfg.eval_every)
+    ck = cfg.checkpoint_every or cfg.eval_every
+    if ck:
+        marks.append(ck)
+
+    def chunk_end(step: int) -> int:
+        return min([(step // m + 1) * m for m in marks] + [cfg.steps])
+
+    return chunk_end
+
+
+def _config_json(run_config) -> dict | None:
+    if run_config is None:
+        return None
+    return json.loads(json.dumps(_jsonable(run_config)))
+
+
+def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], Iterator[Any]], *,
+        config: FitConfig, eval_fn: Callable[[PyTree], Mapping[str, float]] | None = None,
+        run_config: Any = None) -> FitResult:
+    """Train ``params`` to minimise ``loss_fn``; resume ``run_dir`` if it holds a run.
+
+    Args:
+      run_dir: the run folder (created).
+      params: initial parameters, any pytree of arrays (ignored on resume
+        apart from its structure).
+      loss_fn: ``(params, batch, key) -> (loss, aux)``, aux a dict of scalars
+        (logged as their means over the logging window).
+      batches: ``start_step -> iterator`` of the batches of global steps
+        start_step, start_step + 1, ... (fixed shapes; deterministic).
+      config: :class:`FitConfig`.
+      eval_fn: ``params -> dict of floats``, run at each evaluation step.
+      run_config: a dataclass or dict written to ``config.json``; a resumed
+        run must have the same one.
+
+    Returns:
+      :class:`FitResult`.
+
+    Raises:
+      JaxraceError: ``run_dir`` holds a run with a different configuration,
+        or the loss becomes non-finite.
+    """
+    cfg = config
+    os.makedirs(run_dir, exist_ok=True)
+    cfg_path = os.path.join(run_dir, "config.json")
+    wanted = _config_json({"run": run_config, "fit": cfg}) if run_config is not None else _config_json({"fit": cfg})
+    if os.path.exists(cfg_path):
+        with open(cfg_path) as f:
+            have = json.load(f)
+        if have != wanted:
+            raise JaxraceError(f"{run_dir} holds a run with a different configuration; "
+                               f"use a new folder or the same settings to resume")
+    else:
+        tmp = cfg_path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(wanted, f, indent=2)
+        os.replace(tmp, cfg_path)
+
+    params = jax.tree.map(jnp.array, params)  # a copy: the caller's arrays are not donated
+    tx = make_optimizer(cfg.optim, cfg.steps)
+    lr_at = learning_rate(cfg.optim, cfg.steps)
+    opt_state = tx.init(params)
+    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), max_to_keep=cfg.max_to_keep)
+    log = MetricsLog(os.path.join(run_dir, "metrics.jsonl"))
+    step = 0
+    latest = ckpt.latest_step()
+    if latest is not None:
+        restored = ckpt.restore(latest, {"params": params, "opt_state": opt_state, "step": jnp.int32(0)})
+        params, opt_state, step = restored["params"], restored["opt_state"], int(restored["step"])
+        log.truncate(step)
+    else:
+        log.truncate(-1)
+    base_key = jr.PRNGKey(cfg.seed)
+
+    def one_step(carry, batch):
+        p, o, n = carry
+        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(p, batch, jr.fold_in(base_key, n))
+        updates, o = tx.update(grads, o, p)
+        p = optax.apply_updates(p, updates)
+        return (p, o, n + 1), (loss, dict(aux), optax.tree.norm(grads))
+
+    def multi(p, o, n, stacked):
+        (p, o, n), outs = jax.lax.scan(one_step, (p, o, n), stacked)
+        return p, o, outs
+
+    def single(p, o, n, batch):
+        (p, o, _), out = one_step((p, o, n), batch)
+        return p, o, jax.tree.map(lambda x: x[None], out)
+
+    jit_multi = jax.jit(multi, donate_argnums=(0, 1))
+    jit_single = jax.jit(single, donate_argnums=(0, 1))
+
+    chunk_end = _boundaries(cfg)
+    history: list[dict] = []
+    pending: list = []  # device outputs since the last log line
+    window_t0 = time.perf_counter()
+    window_samples = 0
+    bar = Progress(cfg.steps, desc=os.path.basename(os.path.normpath(run_dir)) or "train", enabled=cfg.progress)
+    stream = batches(step)
+    ck_every = cfg.checkpoint_every or cfg.eval_every
+    try:
+        while step < cfg.steps:
+            end = chunk_end(step)
+            chunk = [next(stream) for _ in range(end - step)]
+            window_samples += sum(_batch_size(b) for b in chunk)
+            n = jnp.int32(step)
+            if len(chunk) == 1:
+                params, opt_state, out = jit_single(params, opt_state, n, chunk[0])
+            else:
+                stacked = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *chunk)
+                params, opt_state, out = jit_multi(params, opt_state, n, stacked)
+            pending.append(out)
+            step = end
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                losses = np.concatenate([np.asarray(o[0]) for o in pending])
+                if not np.all(np.isfinite(losses)):
+                    raise JaxraceError(f"non-finite training loss at step <= {step}; lower OptimConfig.lr "
+                                       f"or check the data")
+                aux = {k: float(np.mean(np.concatenate([np.asarray(o[1][k]) for o in pending])))
+                       for k in pending[0][1]}
+                gnorm = float(np.mean(np.concatenate([np.asarray(o[2]) for o in pending])))
+                dt = time.perf_counter() - window_t0
+                rec = {"step": step, "split": "train", "loss": float(np.mean(losses)), **aux,
+                       "grad_norm": gnorm, "lr": float(lr_at(step - 1)),
+                       "samples_per_s": window_samples / dt if dt > 0 else float("nan")}
+                log.write(rec)
+                history.append(rec)
+                bar.update(step, loss=rec["loss"])
+                pending, window_samples, window_t0 = [], 0, time.perf_counter()
+            if eval_fn is not None and ((cfg.eval_every and step % cfg.eval_every == 0) or step == cfg.steps):
+                rec = {"step": step, "split": "val", **{k: float(v) for k, v in eval_fn(params).items()}}
+                log.write(rec)
+                history.append(rec)
+                window_t0 = time.perf_counter()
+            if (ck_every and step % ck_every == 0) or step == cfg.steps:
+                ckpt.save(step, {"params": params, "opt_state": opt_state, "step": jnp.int32(step)})
+                window_t0 = time.perf_counter()
+    finally:
+        bar.close()
+        ckpt.close()
+    return FitResult(params=params, step=step, history=history)
