@@ -1,0 +1,268 @@
+"""A brax environment of a race seen from the ego's seat (end-to-end RL).
+
+The ego is car slot 0 of a race of ``num_cars`` equal cars; the others are
+expert opponents (a registry driver) stepped inside :meth:`RaceEnv.step`.
+
+* Observation: the TPP features of the ego
+  (:func:`jaxrace.data.features.tpp_features`: its past path, the race line
+  and edges ahead, the nearest opponents' past paths and mask, its speed),
+  flattened in the order ego_past, env, opponents, opponents_mask, speed.
+  The past windows come from a history of the last ``past_steps + 1`` poses
+  of every car kept in the env state (at reset it holds copies of the start
+  pose: the cars are taken to have been where they are).
+* Action: (2,) in [-1, 1]: steer * max_steer (rad) and accel scaled to
+  ``max_accel`` when positive and ``max_brake`` when negative (m/s^2); the
+  powertrain and brakes decide what is achieved.
+* Reward per step: ``reward_per_m`` * progress (m along the centre line)
+  - ``contact_penalty`` while touching another car - ``wall_penalty`` while
+  touching a wall.
+* Done: the ego retired (spun and stopped), and optionally on a wall or car
+  contact (``done_on_wall``, ``done_on_contact``). The episode length is
+  brax's (its EpisodeWrapper).
+
+Registered with brax as ``"jaxrace_race"``:
+``brax.envs.get_environment("jaxrace_race", num_cars=4)``.
+:func:`policy_driver` wraps a policy (a brax inference function) as a
+:class:`~jaxrace.race.rollout.Driver` for the closed-loop harness.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+from brax.envs import register_environment
+from brax.envs.base import Env, State
+from flax import struct
+
+from jaxrace.data.features import FeatureConfig, RaceArrays, tpp_features
+from jaxrace.errors import JaxraceError
+from jaxrace.race.rollout import Driver
+from jaxrace.race.state import RaceConfig, RaceParams, RaceState
+from jaxrace.race.step import race_step
+from jaxrace.track.track import Track
+from jaxrace.vehicle.dynamics import Controls
+
+EGO = 0
+STARTS = ("pack", "rolling")
+# A light default observation: 0.5 s of past at 0.05 s, 60 m ahead every 2 m.
+DEFAULT_FEATURES = FeatureConfig(past_s=0.5, past_interval_s=0.05, ahead_m=60.0, ahead_step_m=2.0,
+                                 horizons_s=(0.1,), future_rate_hz=10.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class RaceEnvConfig:
+    """Static settings of the environment.
+
+    Attributes:
+      num_cars: cars in the race, the ego included.
+      opponents: registry name of the opponents' driver.
+      start: "pack" (a random pack anywhere on the lap, the ego a random
+        member) or "rolling" (rolling grid, the ego at a random grid slot).
+      features: the observation's feature settings (horizons are unused).
+      max_accel, max_brake: m/s^2 at action +1 / -1 of the accel channel.
+      reward_per_m: reward per metre of progress.
+      contact_penalty, wall_penalty: per step in contact.
+      done_on_wall, done_on_contact: end the episode on such a contact.
+      race: static race settings.
+    """
+
+    num_cars: int = 11
+    opponents: str = "builtin_ai"
+    start: str = "pack"
+    features: FeatureConfig = DEFAULT_FEATURES
+    max_accel: float = 10.0
+    max_brake: float = 14.0
+    reward_per_m: float = 0.1
+    contact_penalty: float = 1.0
+    wall_penalty: float = 1.0
+    done_on_wall: bool = True
+    done_on_contact: bool = False
+    race: RaceConfig = RaceConfig()
+
+    def __post_init__(self):
+        if isinstance(self.num_cars, bool) or not isinstance(self.num_cars, int) or not 1 <= self.num_cars <= 32:
+            raise JaxraceError(f"RaceEnvConfig.num_cars must be an integer in 1..32, got {self.num_cars!r}")
+        if self.start not in STARTS:
+            raise JaxraceError(f"RaceEnvConfig.start must be one of {', '.join(STARTS)}, got {self.start!r}")
+        if not isinstance(self.features, FeatureConfig):
+            raise JaxraceError(f"RaceEnvConfig.features must be a FeatureConfig, got {type(self.features).__name__}")
+        for name in ("max_accel", "max_brake"):
+            if not getattr(self, name) > 0:
+                raise JaxraceError(f"RaceEnvConfig.{name} must be positive, got {getattr(self, name)!r}")
+
+
+def observation_size(features: FeatureConfig) -> int:
+    """Length of the flattened observation."""
+    p, k = features.num_past, features.num_opponents
+    return p * 4 + features.num_ahead * len(features.env_channels) + k * p * 4 + k + 1
+
+
+@struct.dataclass
+class History:
+    """The last R = past_steps + 1 poses of every car, oldest first.
+
+    Attributes:
+      pose: (R, C, 5) world x, y (m), yaw (rad), vx (m/s), active (0/1).
+      s: (R, C) progress, m.
+    """
+
+    pose: jnp.ndarray
+    s: jnp.ndarray
+
+
+def _pose(state: RaceState):
+    cars = state.cars
+    return jnp.stack([cars.x, cars.y, cars.yaw, cars.vx, state.active.astype(jnp.float32)], axis=-1)
+
+
+def init_history(features: FeatureConfig, state: RaceState) -> History:
+    """A history holding the current pose at every row."""
+    rows = features.past_steps + 1
+    return History(pose=jnp.broadcast_to(_pose(state), (rows,) + _pose(state).shape),
+                   s=jnp.broadcast_to(state.s, (rows,) + state.s.shape))
+
+
+def push_history(hist: History, state: RaceState) -> History:
+    """Drops the oldest row and appends the current pose."""
+    return History(pose=jnp.concatenate([hist.pose[1:], _pose(state)[None]]),
+                   s=jnp.concatenate([hist.s[1:], state.s[None]]))
+
+
+def observe(features: FeatureConfig, track: Track, hist: History, car=EGO):
+    """The flattened TPP features of ``car`` at the newest history row (jit-able)."""
+    # The feature extractor also reads the future rows; pad them with the
+    # current pose (the future path it returns is not used).
+    pad = features.future_steps
+    pose = jnp.concatenate([hist.pose, jnp.broadcast_to(hist.pose[-1], (pad,) + hist.pose.shape[1:])])
+    s = jnp.concatenate([hist.s, jnp.broadcast_to(hist.s[-1], (pad,) + hist.s.shape[1:])])
+    f = tpp_features(features, track, RaceArrays(pose=pose, s=s), features.past_steps, car)
+    return jnp.concatenate([f.ego_past.ravel(), f.env.ravel(), f.opponents.ravel(), f.opponents_mask,
+                            f.speed[None]]).astype(jnp.float32)
+
+
+def scale_action(config: RaceEnvConfig, max_steer, action):
+    """(2,) action in [-1, 1] -> (steer rad, accel m/s^2)."""
+    a = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+    accel = jnp.where(a[1] >= 0, a[1] * config.max_accel, a[1] * config.max_brake)
+    return a[0] * max_steer, accel
+
+
+@struct.dataclass
+class EnvCarry:
+    """The env's pipeline state: the race, the opponents' driver state, the pose history, the step."""
+
+    race: RaceState
+    opponents: Any
+    history: History
+    key: jnp.ndarray
+    step: jnp.ndarray
+
+
+class RaceEnv(Env):
+    """A race from the ego's seat; see the module docstring."""
+
+    def __init__(self, track: Track | str = "lvms", config: RaceEnvConfig | None = None, **overrides):
+        from jaxrace.drivers.registry import make_driver
+        from jaxrace.race.grid import race_params
+        from jaxrace.track import builtin_track
+        from jaxrace.vehicle.params import av21
+
+        config = RaceEnvConfig() if config is None else config
+        if overrides:
+            config = dataclasses.replace(config, **overrides)
+        self.track = builtin_track(track) if isinstance(track, str) else track
+        if not self.track.has_raceline:
+            raise JaxraceError(f"track {self.track.name!r} has no race line")
+        self.config = config
+        self.params: RaceParams = race_params(self.track, av21(), config.num_cars)
+        self.opponents: Driver = make_driver(config.opponents, self.track)
+
+    # --- brax Env interface ---
+
+    @property
+    def observation_size(self) -> int:
+        return observation_size(self.config.features)
+
+    @property
+    def action_size(self) -> int:
+        return 2
+
+    @property
+    def backend(self) -> str:
+        return "jaxrace"
+
+    def reset(self, rng: jax.Array) -> State:
+        from jaxrace.eval.closed_loop import place_ego
+        from jaxrace.race.grid import random_pack, rolling_grid
+
+        cfg = self.config
+        k_start, k_slot, k_opp, k_run = jr.split(rng, 4)
+        n = cfg.num_cars
+        if cfg.start == "pack":
+            race = random_pack(k_start, self.params, n, n)
+        else:
+            race = rolling_grid(self.params, n, n, 60.0)
+        _, race = place_ego(self.params, race, jr.randint(k_slot, (), 0, n))
+        hist = init_history(cfg.features, race)
+        carry = EnvCarry(race=race, opponents=self.opponents.init(k_opp, self.params, race), history=hist,
+                         key=k_run, step=jnp.zeros((), jnp.int32))
+        zero = jnp.zeros((), jnp.float32)
+        metrics = {"progress_m": zero, "contact": zero, "wall": zero}
+        return State(pipeline_state=carry, obs=observe(cfg.features, self.track, hist), reward=zero, done=zero,
+                     metrics=metrics, info={})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        cfg = self.config
+        carry: EnvCarry = state.pipeline_state
+        controls, opp_state = self.opponents.act(carry.opponents, self.params, carry.race,
+                                                 jr.fold_in(carry.key, carry.step))
+        steer, accel = scale_action(cfg, self.params.vehicle.max_steer[EGO], action)
+        controls = Controls(steer=controls.steer.at[EGO].set(steer), accel=controls.accel.at[EGO].set(accel))
+        race, _ = race_step(self.params, carry.race, controls, cfg.race)
+        hist = push_history(carry.history, race)
+        progress = race.s[EGO] - carry.race.s[EGO]
+        contact = race.contact.in_contact[EGO].astype(jnp.float32)
+        wall = race.wall_contact[EGO].astype(jnp.float32)
+        reward = cfg.reward_per_m * progress - cfg.contact_penalty * contact - cfg.wall_penalty * wall
+        done = ~race.active[EGO]
+        if cfg.done_on_wall:
+            done = done | (wall > 0)
+        if cfg.done_on_contact:
+            done = done | (contact > 0)
+        new = EnvCarry(race=race, opponents=opp_state, history=hist, key=carry.key, step=carry.step + 1)
+        metrics = {"progress_m": progress, "contact": contact, "wall": wall}
+        return state.replace(pipeline_state=new, obs=observe(cfg.features, self.track, hist),
+                             reward=reward.astype(jnp.float32), done=done.astype(jnp.float32), metrics=metrics)
+
+
+register_environment("jaxrace_race", RaceEnv)
+
+
+def policy_driver(policy: Callable, features: FeatureConfig = DEFAULT_FEATURES, config: RaceEnvConfig | None = None,
+                  ego: int = EGO) -> Driver:
+    """A policy ``(obs (1, D), key) -> (action (1, 2), extra)`` (brax's inference function) as a Driver.
+
+    It drives slot ``ego`` from the observation the env gives (its own pose
+    history in the driver state); other slots get zero commands (the
+    closed-loop harness gives them to the opponents).
+    """
+    config = RaceEnvConfig(features=features) if config is None else config
+    features = config.features
+
+    def init(key, params, state):
+        return init_history(features, state)
+
+    def act(hist, params, state, key):
+        hist = push_history(hist, state)
+        obs = observe(features, params.track, hist, ego)
+        action, _ = policy(obs[None], key)
+        steer, accel = scale_action(config, params.vehicle.max_steer[ego], action[0])
+        c = state.active.shape[0]
+        zeros = jnp.zeros(c, jnp.float32)
+        return Controls(steer=zeros.at[ego].set(steer), accel=zeros.at[ego].set(accel)), hist
+
+    return Driver(init, act)
