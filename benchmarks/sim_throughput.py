@@ -18,10 +18,12 @@ throttle, so that cars draft, touch each other and scrape the walls. It then
 Prints one JSON line per configuration with at least ``races``, ``cars``,
 ``steps``, ``car_steps_per_s``, ``compile_s``, ``numpy_car_steps_per_s``,
 ``ratio``, ``device``, ``dt``, ``substeps``; also ``ns_per_car_step``,
-``median_car_steps_per_s``, ``contact_frac`` / ``wall_frac`` (share of car
-slots in a car-car / wall contact in the last step), ``numpy_steps`` and the
-host's ``cpu_count``. Absolute numbers on a shared CPU drift with the load;
-compare within one run.
+``median_car_steps_per_s``, ``cpu_ns_per_car_step`` (process CPU time, all
+threads, of the best run), ``contact_frac`` / ``wall_frac`` (share of car
+slots in a car-car / wall contact in the last step), ``numpy_steps``, the
+host's ``cpu_count`` and its ``loadavg_1min`` when the timing started.
+Absolute numbers on a shared CPU drift with the load; compare within one
+run.
 
 Usage:
   python benchmarks/sim_throughput.py                     # races 64..8192 x cars 1, 4, 11
@@ -40,7 +42,6 @@ import time
 import jax
 import jax.numpy as jnp
 import jax.random as jr
-import numpy as np
 
 from jaxrace.race import grid
 from jaxrace.race import reference as ref
@@ -88,12 +89,14 @@ def measure(track, num_races: int, num_cars: int, num_steps: int, repeats: int, 
     compiled = run.lower(params, fresh(), controls).compile()
     compile_s = time.perf_counter() - t0
     final = jax.block_until_ready(compiled(params, fresh(), controls))  # warm-up
-    times = []
+    times, cpu_times = [], []
+    load = os.getloadavg()[0]
     for _ in range(repeats):
         state = fresh()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         final = jax.block_until_ready(compiled(params, state, controls))
         times.append(time.perf_counter() - t0)
+        cpu_times.append(time.process_time() - c0)
     car_steps = num_races * num_cars * num_steps
     best, median = min(times), statistics.median(times)
 
@@ -102,6 +105,8 @@ def measure(track, num_races: int, num_cars: int, num_steps: int, repeats: int, 
         "car_steps_per_s": car_steps / best,
         "median_car_steps_per_s": car_steps / median,
         "ns_per_car_step": 1e9 * best / car_steps,
+        "cpu_ns_per_car_step": 1e9 * min(cpu_times) / car_steps,
+        "loadavg_1min": load,
         "compile_s": compile_s,
         "repeats": repeats,
         "contact_frac": float(jnp.mean(final.contact.in_contact)),

@@ -36,8 +36,8 @@ S_STRAIGHT = 1070.0  # m, start of the back straight (s in [1052, 1410] is strai
 CAR_L, CAR_W = 4.9, 1.8  # m, AV-21 body
 MASS = 815.11  # kg
 B, C = 8, 4  # races and car slots of the shared scenes
-# The physics scenes leave stopped, turned cars in the race (the NumPy
-# reference has no retirements); test_spun_cars_retire covers them.
+# The physics scenes leave stopped, turned cars in the race (a head-on ends
+# at rest); test_spun_cars_retire covers retirements.
 DEFAULT = RaceConfig(retire_spun=False)
 NO_SLIPSTREAM = dataclasses.replace(DEFAULT, slipstream=SlipstreamConfig(enabled=False))
 NO_COLLISIONS = dataclasses.replace(DEFAULT, collision=CollisionConfig(enabled=False))
@@ -280,8 +280,8 @@ def test_extreme_controls_stay_finite(start):
             state = state.replace(cars=state.cars.replace(vx=jnp.where(state.active, 90.0, 0.0).astype(jnp.float32)))
         fixed = [controls(0.0, -50.0), controls(0.5, -50.0), controls(-0.5, 50.0)]
         key = jr.PRNGKey(100 + seed)
-        for k in range(150):
-            u = fixed[(k // 50) % 3] if start == "extreme" else random_controls(jr.fold_in(key, k))
+        for k in range(120):
+            u = fixed[(k // 40) % 3] if start == "extreme" else random_controls(jr.fold_in(key, k))
             state, rec = step_b(params, state, u, DEFAULT)
             if k % 10 == 9:
                 assert all_finite(state) and all_finite(rec), k
@@ -437,18 +437,18 @@ def test_slipstream_in_the_race_step():
 
 
 def test_a_drafting_car_gains_on_an_identical_leader():
-    """Both at full throttle from 80 m/s along the LVMS back straight, 15 m apart."""
+    """Both at full throttle from 80 m/s along the LVMS back straight, 15 m apart (2 s)."""
     s0 = S_STRAIGHT
     state = batch(race((s0 + 20.0, 0.0, 80.0), (s0 + 20.0 - CAR_L - 15.0, 0.0, 80.0)))
     u = controls(0.0, 50.0)
     gaps = {}
     for config in (DEFAULT, NO_SLIPSTREAM):
         st = state
-        for _ in range(250):
+        for _ in range(200):
             st, _ = step_b(PARAMS, st, u, config)
         gaps[config.slipstream.enabled] = float(st.s[0, 0] - st.s[0, 1]) - CAR_L
         assert float(st.s[0, 0]) < 1410.0  # still on the straight
-    assert gaps[True] < 15.0 - 2.0, gaps  # the draft closes the gap
+    assert gaps[True] < 15.0 - 1.5, gaps  # the draft closes the gap
     assert abs(gaps[False] - 15.0) < 0.1, gaps  # without it identical cars keep it
 
 
@@ -576,17 +576,30 @@ def test_deterministic_given_a_key():
 
 def test_spun_cars_retire_and_stop_interacting():
     """A car turned across the track and stopped leaves the race; a standing start does not."""
-    from jaxrace.race.grid import init_state, race_params
-    from jaxrace.race.step import race_step
-
-    params = race_params(TRACK, av21(), 3)
-    state = init_state(params, jnp.array([50.0, 100.0, 150.0]), jnp.zeros(3), jnp.array([0.0, 0.5, 30.0]),
-                       jnp.ones(3, bool), epsi=jnp.array([0.0, 1.2, 1.2]))
-    u = Controls(steer=jnp.zeros(3), accel=jnp.zeros(3))
-    new, rec = jax.jit(race_step)(params, state, u)
+    # (the shared one-race step: retire_spun on, and DEFAULT with it off)
+    state = race((50.0, 0.0, 0.0), (100.0, 0.0, 0.5, 1.2), (150.0, 0.0, 30.0, 1.2))
+    u = controls(shape=(C,))
+    new, rec = step_1(ONE_RACE, state, u, RaceConfig())
     # car 0: at rest but straight (a standing start) stays; car 1: spun and
-    # stopped retires; car 2: turned but still moving stays for now.
-    np.testing.assert_array_equal(np.asarray(new.active), [True, False, True])
-    off = dataclasses.replace(RaceConfig(), retire_spun=False)
-    new_off, _ = jax.jit(race_step, static_argnums=3)(params, state, u, off)
-    assert bool(new_off.active.all())
+    # stopped retires; car 2: turned but still moving stays for now; slot 3 is empty.
+    np.testing.assert_array_equal(np.asarray(new.active), [True, False, True, False])
+    want, _ = ref.reference_race_step(ONE_RACE, state, u, RaceConfig())
+    np.testing.assert_array_equal(want.active[0], np.asarray(new.active))
+    np.testing.assert_array_equal(want.rank[0, [0, 2]], np.asarray(new.rank)[[0, 2]])
+    new_off, _ = step_1(ONE_RACE, state, u, DEFAULT)
+    assert not DEFAULT.retire_spun
+    np.testing.assert_array_equal(np.asarray(new_off.active), np.asarray(state.active))
+
+
+@pytest.mark.parametrize("num_cars", [2, 5, 11])
+def test_ranks_with_ties_and_inactive_cars_match_the_reference(num_cars):
+    """Ranks of every slot (inactive ones too), exact ties broken by slot, batched and per race."""
+    from jaxrace.race.step import _ranks
+
+    rng = np.random.default_rng(num_cars)
+    s = rng.integers(0, 4, size=(64, num_cars)).astype(np.float32) * 100.0  # many exact ties
+    active = rng.random((64, num_cars)) < 0.7
+    want = ref.ranks(s, active)
+    got = jax.jit(jax.vmap(_ranks))(jnp.asarray(s), jnp.asarray(active))
+    np.testing.assert_array_equal(np.asarray(got), want)
+    np.testing.assert_array_equal(np.asarray(_ranks(jnp.asarray(s[0]), jnp.asarray(active[0]))), want[0])

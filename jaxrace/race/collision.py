@@ -8,6 +8,10 @@ cars; the caller vmaps it over races.
 Broad phase. Every pair (a, b), a < b, takes a separating-axis test with the
 largest body of the batch (a conservative superset of the true overlaps); the
 first K = ``max_contacts`` candidates of a race, in pair order, get a slot.
+The test itself runs in a cyclic order (car i against car i + k mod C,
+k = 1..C/2: the partner rows are contiguous slices of the cars stacked on
+themselves, with no gather); the prefix counts that assign the slots map it
+back to pair order, so the choice of slots is the same.
 
 Narrow phase (separating-axis test). For a slot with centre offset
 d = p_b - p_a, face axis k of a (unit u_a or v_a) and half extents
@@ -380,56 +384,77 @@ def batched_over_races(core):
 
 @functools.lru_cache(maxsize=None)
 def _pair_tables(num_cars: int):
-    """Pairs (a, b), a < b, in row-major order, as index lists ia, ib (P,)
-    and one-hot selectors sel_a, sel_b (P, C) (sel_a @ q = q[ia]), and the
-    prefix-count matrix tri (P, P), tri[p, q] = [q <= p]."""
+    """Pair tables.
+
+    Pairs (a, b), a < b, in row-major order as index lists ia, ib (P,), and
+    the prefix-count matrix of the broad phase's cyclic order, ``tri_cyc``
+    (P, K C): ``tri_cyc @ candidate`` gives the inclusive candidate counts
+    in pair order. The broad phase tests row k C + i (shift k = 1..C // 2)
+    on cars i and (i + k) mod C, each unordered pair once (``keep`` (K C, 1)
+    masks the repeated rows of shift C / 2 for even C), reading both as
+    contiguous rows of the cars laid out race-minor and stacked on
+    themselves by the one-hot [I; I] (2C, C).
+    """
     ia, ib = np.triu_indices(num_cars, 1)
     num_pairs = len(ia)
-    sel_a = np.zeros((num_pairs, num_cars), np.float32)
-    sel_b = np.zeros((num_pairs, num_cars), np.float32)
-    sel_a[np.arange(num_pairs), ia] = 1.0
-    sel_b[np.arange(num_pairs), ib] = 1.0
+    pair_of = {(int(i), int(j)): p for p, (i, j) in enumerate(zip(ia, ib))}
+    num_shifts = num_cars // 2
+    perm = np.zeros((num_pairs, num_shifts * num_cars), np.float32)
+    keep = np.zeros((num_shifts * num_cars, 1), bool)
+    for k in range(1, num_shifts + 1):
+        for i in range(num_cars):
+            if 2 * k == num_cars and i >= k:
+                continue  # the same pair as row (k, i - k)
+            j = (i + k) % num_cars
+            row = (k - 1) * num_cars + i
+            perm[pair_of[(min(i, j), max(i, j))], row] = 1.0
+            keep[row] = True
     tri = np.tril(np.ones((num_pairs, num_pairs), np.float32))
-    return ia.astype(np.int32), ib.astype(np.int32), sel_a, sel_b, tri
+    eye = np.eye(num_cars, dtype=np.float32)
+    return ia.astype(np.int32), ib.astype(np.int32), tri @ perm, keep, np.concatenate([eye, eye])
 
 
-def _broad_phase(px, py, c, s, h, w, active, sel_a, sel_b):
-    """Conservative SAT of all pairs with the batch's largest body: (P, R) bool.
+def _broad_phase(px, py, c, s, h, w, active, twice_eye, keep):
+    """Conservative SAT of all pairs with the batch's largest body: (K C, R) bool.
 
-    px, py, c, s, active: (C, R); h, w: largest half length / width (scalars
-    or (R,)).
+    px, py, c, s, active: (R, C); h, w: largest half length / width
+    (scalars); rows in the cyclic order of :func:`_pair_tables`.
 
     The overlap of b along a's long axis is h_a + h_b |cos| + w_b |sin| <=
     h (1 + |cos|) + w |sin| for the largest half extents h, w, and likewise
     for the other three face axes, so no overlapping pair is ever missed.
+    The test is symmetric in a and b.
     """
-    num_cars, num_races = px.shape
+    num_races, num_cars = px.shape
     dtype = px.dtype
     # Inactive cars are parked far apart, far away: they pass no test and
     # need no mask of their own.
-    parked = 1.0e6 + 1.0e3 * jnp.arange(num_cars, dtype=dtype)[:, None]
+    parked = 1.0e6 + 1.0e3 * jnp.arange(num_cars, dtype=dtype)[None, :]
     px = jnp.where(active, px, parked)
     py = jnp.where(active, py, 1.0e6)
-    # Pair arrays by one-hot matmuls (exact: one term is 1 or -1, the rest 0;
-    # the inputs are finite). XLA:CPU fuses a gather into the pair loop and
-    # runs it 1.5-2x slower than a matmul followed by a flat loop.
-    sel_a, sel_b = jnp.asarray(sel_a, dtype), jnp.asarray(sel_b, dtype)
-    dxy = (sel_b - sel_a) @ jnp.concatenate([px, py], axis=1)
-    cs = jnp.concatenate([c, s], axis=1)
-    qa, qb = sel_a @ cs, sel_b @ cs
-    dx, dy = dxy[:, :num_races], dxy[:, num_races:]
-    ca, sa = qa[:, :num_races], qa[:, num_races:]
-    cb, sb = qb[:, :num_races], qb[:, num_races:]
-    acr = jnp.abs(ca * cb + sa * sb)
-    asr = jnp.abs(ca * sb - sa * cb)
-    r_long = h * (1.0 + acr) + w * asr
-    r_lat = w * (1.0 + acr) + h * asr
-    return (
-        (jnp.abs(dx * ca + dy * sa) < r_long)
-        & (jnp.abs(dy * ca - dx * sa) < r_lat)
-        & (jnp.abs(dx * cb + dy * sb) < r_long)
-        & (jnp.abs(dy * cb - dx * sb) < r_lat)
-    )
+    # The cars race-minor and stacked on themselves, (2C, 4R), by one exact
+    # one-hot matmul [I; I] @ X^T, X the four fields stacked along the race
+    # axis (one term is 1, the rest 0; the inputs are finite): the
+    # partner of row i at shift k is row i + k, a contiguous slice, so the
+    # pair loop reads no gather (XLA:CPU fuses a gather into the pair loop
+    # and runs it 1.5-2x slower) and no pair array is written to memory.
+    twice = jnp.einsum("kc,rc->kr", jnp.asarray(twice_eye, dtype), jnp.concatenate([px, py, c, s], axis=0))
+    field = lambda f, k: twice[k:k + num_cars, f * num_races:(f + 1) * num_races]  # noqa: E731
+    blocks = []
+    for k in range(1, num_cars // 2 + 1):
+        dx, dy = field(0, k) - field(0, 0), field(1, k) - field(1, 0)
+        ca, sa, cb, sb = field(2, 0), field(3, 0), field(2, k), field(3, k)
+        acr = jnp.abs(ca * cb + sa * sb)
+        asr = jnp.abs(ca * sb - sa * cb)
+        r_long = h * (1.0 + acr) + w * asr
+        r_lat = w * (1.0 + acr) + h * asr
+        blocks.append(
+            (jnp.abs(dx * ca + dy * sa) < r_long)
+            & (jnp.abs(dy * ca - dx * sa) < r_lat)
+            & (jnp.abs(dx * cb + dy * sb) < r_long)
+            & (jnp.abs(dy * cb - dx * sb) < r_lat)
+        )
+    return jnp.concatenate(blocks, axis=0) & jnp.asarray(keep)
 
 
 def _kth_pair(cum, k):
@@ -450,7 +475,7 @@ def _collide(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, length, wi
     num_races, num_cars = yaw.shape
     dtype = pos.dtype
     active = active.astype(bool)
-    ia, ib, sel_a, sel_b, tri = _pair_tables(num_cars)
+    ia, ib, tri, keep, twice_eye = _pair_tables(num_cars)
     num_pairs = len(ia)
     k_max = min(config.max_contacts, num_pairs)
     # Inactive slots may hold anything, NaN included: zero them so that no
@@ -465,9 +490,9 @@ def _collide(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, length, wi
     length, width = finite(length), finite(width)
     h = 0.5 * jnp.max(length)
     w = 0.5 * jnp.max(width)
-    candidate = _broad_phase(px.T, py.T, c.T, s.T, h, w, active.T, sel_a, sel_b)
-    cand_f = candidate.astype(dtype)
-    tri = jnp.asarray(tri, dtype)
+    candidate = _broad_phase(px, py, c, s, h, w, active, twice_eye, keep)
+    cand_f = candidate.astype(dtype)  # (K C, R), cyclic order
+    tri = jnp.asarray(tri, dtype)  # cyclic order -> inclusive counts in pair order
     count = jnp.minimum(jnp.sum(cand_f, axis=0), k_max).astype(jnp.int32)  # (R,) slots per race
 
     # Flat per-car arrays, race-major: index race * C + car.

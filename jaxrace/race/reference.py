@@ -25,7 +25,8 @@ equations):
                 exact projection on its two segments
                 (``jaxrace.track.frenet.frenet_local``)
     walls       clamp at the edge, bounce and scrape (``jaxrace.race.step``)
-    bookkeeping laps and lap times, ranks, contact records, race time
+    bookkeeping laps and lap times, retirements (``RaceConfig.retire_spun``),
+                ranks, contact records, race time
 
 States are :class:`~jaxrace.race.state.RaceState` objects whose leaves are
 NumPy arrays (:func:`to_numpy` converts a JAX one); a state of one race, (C,)
@@ -49,6 +50,8 @@ from jaxrace.vehicle.reference import STATE_FIELDS, params_to_numpy, reference_s
 
 WINDOW_BACK = 6  # points behind the hint searched by the local Frenet search (as frenet.py)
 WINDOW_AHEAD = 10  # points ahead
+RETIRE_EPSI = 0.6  # rad: a car turned further across the track ...
+RETIRE_SPEED = 2.0  # m/s: ... and slower than this retires (as step.py)
 
 
 def to_numpy(tree):
@@ -67,8 +70,11 @@ def to_numpy(tree):
 
 @dataclasses.dataclass
 class _Track:
+    """Track arrays, float64; ``normals`` the unit left normals (N, 2)."""
+
     xy: np.ndarray
     heading: np.ndarray
+    normals: np.ndarray
     w_left: np.ndarray
     w_right: np.ndarray
     bank: np.ndarray
@@ -79,14 +85,11 @@ class _Track:
     def n(self) -> int:
         return len(self.heading)
 
-    @property
-    def normals(self):
-        return np.stack([-np.sin(self.heading), np.cos(self.heading)], axis=-1)
-
 
 def _track(track: Track) -> _Track:
     a = track_arrays64(track)
-    return _Track(xy=a["xy"], heading=a["heading"], w_left=a["w_left"], w_right=a["w_right"],
+    normals = np.stack([-np.sin(a["heading"]), np.cos(a["heading"])], axis=-1)
+    return _Track(xy=a["xy"], heading=a["heading"], normals=normals, w_left=a["w_left"], w_right=a["w_right"],
                   bank=a["bank"], length=float(a["length"]), ds=float(a["ds"]))
 
 
@@ -513,14 +516,19 @@ def reference_race_step(params: RaceParams, state: RaceState, controls: Controls
     t_cross = state.t[:, None] + frac * config.dt
     timed = crossed & (state.laps >= 1)
     lap_time = t_cross - state.last_cross_t
+    # retirements: a spun and stopped car leaves the race where it is
+    new_active = active
+    if config.retire_spun:
+        new_active = active & ~((np.abs(epsi) > RETIRE_EPSI) & (new["vx"] < RETIRE_SPEED))
     new_cars = CarState(**new)
     new_state = state.replace(
+        active=new_active,
         cars=new_cars, s=s, ey=ey, epsi=epsi,
         laps=state.laps + crossings,
         last_cross_t=np.where(crossed, t_cross, state.last_cross_t),
         last_lap_s=np.where(timed, lap_time, state.last_lap_s),
         best_lap_s=np.where(timed, np.minimum(state.best_lap_s, lap_time), state.best_lap_s),
-        rank=ranks(s, active),
+        rank=ranks(s, new_active),
         contact=contact,
         wall_contact=wall_hit,
         wall_speed=wall_speed,

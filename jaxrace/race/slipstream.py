@@ -138,43 +138,36 @@ def _tapered_exp(x, scale, cutoff):
 
 @functools.lru_cache(maxsize=None)
 def _tables(num_cars: int):
-    """Pairs in cyclic order: row k * C + i (shift k = 1..C // 2) pairs a = i
+    """Pairs in cyclic order: block k (shift k = 1..C // 2), row i pairs a = i
     with b = (i + k) mod C, each unordered pair once (for even C the rows of
     shift C / 2 with i >= C / 2 repeat a pair and are masked). Returns the
-    one-hot selectors (rows, C) for b - a and a + b, the row mask, and K."""
+    one-hot matrix [I; I] (2C, C) that lays a car array out race-minor and
+    stacked on itself (rows k .. k + C - 1: the cars rolled by -k), the row
+    mask (K, C, 1) and K."""
     num_shifts = num_cars // 2
-    rows = num_shifts * num_cars
-    diff = np.zeros((rows, num_cars), np.float32)
-    both = np.zeros((rows, num_cars), np.float32)
-    keep = np.ones((rows,), bool)
-    for k in range(1, num_shifts + 1):
-        for i in range(num_cars):
-            r, j = (k - 1) * num_cars + i, (i + k) % num_cars
-            diff[r, j] += 1.0
-            diff[r, i] -= 1.0
-            both[r, i] += 1.0
-            both[r, j] += 1.0
-            keep[r] = not (2 * k == num_cars and i >= k)
-    return diff, both, keep, num_shifts
+    eye = np.eye(num_cars, dtype=np.float32)
+    keep = np.ones((num_shifts, num_cars, 1), bool)
+    if num_cars % 2 == 0 and num_shifts:
+        keep[num_shifts - 1, num_shifts:] = False
+    return np.concatenate([eye, eye]), keep, num_shifts
 
 
 def _per_car_max(signed, num_cars, num_shifts):
     """Per-car strongest wake taken and given, from signed pair weights.
 
-    ``signed`` (rows, R): +W when b is ahead (a follows b), -W when a is
-    ahead. A block of shift k holds a = i at row i and b = i + k, so the b
-    side is the block rolled down by k. Both sides come from one batched
-    one-hot matmul ([I; roll_k] per block): the dot makes XLA write every
-    pair row once to a buffer; fused into a roll, XLA recomputed the pair
-    math for every output element, strided, 10x slower.
+    ``signed`` (K, C, R): +W when b is ahead (a follows b), -W when a is
+    ahead. Block k holds a = i at row i and b = i + k, so the b side is the
+    block rolled down by k. Both sides come from one batched one-hot matmul
+    ([I; roll_k] per block): the dot makes XLA write every pair row once to
+    a buffer; fused into a roll, XLA recomputed the pair math for every
+    output element, strided, 10x slower.
 
     Returns (taken, given), each (C, R): max over a car's pairs of the wake
     it sits in and of the wake it casts on the car behind.
     """
     eye = np.eye(num_cars, dtype=np.float32)
     mats = np.stack([np.concatenate([eye, np.roll(eye, k, axis=0)]) for k in range(1, num_shifts + 1)])
-    blocks = signed.reshape(num_shifts, num_cars, -1)
-    both = jnp.einsum("kec,kcr->ker", jnp.asarray(mats, signed.dtype), blocks)  # (K, 2C, R)
+    both = jnp.einsum("kec,kcr->ker", jnp.asarray(mats, signed.dtype), signed)  # (K, 2C, R)
     as_a, as_b = both[:, :num_cars], both[:, num_cars:]
     taken = functools.reduce(jnp.maximum, [jnp.maximum(as_a[k], -as_b[k]) for k in range(num_shifts)])
     given = functools.reduce(jnp.maximum, [jnp.maximum(-as_a[k], as_b[k]) for k in range(num_shifts)])
@@ -182,54 +175,66 @@ def _per_car_max(signed, num_cars, num_shifts):
 
 
 def _slipstream(config: SlipstreamConfig, pos, yaw, vel, length, active, batched=False):
-    """Slipstream kernel for R races: per-car arrays (R, C), pos and vel (R, C, 2)."""
+    """Slipstream kernel for R races: per-car arrays (R, C), pos and vel (R, C, 2).
+
+    Pair arrays are race-minor, (C, R) per shift k. One exact one-hot matmul
+    lays the car arrays out race-minor and stacked on themselves (2C, R), so
+    that both cars of every pair of a shift are contiguous slices of one
+    buffer (no gather; the pair quantities are computed where they are used,
+    not written to memory for all 55 pairs first).
+    """
     num_races, num_cars = yaw.shape
     dtype = pos.dtype
-    diff, both, keep, num_shifts = _tables(num_cars)
+    twice_eye, keep, num_shifts = _tables(num_cars)
     active = active.astype(bool)
     # Inactive slots may hold anything, NaN included: zero them so that no
-    # 0 * NaN from the one-hot matmuls reaches a real car's pairs.
-    finite = lambda x: jnp.where(active, x, 0.0)
-    pos = jnp.where(active[..., None], pos, 0.0)
-    c, s = sincos(finite(yaw))
-    length = finite(length)
-    speed2 = finite(vel[..., 0] ** 2 + vel[..., 1] ** 2)
-    ok = (active & (speed2 >= config.min_speed**2)).astype(dtype)
+    # 0 * NaN from the one-hot matmul reaches a real car's pairs.
+    finite = lambda x: jnp.where(active, x, 0.0)  # noqa: E731
+    raw = (pos[..., 0], pos[..., 1], yaw, vel[..., 0], vel[..., 1], length)
+    raw = [finite(x) for x in raw] + [active.astype(dtype)]
+    # (2C, 7R): [I; I] @ X^T with X the raw fields stacked along the race
+    # axis (a plain copy); the per-car maths below then runs race-minor,
+    # where it vectorises (fused into the concatenation it ran as scalar code).
+    twice = jnp.einsum("kc,rc->kr", jnp.asarray(twice_eye, dtype), jnp.concatenate(raw, axis=0))
+    field = lambda f: twice[:, f * num_races:(f + 1) * num_races]  # noqa: E731
+    px, py, yaw_t, vx, vy, length_t, active_t = (field(f) for f in range(len(raw)))
+    c, s = sincos(yaw_t)
+    ok = ((active_t > 0.5) & (vx**2 + vy**2 >= config.min_speed**2)).astype(dtype)
+    cars = (px, py, c, s, length_t, ok)
+    px, py, ca, sa, len_a, ok_a = (x[:num_cars] for x in cars)
 
-    # Pair arrays (rows, R) by one-hot matmuls (exact), race axis minor.
-    cat = lambda *xs: jnp.concatenate([x.T for x in xs], axis=1)
-    dxy = jnp.asarray(diff, dtype) @ cat(pos[..., 0], pos[..., 1])
-    sums = jnp.asarray(both, dtype) @ cat(c, s, length, ok)
-    split = lambda x, k: x[:, k * num_races:(k + 1) * num_races]
-    dx, dy = split(dxy, 0), split(dxy, 1)
-    hx, hy, len_sum, ok_sum = (split(sums, k) for k in range(4))
-
-    # 1 / |h_a + h_b| = 1 / (2 cos(dyaw / 2)) = 1 / (2 sqrt(1 - u)), u =
-    # sin^2(dyaw / 2) = 1 - |h|^2 / 4 <= 0.03 where a pair counts: a short
-    # series avoids a sqrt and a division (error < 1e-6 there).
-    u = 1.0 - 0.25 * (hx**2 + hy**2)
-    inv_h = 0.5 * (1.0 + u * (0.5 + u * (0.375 + u * 0.3125)))
-    along = (dx * hx + dy * hy) * inv_h
-    lateral = (dy * hx - dx * hy) * inv_h
-    half_len = 0.5 * len_sum
-    gap = jnp.abs(along) - half_len
-    valid = (
-        jnp.asarray(keep)[:, None]
-        & (ok_sum > 1.5)
-        & (u <= math.sin(0.5 * config.max_heading_diff) ** 2)
-        & (gap < config.range_m)
-        & (jnp.abs(lateral) < config.lateral_cutoff_m)
-    )
-
-    x = jnp.maximum(gap - config.gap_offset_m, 0.0)
     reach = config.range_m - config.gap_offset_m
     w2 = config.lateral_width_m**2
     lat_floor = math.exp(-(config.lateral_cutoff_m**2) / w2)
-    lat_w = jnp.maximum((jnp.exp(-(lateral**2) / w2) - lat_floor) / (1.0 - lat_floor), 0.0)
-    # The floor only keeps a padded zero-length pair finite (value and gradient).
-    alongside = jnp.clip(1.0 + gap / jnp.maximum(half_len, 1e-3), 0.0, 1.0)
-    wake = jnp.where(valid, _tapered_exp(x, config.decay_m, reach) * lat_w * alongside, 0.0)
-    follow, cast = _per_car_max(jnp.where(along > 0, wake, -wake), num_cars, num_shifts)
+    u_max = math.sin(0.5 * config.max_heading_diff) ** 2
+    signed = []
+    for k in range(1, num_shifts + 1):
+        qx, qy, cb, sb, len_b, ok_b = (x[k:k + num_cars] for x in cars)
+        dx, dy = qx - px, qy - py
+        hx, hy = ca + cb, sa + sb
+        # 1 / |h_a + h_b| = 1 / (2 cos(dyaw / 2)) = 1 / (2 sqrt(1 - u)), u =
+        # sin^2(dyaw / 2) = 1 - |h|^2 / 4 <= 0.03 where a pair counts: a short
+        # series avoids a sqrt and a division (error < 1e-6 there).
+        u = 1.0 - 0.25 * (hx**2 + hy**2)
+        inv_h = 0.5 * (1.0 + u * (0.5 + u * (0.375 + u * 0.3125)))
+        along = (dx * hx + dy * hy) * inv_h
+        lateral = (dy * hx - dx * hy) * inv_h
+        half_len = 0.5 * (len_a + len_b)
+        gap = jnp.abs(along) - half_len
+        valid = (
+            jnp.asarray(keep[k - 1])
+            & (ok_a + ok_b > 1.5)
+            & (u <= u_max)
+            & (gap < config.range_m)
+            & (jnp.abs(lateral) < config.lateral_cutoff_m)
+        )
+        x = jnp.maximum(gap - config.gap_offset_m, 0.0)
+        lat_w = jnp.maximum((jnp.exp(-(lateral**2) / w2) - lat_floor) / (1.0 - lat_floor), 0.0)
+        # The floor only keeps a padded zero-length pair finite (value and gradient).
+        alongside = jnp.clip(1.0 + gap / jnp.maximum(half_len, 1e-3), 0.0, 1.0)
+        wake = jnp.where(valid, _tapered_exp(x, config.decay_m, reach) * lat_w * alongside, 0.0)
+        signed.append(jnp.where(along > 0, wake, -wake))
+    follow, cast = _per_car_max(jnp.stack(signed), num_cars, num_shifts)
     # The leader's weight: the strongest wake it casts, to the integer power
     # n = round(L / L_leader), which turns the exponential factor exp(-x / L)
     # into about exp(-x / L_leader) (and sharpens the lateral profile).

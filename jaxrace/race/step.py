@@ -30,11 +30,15 @@ state and the shared track (road, dynamics, frenet, walls, laps) goes through
 :func:`_per_car`, whose vmap rule runs the stage once on all B * C cars
 flattened; collisions, slipstream and ranks run race-minor kernels. The Frenet
 search and the track lookups read contiguous rows of padded point tables
-(one gather per car instead of 30-40), and the trigonometry and ``mod`` use
-vectorised forms (XLA:CPU's ``sin``, ``cos`` and ``fmod`` are scalar calls of
-about 9 ns each). The maths is that of :func:`jaxrace.track.frenet.frenet_local`,
-``interp_periodic`` and ``from_frenet``; results agree with them to float32
-rounding. An unbatched call (one race) runs the same code.
+(two gathers per car instead of about 40), the walls reuse the Frenet foot
+(its normal and edge widths) instead of a second lookup, and the
+trigonometry and ``mod`` use vectorised forms (XLA:CPU's ``sin``, ``cos`` and
+``fmod`` are scalar calls of about 9 ns each). Stage outputs are computed
+once (:func:`_materialise`): XLA:CPU would otherwise repeat the Frenet and
+wall maths inside every consumer. The maths is that of
+:func:`jaxrace.track.frenet.frenet_local`, ``interp_periodic`` and
+``from_frenet``; results agree with them to float32 rounding. An unbatched
+call (one race) runs the same code.
 """
 
 from __future__ import annotations
@@ -137,7 +141,8 @@ def _mod(x, y):
     """x mod y in [0, y) for y > 0 (float32), like ``jnp.mod`` but vectorised.
 
     Equal to ``jnp.mod`` for x in [-y, 2y) (there x - k y with k in {-1, 0, 1}
-    is the same single rounding as fmod's), within an ulp of its exact
+    is the same single rounding as fmod's), except that a tiny negative x
+    whose x + y rounds to y gives 0, not y; within an ulp of the exact
     remainder beyond: y is split as y_hi + y_lo with y_hi on 12 significant
     bits, so k y_hi is exact for |k| < 2^12 (4096 laps). The two selects fix
     a quotient x / y that rounded across an integer.
@@ -221,15 +226,6 @@ def _segment_at(rows: _TrackRows, s):
 def _interp(pts, t, column):
     """Linear interpolation of a point column between the rows of :func:`_segment_at`."""
     return pts[:, 0, column] * (1.0 - t) + pts[:, 1, column] * t
-
-
-def _from_frenet(pts, t, ey):
-    """(s, ey) -> world xy (cars, 2) and centre line heading, as ``frenet.from_frenet``."""
-    c = pts[:, 0, 0:2] + t[:, None] * (pts[:, 1, 0:2] - pts[:, 0, 0:2])
-    n_t = pts[:, 0, 2:4] + t[:, None] * (pts[:, 1, 2:4] - pts[:, 0, 2:4])
-    n_hat = n_t / jnp.sqrt(n_t[:, 0] ** 2 + n_t[:, 1] ** 2)[:, None]
-    heading = pts[:, 0, 4] + t * _wrap_angle(pts[:, 1, 4] - pts[:, 0, 4])
-    return c + ey[:, None] * n_hat, _wrap_angle(heading)
 
 
 def _cross(a, b):
@@ -388,8 +384,8 @@ def _track_update(config: RaceConfig, rows: _TrackRows, veh_length, veh_width, s
     s, ey, epsi, n_hat, w_left, w_right = _materialise(_frenet(rows, stepped, state.s), rows.one)
     # walls
     if config.walls.enabled:
-        stepped, ey, wall_hit, wall_speed = _materialise(
-            _walls(config.walls, rows.one, veh_length, veh_width, stepped, ey, epsi, n_hat, w_left, w_right), rows.one)
+        stepped, ey, wall_hit, wall_speed = _walls(
+            config.walls, rows.one, veh_length, veh_width, stepped, ey, epsi, n_hat, w_left, w_right)
     else:
         wall_hit = jnp.zeros_like(state.active)
         wall_speed = jnp.zeros_like(s)
@@ -408,12 +404,24 @@ RETIRE_SPEED = 2.0  # m/s: ... and stopped
 
 
 def _rank_kernel(s, active, batched=False):
-    """Race positions for R races, (R, C) arrays; pair arrays race-minor (C, C, R)."""
-    s, active = s.T, active.T
-    c = s.shape[0]
-    j_first = (jnp.arange(c)[None, :] < jnp.arange(c)[:, None])[..., None]
-    ahead = (s[None, :] > s[:, None]) | ((s[None, :] == s[:, None]) & j_first)
-    return jnp.sum(ahead & active[None, :], axis=1).astype(jnp.int32).T
+    """Race positions for R races, (R, C) arrays.
+
+    Computed race-minor, (C, R), with the sum over the other cars unrolled:
+    a (C, C, R) reduction fused with the transpose back to (R, C) runs as a
+    scalar loop on XLA:CPU (about 5 % of the whole step at 4096 x 11).
+    """
+    c = s.shape[1]
+    s_t = s.T
+    # An inactive car is never ahead of anyone: as the other car of a pair
+    # its progress reads -inf (a finite s is never below or equal to it).
+    other = jnp.where(active, s, -jnp.inf).T
+    count = jnp.zeros(s_t.shape, jnp.int32)
+    slot = jnp.arange(c)[:, None]
+    for j in range(c):
+        s_j = other[j][None, :]
+        ahead = (s_j > s_t) | ((s_j == s_t) & (j < slot))
+        count = count + ahead.astype(jnp.int32)
+    return count.T
 
 
 _ranks_batched = batched_over_races(_rank_kernel)
