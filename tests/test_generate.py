@@ -166,3 +166,39 @@ def test_replay_writes_a_foxglove_mcap_and_pictures(reference, tmp_path, capsys)
     assert (tmp_path / "r.gif").read_bytes()[:3] == b"GIF"
     assert main(["replay", str(out), "--race", "99", "--out", str(tmp_path / "x.mcap")]) == 2
     assert "--race must be in 0..9" in capsys.readouterr().err
+
+
+def test_logged_forward_commands_equal_the_forward_controller():
+    import jax
+    import jax.numpy as jnp
+
+    from jaxrace.control.forward import (RCP_LOOKAHEADS_M, ForwardConfig, forward_commands,
+                                         make_forward_controller, raceline_reference)
+    from jaxrace.data.generate import lane_forward_commands
+    from jaxrace.race.grid import init_state, race_params
+    from jaxrace.track import builtin_track
+    from jaxrace.vehicle.params import av21
+
+    track = builtin_track("lvms")
+    params = race_params(track, av21(), 3)
+    state = init_state(params, jnp.array([10.0, 700.0, 2450.0]), jnp.array([1.0, -2.0, 3.0]),
+                       jnp.array([60.0, 80.0, 40.0]), jnp.ones(3, bool), epsi=jnp.array([0.02, -0.03, 0.01]))
+    state = state.replace(cars=state.cars.replace(vy=jnp.array([0.1, -0.2, 0.0]), r=jnp.array([0.05, 0.1, -0.02]),
+                                                  steer=jnp.array([0.01, 0.0, -0.01])))
+    offset = jnp.array([0.5, -1.0, 2.0])
+    fcfg = ForwardConfig()
+    ctrl = make_forward_controller(av21(), fcfg)
+    ref = raceline_reference(track)
+    want = jax.vmap(lambda veh, car, s, ey, epsi, off: forward_commands(
+        ctrl, fcfg, veh, track, ref, car, s, ey, epsi, RCP_LOOKAHEADS_M, off))(
+        params.vehicle, state.cars, state.s, state.ey, state.epsi, offset)
+    fn = lane_forward_commands(track)
+    got = jax.jit(fn)(params, state, offset)
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-4)
+    # Batched over races (race-minor kernel) it gives each race's own commands.
+    flip = lambda x: x[::-1] if jnp.ndim(x) >= 1 and x.shape[0] == 3 else x  # noqa: E731
+    batch = jax.tree_util.tree_map(lambda x: jnp.stack([x, flip(x)]), (params, state, offset))
+    got_b = jax.jit(jax.vmap(fn, in_axes=(jax.tree_util.tree_map(lambda _: 0, batch[0]), 0, 0)))(*batch)
+    np.testing.assert_allclose(got_b[0][0], got[0], rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(got_b[0][1], got[0][::-1], rtol=1e-6, atol=1e-7)

@@ -50,13 +50,22 @@ import numpy as np
 from jaxrace.control.forward import (
     RCP_LOOKAHEADS_M,
     ForwardConfig,
-    forward_commands,
     make_forward_controller,
     raceline_reference,
 )
 from jaxrace.data import store
 from jaxrace.data.format import CAR_FIELDS, SAMPLES_PER_CAR_HOUR
-from jaxrace.drivers.expert import expert_driver
+from jaxrace.drivers.expert import (
+    TABLE_COLUMNS,
+    expert_driver,
+    grip_budget,
+    lookup,
+    race_minor,
+    steer_at,
+    track_table,
+)
+from jaxrace.race.collision import sincos
+from jaxrace.vehicle.params import resistance_accel
 from jaxrace.errors import JaxraceError
 from jaxrace.race.grid import random_pack
 from jaxrace.race.rollout import params_axes
@@ -134,12 +143,53 @@ def _shard_races(config: GenerateConfig, track, key):
     return params, states, n, jr.split(k_drv, r)
 
 
+def lane_forward_commands(track, vehicle=None, config: ForwardConfig = ForwardConfig(),
+                          lookaheads=RCP_LOOKAHEADS_M):
+    """The forward controller on a race's cars, tracking the race line shifted by an offset.
+
+    Returns ``f(params, state, offset) -> (steer (C, len(lookaheads)), accel (C,))``:
+    :func:`jaxrace.control.forward.forward_commands` of every car (to float32
+    rounding), batched race-minor under vmap (:func:`jaxrace.drivers.expert.race_minor`)
+    with one table row per track lookup.
+    """
+    vehicle = av21() if vehicle is None else vehicle
+    ref = raceline_reference(track)
+    ctrl = make_forward_controller(vehicle, config)
+    table = track_table(track, ref, ref.v, ref.ax)
+    col = {name: k for k, name in enumerate(TABLE_COLUMNS)}
+
+    def commands(veh, cars, s, ey, epsi, offset):
+        vx = cars.vx
+        pts = lookup(table, jnp.stack([s, s + vx * config.preview_s] + [s + d for d in lookaheads]))
+        here = pts[0]
+        kappa_ref = here[..., col["kappa"]]
+        cos_e, sin_e = sincos(epsi)
+        e_psi = epsi - here[..., col["slope"]]
+        cos_p, sin_p = sincos(e_psi)
+        de_y = vx * sin_p + cars.vy * cos_p
+        de_psi = cars.r - vx * kappa_ref
+        kc = here[..., col["kc"]]
+        steer = [steer_at(ctrl, vx, cars.steer,
+                          [ey + d * sin_e - 0.5 * kc * d * d - pts[2 + k][..., col["rl"]] - offset,
+                           de_y, e_psi, de_psi], kappa_ref, kappa_ref)
+                 for k, d in enumerate(lookaheads)]
+        scale = config.speed_scale
+        v_target = pts[1][..., col["v"]] * scale
+        ax_ff = here[..., col["ax"]] * scale * scale
+        accel = ax_ff + config.speed_gain * (v_target - vx) + resistance_accel(veh, vx)
+        cos_b, sin_b = sincos(here[..., col["bank"]])
+        brake, drive = grip_budget(veh, vx, vx * cars.r, cos_b, sin_b)
+        return jnp.stack(steer, axis=-1), jnp.clip(accel, -brake, drive)
+
+    batched = race_minor(commands)
+    return lambda params, state, offset: batched(params.vehicle, state.cars, state.s, state.ey, state.epsi,
+                                                 offset)
+
+
 def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceConfig()):
     """The jitted function that simulates one shard and returns its records."""
     drv = expert_driver(track)
-    ref = raceline_reference(track)
-    fcfg = ForwardConfig()
-    fctrl = make_forward_controller(av21(), fcfg)
+    forward = lane_forward_commands(track)
 
     def one_race(params: RaceParams, state, key):
         dstate = drv.init(jr.fold_in(key, 0), params, state)
@@ -149,9 +199,7 @@ def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceC
             controls, ds = drv.act(ds, params, race, jr.fold_in(key, i + 1))
             # The forward controller on the same state, tracking the lane the
             # expert follows (the race line shifted by its tactical offset).
-            fwd = jax.vmap(lambda veh, car, s, ey, epsi, off: forward_commands(
-                fctrl, fcfg, veh, track, ref, car, s, ey, epsi, RCP_LOOKAHEADS_M, off))(
-                params.vehicle, race.cars, race.s, race.ey, race.epsi, ds.offset)
+            fwd = forward(params, race, ds.offset)
             cars = race.cars
             out = {
                 "x": cars.x, "y": cars.y, "yaw": cars.yaw, "vx": cars.vx, "vy": cars.vy, "r": cars.r,

@@ -8,11 +8,15 @@ the race line and a target speed:
 =============== ===========================================================
 FOLLOW          race line (and rejoin it smoothly after any manoeuvre)
 DRAFT           leader within ``draft_m`` ahead: sit in its wake (its offset)
-OVERTAKE_LEFT/  closing on a leader within the trigger gap: pull out to the
-OVERTAKE_RIGHT  side with more room, one car width plus clearance beside it,
-                and hold that side until 10 m clear of it
-DEFEND          an attacker closing from behind: one move toward its side,
-                then hold; re-armed only once the attack is over
+                and close up to a short draft gap, flat out
+OVERTAKE_LEFT/  the slingshot: drafting close behind with closing speed (or
+OVERTAKE_RIGHT  stuck at the draft gap, for aggressive drivers), pull out to
+                the side with more room, one car width plus clearance beside
+                the leader's line, and hold that side until 10 m clear of it;
+                a pass that stops gaining while still behind is abandoned
+DEFEND          an attacker closing in the wake: one move toward the side it
+                would pass on, before it is alongside, then hold; re-armed
+                only once the attack is over
 YIELD           being lapped (a car a lap ahead just behind): move off the
                 race line away from it and lift 2 %
 AVOID           a stopped or much slower car in the lane ahead: go round it
@@ -22,10 +26,14 @@ Priorities: AVOID > YIELD > OVERTAKE (continuing) > DEFEND > DRAFT >
 FOLLOW, and a tactic is held for at least ``hold_s`` unless AVOID or YIELD
 take over (hysteresis, so decisions don't chatter). Two constraints apply to
 every tactic: room for a car alongside (a lateral separation of a car width
-plus ``0.5 + courtesy`` m is kept from any car overlapping longitudinally),
-and a following-distance speed cap behind the nearest car in the intended
-lane (v <= v_lead + 0.6 (gap - g_min), g_min = 4 m + 0.15 s * v * (1 -
-aggression / 2)). A pass starts only when the passing lane is clear. The target offset is low-pass filtered with the driver's
+plus ``0.5 + courtesy`` m is kept from any car overlapping longitudinally, or
+about to: a car up to ``blind_spot_s`` of closing behind counts), and a
+following-distance speed cap behind the nearest car in the intended or the
+current lane, v <= v_lead + k (gap - g_min), with g_min = 4 m + 0.15 s * v *
+(1 - aggression / 2) and k = 0.6 /s in traffic, and g_min = ``draft_gap_m`` +
+``draft_gap_s`` * v * (1 - aggression / 2) behind the car being drafted or
+passed (a racing driver runs close in the slipstream). A pass starts only when the passing
+lane is clear. The target offset is low-pass filtered with the driver's
 reaction time and rate-limited to ``lateral_speed`` m/s.
 
 The skilled low-level controller tracks the race line shifted by the target
@@ -40,11 +48,24 @@ of the original experiments did), clipped to the friction ellipse.
 Personality (per car, traced arrays): aggression, courtesy, precision,
 reaction_s, speed_margin, noise (steer noise std, rad; an AR(1) process with
 a 0.3 s correlation time).
+
+Batching. The driver is written for one race with per-car arrays (C,), but
+under ``jax.vmap`` over races its step runs once on the whole batch laid out
+car-major, race-minor: per-car arrays (C, R) and pair arrays (C, C, R), so
+that XLA:CPU vectorises along the race axis instead of the 11-car axis (see
+:func:`race_minor`). Every track lookup reads one row of a table holding all
+the per-point columns the driver needs (:class:`TrackTable`), and the
+nearest-car selections are max-reductions of selects over the pair axis, not
+gathers (a sum of one-hot products becomes a slow library reduction on
+XLA:CPU). The steering noise is drawn from a per-car xorshift state carried
+in the driver state: a threefry normal draw per car and step cost as much as
+the whole tactical layer.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -54,19 +75,18 @@ from flax import struct
 
 from jaxrace.control.forward import (
     ForwardConfig,
-    error_state,
-    grip_budget,
-    lqr_steer,
     make_forward_controller,
     raceline_reference,
 )
-from jaxrace.track.frenet import interp_periodic, wrap_progress
+from jaxrace.race.collision import sincos
+from jaxrace.track.frenet import interp_periodic
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import Controls
 from jaxrace.vehicle.params import VehicleParams, av21, drive_force_limit, resistance_accel
 
 FOLLOW, DRAFT, OVERTAKE_LEFT, OVERTAKE_RIGHT, DEFEND, YIELD, AVOID = range(7)
 TACTICS = ("follow", "draft", "overtake_left", "overtake_right", "defend", "yield", "avoid")
+GRAVITY = 9.81  # m/s^2
 
 
 @struct.dataclass
@@ -74,7 +94,7 @@ class Personality:
     """Per-car personality, each leaf (C,).
 
     Attributes:
-      aggression: 0..1, eagerness to overtake (trigger gap and closing speed).
+      aggression: 0..1, eagerness to overtake (pull-out gap and closing speed).
       courtesy: 0..1, extra lateral room (m) left to a car alongside.
       precision: 0..1, scales the steering noise down.
       reaction_s: s, time constant of the target-offset filter.
@@ -122,12 +142,17 @@ class ExpertConfig:
 
     perception_m: float = 120.0
     draft_m: float = 70.0
-    overtake_gap_m: float = 14.0  # bumper gap that triggers a pass, plus 12 m * aggression
+    overtake_gap_m: float = 14.0  # bumper gap below which a pass may start, plus ...
+    overtake_gap_aggression_m: float = 12.0  # ... this times aggression
+    pass_closing_mps: float = 0.8  # closing speed a pass needs, times (1 - aggression)
     pass_clearance_m: float = 1.5  # lateral gap to the passed car
+    draft_gap_m: float = 4.0  # least bumper gap behind the car drafted or passed, plus ...
+    draft_gap_s: float = 0.15  # ... this many seconds of speed times (1 - aggression / 2)
     edge_margin_m: float = 1.2  # kept from the track edge by the target
     hold_s: float = 0.6
     defend_m: float = 30.0
     rearm_s: float = 3.0
+    blind_spot_s: float = 1.0  # s of closing speed behind that counts as alongside
     lateral_speed: float = 2.5  # m/s, most lateral speed of the target
     max_correction_accel: float | None = 15.0  # m/s^2, bound on the steering feedback
     lookahead_m: float = 6.0
@@ -151,6 +176,7 @@ class ExpertState:
       defended: bool, the one defensive move of this attack is used.
       calm: s since the last attack from behind.
       noise: rad, AR(1) steering noise state.
+      rng: uint32 xorshift state of the noise (never 0).
       personality: Personality.
     """
 
@@ -161,7 +187,145 @@ class ExpertState:
     defended: jnp.ndarray
     calm: jnp.ndarray
     noise: jnp.ndarray
+    rng: jnp.ndarray
     personality: Personality
+
+
+# ---------------------------------------------------------------------------
+# Track table and race-minor batching
+
+
+TABLE_COLUMNS = ("rl", "slope", "kappa", "v", "ax", "kc", "w_left", "w_right", "bank", "grip_v", "grip_ax")
+_COL = {name: k for k, name in enumerate(TABLE_COLUMNS)}
+
+
+class TrackTable(NamedTuple):
+    """Every per-point column a driver reads, in one table.
+
+    rows: (N, 2 F) float32; row i holds the F columns of :data:`TABLE_COLUMNS`
+      at point i followed by those at point i + 1 (mod N), so one lookup is
+      one contiguous row.
+    length: () lap length, m.
+    ds: () point spacing, m.
+    """
+
+    rows: jnp.ndarray
+    length: jnp.ndarray
+    ds: jnp.ndarray
+
+
+def track_table(track: Track, ref, grip_v, grip_ax) -> TrackTable:
+    """The table of a track, its reference path (race line) and the experts' grip profile."""
+    cols = [ref.ey, ref.slope, ref.kappa, ref.v, ref.ax, track.curvature, track.w_left, track.w_right,
+            track.bank, grip_v, grip_ax]
+    pts = jnp.stack([jnp.asarray(c, jnp.float32) for c in cols], axis=-1)
+    rows = jnp.concatenate([pts, jnp.roll(pts, -1, axis=0)], axis=-1)
+    return TrackTable(rows=rows, length=jnp.asarray(track.length, jnp.float32),
+                      ds=jnp.asarray(track.ds, jnp.float32))
+
+
+def lookup(table: TrackTable, s):
+    """All table columns linearly interpolated at progress ``s`` (any shape, any lap): (*s.shape, F).
+
+    The same values as :func:`jaxrace.track.frenet.interp_periodic` to float32 rounding.
+    """
+    n = table.rows.shape[0]
+    f = table.rows.shape[1] // 2
+    u = (s - jnp.floor(s / table.length) * table.length) / table.ds
+    fl = jnp.floor(u)
+    i = fl.astype(jnp.int32) % n
+    t = (u - fl)[..., None]
+    row = jnp.take(table.rows, i, axis=0, mode="clip")
+    return row[..., :f] * (1.0 - t) + row[..., f:] * t
+
+
+def race_minor(fn):
+    """Wraps ``fn(*trees)`` written for one race (leaves with a leading car axis C).
+
+    Called on one race it is ``fn``. Under ``jax.vmap`` over races its
+    leaves arrive as (R, C, ...); ``fn`` then runs once with leaves
+    (C, R, ...), car-major and race-minor (elementwise per-car code works
+    unchanged; pair arrays x[:, None] - x[None, :] become (C, C, R)), and the
+    outputs (C, R, ...) are moved back to (R, C, ...). XLA:CPU vectorises
+    along the minor axis, which is then the long race axis. Forward only
+    (the drivers are not differentiated).
+    """
+
+    def wrapped(*trees):
+        leaves, treedef = jax.tree.flatten(trees)
+
+        def core(*xs):
+            return fn(*jax.tree.unflatten(treedef, xs))
+
+        batched = jax.custom_batching.custom_vmap(core)
+
+        @batched.def_vmap
+        def rule(axis_size, in_batched, *xs):
+            moved = [jnp.moveaxis(x, 0, 1) if b else
+                     jnp.broadcast_to(x[:, None], (x.shape[0], axis_size) + x.shape[1:])
+                     for x, b in zip(xs, in_batched)]
+            out = core(*moved)
+            out = jax.tree.map(lambda y: jnp.moveaxis(y, 1, 0), out)
+            return out, jax.tree.map(lambda _: True, out)
+
+        return batched(*leaves)
+
+    return wrapped
+
+
+def _pair_j(shape):
+    """Car index j broadcast along a pair array's j axis: (1, C, 1, ...)."""
+    return jnp.arange(shape[1]).reshape((1, shape[1]) + (1,) * (len(shape) - 2))
+
+
+def _reduce_pick(onehot, values):
+    """Per car i, the values of the j marked by ``onehot`` (C, C, ...), 0 where none.
+
+    A max over j of a select, not a sum of products: XLA:CPU turns the
+    latter into a slow library reduction over the middle axis.
+    """
+    found = jnp.any(onehot, axis=1)
+    out = []
+    for v in values:
+        v = v if v.shape == onehot.shape else v[None, :]
+        if v.dtype == jnp.bool_:
+            out.append(jnp.any(onehot & v, axis=1))
+        else:
+            low = jnp.iinfo(v.dtype).min if jnp.issubdtype(v.dtype, jnp.integer) else -jnp.inf
+            out.append(jnp.where(found, jnp.max(jnp.where(onehot, v, low), axis=1), 0).astype(v.dtype))
+    return out
+
+
+def _nearest(mask, key, *values):
+    """For every car i, the j with the least ``key`` among ``mask`` (lowest j on ties).
+
+    ``mask``, ``key``: pair arrays (C, C, ...); ``values``: pair arrays (C, C, ...) or
+    per-car arrays (C, ...) (a property of j).
+
+    Returns:
+      (found (C, ...) bool, index (C, ...) int32 (-1 when none), the selected values
+      (C, ...), 0 when none).
+    """
+    c = mask.shape[1]
+    j = _pair_j(mask.shape)
+    k = jnp.where(mask, key, jnp.inf)
+    hit = mask & (k <= jnp.min(k, axis=1, keepdims=True))
+    first = jnp.min(jnp.where(hit, j, c), axis=1)
+    found = first < c
+    onehot = hit & (j == first[:, None])
+    return (found, jnp.where(found, first, -1).astype(jnp.int32), *_reduce_pick(onehot, values))
+
+
+def _select(index, *values):
+    """Per car i, the per-car ``values`` (C, ...) of car ``index[i]`` (0 where index is out of range)."""
+    c = values[0].shape[0]
+    onehot = _pair_j((c, c) + index.shape[1:]) == index[:, None]
+    return _reduce_pick(onehot, values)
+
+
+def _any_j(pair):
+    """any over j of a pair array (C, C, ...)."""
+    return jnp.any(pair, axis=1)
 
 
 def _grip_profile(track: Track, vehicle: VehicleParams, grip_fraction: float):
@@ -188,7 +352,8 @@ def expert_driver(track: Track, vehicle: VehicleParams | None = None, config: Ex
     """A :class:`~jaxrace.race.rollout.Driver` where every car is an expert.
 
     Args:
-      track: the track (its race line must exist).
+      track: the track (its race line must exist); the driver reads its
+        geometry from here, so it must be the track raced on.
       vehicle: parameters the controller is designed for (AV-21 defaults).
       config: static tuning.
       personality: a function ``(key, num_cars) -> Personality`` used by
@@ -199,8 +364,11 @@ def expert_driver(track: Track, vehicle: VehicleParams | None = None, config: Ex
     vehicle = av21() if vehicle is None else vehicle
     ref = raceline_reference(track)
     grip_v, grip_ax = _grip_profile(track, vehicle, config.grip_fraction)
+    table = track_table(track, ref, grip_v, grip_ax)
     fcfg = ForwardConfig(lookahead_m=config.lookahead_m, q=config.q, r=config.r)
     ctrl = make_forward_controller(vehicle, fcfg, dt=config.dt)
+    step = race_minor(lambda veh, cars, frenet, active, ds_: expert_step(
+        config, table, ctrl, veh, cars, frenet, active, ds_))
 
     def init(key, params, state) -> ExpertState:
         c = state.active.shape[0]
@@ -211,149 +379,189 @@ def expert_driver(track: Track, vehicle: VehicleParams | None = None, config: Ex
         else:
             pers = personality(key, c)
         zeros = jnp.zeros(c, jnp.float32)
-        rl = interp_periodic(params.track, params.track.raceline_ey, state.s)
+        rl = interp_periodic(track, ref.ey, state.s)
+        rng = jr.bits(jr.fold_in(key, 1), (c,), jnp.uint32) | jnp.uint32(1)
         return ExpertState(tactic=jnp.zeros(c, jnp.int32), timer=zeros, offset=state.ey - rl,
                            target_car=jnp.full(c, -1, jnp.int32), defended=jnp.zeros(c, bool),
-                           calm=jnp.full(c, 10.0, jnp.float32), noise=zeros, personality=pers)
+                           calm=jnp.full(c, 10.0, jnp.float32), noise=zeros, rng=rng, personality=pers)
 
     def act(ds_: ExpertState, params, state, key):
-        targets, new_ds = tactical_layer(config, params, state, ds_, ref)
-        offset, v_target = targets
-        k_noise = key
-        steer, accel = skilled_control(config, ctrl, params, state, ref, (grip_v, grip_ax), offset, v_target,
-                                       new_ds.personality)
-        white = jr.normal(k_noise, steer.shape)
-        a = jnp.exp(-config.dt / 0.3)
-        noise = a * ds_.noise + jnp.sqrt(1 - a * a) * white * new_ds.personality.noise * (
-            1.5 - new_ds.personality.precision)
-        return Controls(steer=steer + noise, accel=accel), new_ds.replace(noise=noise)
+        # The steering noise comes from each car's xorshift state, not from
+        # ``key``: a counter-based normal draw per car and step costs as much
+        # as the whole tactical layer.
+        del key
+        steer, accel, new_ds = step(params.vehicle, state.cars, (state.s, state.ey, state.epsi), state.active,
+                                    ds_)
+        return Controls(steer=steer, accel=accel), new_ds
 
     return Driver(init, act, tactic=lambda ds_: ds_.tactic)
 
 
-def _speeds(state):
-    return state.cars.vx
+# ---------------------------------------------------------------------------
+# One step of every expert of a race (car-major arrays (C, ...), see race_minor)
 
 
-def tactical_layer(config: ExpertConfig, params, state, ds_: ExpertState, ref):
-    """Chooses each car's tactic, target offset from the race line (m) and target speed cap (m/s)."""
-    track: Track = params.track
-    veh = params.vehicle
+def _white_noise(rng):
+    """Next xorshift32 state and a zero-mean, unit-variance draw from it (C, ...).
+
+    The draw is the sum of the state's two 16-bit halves as uniforms,
+    (u1 + u2 - 1) sqrt(6): triangular, not Gaussian, which is all a small
+    steering noise needs.
+    """
+    rng = rng ^ (rng << 13)
+    rng = rng ^ (rng >> 17)
+    rng = rng ^ (rng << 5)
+    u1 = (rng & jnp.uint32(0xFFFF)).astype(jnp.float32) * (1.0 / 65536.0)
+    u2 = (rng >> 16).astype(jnp.float32) * (1.0 / 65536.0)
+    return rng, (u1 + u2 - 1.0 + 1.0 / 65536.0) * float(np.sqrt(6.0))
+
+
+def expert_step(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleParams, cars, frenet, active,
+                ds_: ExpertState):
+    """Tactics, then skilled control; returns (steer (C,), accel (C,), new ExpertState)."""
+    s, ey, epsi = frenet
+    here = lookup(table, s)
+    (offset_ahead, v_cap), new_ds = tactical_layer(config, table, veh, s, ey, epsi, cars.vx, active, here, ds_)
+    steer, accel = skilled_control(config, table, ctrl, veh, cars, s, ey, epsi, here, offset_ahead, v_cap,
+                                   new_ds.personality.speed_margin)
+    pers = new_ds.personality
+    rng, white = _white_noise(ds_.rng)
+    a = float(np.exp(-config.dt / 0.3))
+    noise = a * ds_.noise + float(np.sqrt(1 - a * a)) * white * pers.noise * (1.5 - pers.precision)
+    return steer + noise, accel, new_ds.replace(noise=noise, rng=rng)
+
+
+def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, s, ey, epsi, v, active, here,
+                   ds_: ExpertState):
+    """Chooses each car's tactic, target offset from the race line (m) and target speed cap (m/s).
+
+    Args:
+      config, table: static tuning and the track table.
+      veh: VehicleParams with a leading car axis.
+      s, ey, epsi, v, active: per-car progress, lateral offset, heading error, speed and
+        mask (C, ...).
+      here: :func:`lookup` at s, (C, ..., F).
+      ds_: ExpertState.
+
+    Returns:
+      ((offset previewed at the look-ahead point, speed cap), new ExpertState).
+    """
     pers = ds_.personality
-    c = state.active.shape[0]
-    s, ey, v = state.s, state.ey, _speeds(state)
-    length = track.length
-    idx = jnp.arange(c)
-    eye = idx[:, None] == idx[None, :]
-    valid = state.active[:, None] & state.active[None, :] & ~eye
-    gap = wrap_progress(s[None, :] - s[:, None], length)  # (i, j): > 0 when j is ahead of i
-    dey = ey[None, :] - ey[:, None]
-    car_len = veh.length[:, None]
+    c = s.shape[0]
+    col = lambda a, name: a[..., _COL[name]]  # noqa: E731
+    length = table.length
+    idx = jnp.arange(c).reshape((c,) + (1,) * (s.ndim - 1))
+    pi = lambda x: x[:, None]  # noqa: E731  the perceiving car i
+    pj = lambda x: x[None, :]  # noqa: E731  the perceived car j
+    eye = pi(idx) == pj(idx)
+    valid = pi(active) & pj(active) & ~eye
+    raw = pj(s) - pi(s)
+    gap = raw - jnp.floor(raw / length + 0.5) * length  # (i, j): > 0 when j is ahead of i
+    dey = pj(ey) - pi(ey)
+    dv = pj(v) - pi(v)
     width = veh.width
-    sep = width[:, None] + 1.0 + pers.courtesy[:, None]  # room left to a car alongside
-    rl_here = interp_periodic(track, track.raceline_ey, s)
-    w_left = interp_periodic(track, track.w_left, s)
-    w_right = interp_periodic(track, track.w_right, s)
-    lapping = valid & ((s[None, :] - s[:, None]) > 0.5 * length)  # j is a lap or more ahead of i
-    lapped = valid & ((s[:, None] - s[None, :]) > 0.5 * length)  # i is a lap or more ahead of j
+    car_len = veh.length
+    sep = width + 1.0 + pers.courtesy  # room left to a car alongside
+    rl_here, w_left, w_right = col(here, "rl"), col(here, "w_left"), col(here, "w_right")
+    off = ey - rl_here  # every car's offset from the race line
+    lapping = valid & (raw > 0.5 * length)  # j is a lap or more ahead of i
+    lapped = valid & (raw < -0.5 * length)  # i is a lap or more ahead of j
     same_lap = valid & ~lapping & ~lapped
     inf = jnp.float32(1e9)
+    edge_l = w_left - 0.5 * width - config.edge_margin_m  # most ey of a car's centre, each car at its s
+    edge_r = w_right - 0.5 * width - config.edge_margin_m
 
     # --- the nearest car ahead on the same lap (leader) ---
     ahead = same_lap & (gap > 0.0) & (gap < config.perception_m)
-    lead_gap = jnp.where(ahead, gap, inf)
-    lead = jnp.argmin(lead_gap, axis=1)
-    has_lead = jnp.any(ahead, axis=1)
-    gap_lead = jnp.take_along_axis(lead_gap, lead[:, None], 1)[:, 0] - veh.length  # bumper gap
-    v_lead = v[lead]
-    ey_lead = ey[lead]
-    closing = v - v_lead
+    has_lead, lead, gap_l, dv_l, ey_l, off_l, el_l, er_l = _nearest(ahead, gap, gap, dv, ey, off, edge_l, edge_r)
+    bg_lead = gap_l - car_len  # bumper gap
+    closing = -dv_l
 
     # --- stopped or much slower car in my lane ahead (any lap) ---
-    slow = valid & (gap > 0) & (gap < config.perception_m) & ((v[None, :] < 0.6 * v[:, None])
-                                                              | (v[None, :] < 15.0))
-    in_lane = jnp.abs(dey) < (width[:, None] + 1.0)
-    obstacle = slow & in_lane
-    obs_gap = jnp.where(obstacle, gap, inf)
-    obs = jnp.argmin(obs_gap, axis=1)
-    has_obs = jnp.any(obstacle, axis=1)
+    slow = valid & (gap > 0) & (gap < config.perception_m) & ((pj(v) < 0.6 * pi(v)) | (pj(v) < 15.0))
+    obstacle = slow & (jnp.abs(dey) < pi(width) + 1.0)
+    has_obs, obs, gap_o, ey_o, el_o, er_o = _nearest(obstacle, gap, gap, ey, edge_l, edge_r)
 
     # --- being lapped: a car a lap ahead close behind ---
     lapper = lapping & (gap < 0) & (gap > -60.0)
-    lap_gap = jnp.where(lapper, -gap, inf)
-    lapper_idx = jnp.argmin(lap_gap, axis=1)
-    has_lapper = jnp.any(lapper, axis=1)
+    has_lapper, lapper_idx, ey_lapper = _nearest(lapper, -gap, ey)
 
     # --- attackers from behind on the same lap ---
-    attack = same_lap & (gap < -car_len) & (gap > -config.defend_m) & ((v[None, :] - v[:, None]) > 0.5)
-    att_gap = jnp.where(attack, -gap, inf)
-    attacker = jnp.argmin(att_gap, axis=1)
-    has_attacker = jnp.any(attack, axis=1)
+    attack = same_lap & (gap < -pi(car_len)) & (gap > -config.defend_m) & (dv > 0.5)
+    has_attacker, attacker, gap_a, dey_a = _nearest(attack, -gap, gap, dey)
 
-    def room(side, ey_ref, s_ref):
-        """Lateral room beside a car at (s_ref, ey_ref) on the left (+1) or right (-1)."""
-        wl = interp_periodic(track, track.w_left, s_ref)
-        wr = interp_periodic(track, track.w_right, s_ref)
-        edge = jnp.where(side > 0, wl, wr) - 0.5 * width - config.edge_margin_m
-        return edge - (side * ey_ref + width + config.pass_clearance_m)
+    def room(side, ey_ref, el, er):
+        """Lateral room beside a car at ey_ref (edges el, er there) on the left (+1) or right (-1)."""
+        return jnp.where(side > 0, el, er) - (side * ey_ref + width + config.pass_clearance_m)
 
     # Candidate offsets from the race line for each tactic. A car's "lane" is
     # its offset from the race line, so a passing car runs parallel to the
     # passed car's path; the room to pass is the least of now and 1.5 s on.
-    follow_off = jnp.zeros(c)
-    s_lead = s[lead]
-    lead_off = ey_lead - interp_periodic(track, track.raceline_ey, s_lead)
-    draft_off = lead_off
-    s_fut = s_lead + 1.5 * v_lead
-    ey_lead_fut = interp_periodic(track, track.raceline_ey, s_fut) + lead_off
-    room_l = jnp.minimum(room(1.0, ey_lead, s_lead), room(1.0, ey_lead_fut, s_fut))
-    room_r = jnp.minimum(room(-1.0, ey_lead, s_lead), room(-1.0, ey_lead_fut, s_fut))
+    s_fut = s + gap_l + 1.5 * (v + dv_l)
+    fut = lookup(table, s_fut)
+    ey_l_fut = col(fut, "rl") + off_l
+    el_fut = col(fut, "w_left") - 0.5 * width - config.edge_margin_m
+    er_fut = col(fut, "w_right") - 0.5 * width - config.edge_margin_m
+    room_l = jnp.minimum(room(1.0, ey_l, el_l, er_l), room(1.0, ey_l_fut, el_fut, er_fut))
+    room_r = jnp.minimum(room(-1.0, ey_l, el_l, er_l), room(-1.0, ey_l_fut, el_fut, er_fut))
     pass_side = jnp.where(room_l >= room_r, 1.0, -1.0)
     pass_room = jnp.maximum(room_l, room_r)
-    pass_off = lead_off + pass_side * (width + config.pass_clearance_m)
+    pass_off = off_l + pass_side * (width + config.pass_clearance_m)
 
-    obs_ey = ey[obs]
-    o_room_l = room(1.0, obs_ey, s[obs])
-    o_room_r = room(-1.0, obs_ey, s[obs])
+    o_room_l = room(1.0, ey_o, el_o, er_o)
+    o_room_r = room(-1.0, ey_o, el_o, er_o)
     avoid_side = jnp.where(o_room_l >= o_room_r, 1.0, -1.0)
-    avoid_off = obs_ey + avoid_side * (width + 1.5) - rl_here
+    avoid_off = ey_o + avoid_side * (width + 1.5) - rl_here
 
-    lapper_ey = ey[lapper_idx]
-    yield_side = jnp.where(lapper_ey > rl_here, -1.0, 1.0)
+    yield_side = jnp.where(ey_lapper > rl_here, -1.0, 1.0)
     yield_off = yield_side * 3.0
 
-    att_ey = ey[attacker]
-    defend_off = jnp.clip(att_ey - ey, -2.5, 2.5) + ey - rl_here
+    # One defensive move toward the side the attacker would pass on (the
+    # side it already leans to, else the side with more room), by its lean
+    # but at least 1 m and at most 2 m.
+    lean = jnp.where(jnp.abs(dey_a) > 0.3, jnp.sign(dey_a), jnp.where(edge_l - ey >= edge_r + ey, 1.0, -1.0))
+    defend_off = off + lean * jnp.clip(jnp.abs(dey_a), 1.0, 2.0)
 
     # --- decisions ---
-    # The passing lane must be clear: no other car beside or up to 30 m
-    # ahead within a car width plus a metre of the lane (at my position).
+    # The passing lane must be clear: no other car beside, about to be beside
+    # (closing from behind) or up to 30 m ahead within a car width plus a
+    # metre of the lane (at my position).
     pass_ey = rl_here + pass_off
-    other = valid & (idx[None, :] != lead[:, None])
-    in_pass_lane = other & (gap > -car_len - 2.0) & (gap < 30.0) & (
-        jnp.abs(ey[None, :] - pass_ey[:, None]) < width[:, None] + 1.0)
-    lane_clear = ~jnp.any(in_pass_lane, axis=1)
-    trigger = config.overtake_gap_m + 12.0 * pers.aggression
-    want_pass = (has_lead & (gap_lead < trigger) & (closing > 0.8 * (1.0 - pers.aggression) - 0.3)
+    near_behind = -(pi(car_len) + 2.0 + config.blind_spot_s * jnp.maximum(dv, 0.0))
+    other = valid & (pj(idx) != pi(lead))
+    in_pass_lane = other & (gap > near_behind) & (gap < 30.0) & (jnp.abs(pj(ey) - pi(pass_ey)) < pi(width) + 1.0)
+    lane_clear = ~_any_j(in_pass_lane)
+    trigger = config.overtake_gap_m + config.overtake_gap_aggression_m * pers.aggression
+    g_draft = config.draft_gap_m + config.draft_gap_s * v * (1.0 - 0.5 * pers.aggression)
+    # The slingshot: close behind in the wake and closing, or (aggressive
+    # drivers) stuck at the draft gap.
+    fast_enough = (closing > config.pass_closing_mps * (1.0 - pers.aggression)) | (
+        (pers.aggression > 0.6) & (bg_lead < g_draft + 1.5) & (ds_.tactic == DRAFT) & (ds_.timer > 2.0))
+    want_pass = (has_lead & (bg_lead < trigger) & (bg_lead > 0.0) & fast_enough & (v > 30.0)
                  & (pass_room > 0) & lane_clear)
-    want_draft = has_lead & (gap_lead < config.draft_m)
+    want_draft = has_lead & (bg_lead < config.draft_m)
     passing_now = (ds_.tactic == OVERTAKE_LEFT) | (ds_.tactic == OVERTAKE_RIGHT)
     passed = ds_.target_car
-    passed_c = jnp.clip(passed, 0, c - 1)
-    rel_passed = jnp.take_along_axis(gap, passed_c[:, None], 1)[:, 0]
+    s_p, v_p, ey_p, off_p, el_p, er_p, passed_active = _select(passed, s, v, ey, off, edge_l, edge_r, active)
+    rel_p = s_p - s
+    rel_p = rel_p - jnp.floor(rel_p / length + 0.5) * length
+    dv_p = v_p - v
     side_now = jnp.where(ds_.tactic == OVERTAKE_LEFT, 1.0, -1.0)
-    room_now = room(side_now, ey[passed_c], s[passed_c])
-    # A pass goes on while the passed car is near and the chosen side still
-    # has room (the race line can close it, e.g. at a turn's apex); otherwise
-    # it is abandoned and the car drops back into line.
-    keep_pass = passing_now & (passed >= 0) & (rel_passed > -10.0 - veh.length) & (rel_passed < 40.0) & (
-        state.active[passed_c]) & (room_now > -1.5)
+    room_now = room(side_now, ey_p, el_p, er_p)
+    # A pass goes on while the passed car is near, the chosen side still has
+    # room (the race line can close it, e.g. at a turn's apex) and it is still
+    # gaining; otherwise it is abandoned and the car drops back into line.
+    stalled = (rel_p > car_len) & (dv_p > 0.3) & (ds_.timer > 1.0)
+    keep_pass = (passing_now & (passed >= 0) & passed_active & (rel_p > -10.0 - car_len) & (rel_p < 40.0)
+                 & (room_now > -1.5) & ~stalled)
     calm = jnp.where(has_attacker, 0.0, ds_.calm + config.dt)
     defended = ds_.defended & (calm < config.rearm_s)
-    want_defend = has_attacker & ~defended & ~has_lead
+    # Defend only before the attacker is alongside, and not while racing a car ahead.
+    uncommitted = (gap_a < -(car_len + 3.0)) & (jnp.abs(dey_a) < width)
+    want_defend = has_attacker & ~defended & uncommitted & ~(has_lead & (bg_lead < 30.0))
 
     held = ds_.timer < config.hold_s
-    tactic = jnp.full(c, FOLLOW, jnp.int32)
+    tactic = jnp.full(s.shape, FOLLOW, jnp.int32)
     tactic = jnp.where(want_draft, DRAFT, tactic)
     tactic = jnp.where(want_defend | ((ds_.tactic == DEFEND) & has_attacker), DEFEND, tactic)
     new_pass = jnp.where(pass_side > 0, OVERTAKE_LEFT, OVERTAKE_RIGHT)
@@ -363,35 +571,31 @@ def tactical_layer(config: ExpertConfig, params, state, ds_: ExpertState, ref):
     tactic = jnp.where(held & (ds_.tactic != FOLLOW) & (tactic != FOLLOW) & ~keep_pass
                        & ((ds_.tactic == DRAFT) | (ds_.tactic == DEFEND)), ds_.tactic, tactic)
     tactic = jnp.where(has_lapper, YIELD, tactic)
-    tactic = jnp.where(has_obs & (obs_gap.min(axis=1) < 3.0 * v + 20.0), AVOID, tactic)
+    tactic = jnp.where(has_obs & (gap_o < 3.0 * v + 20.0), AVOID, tactic)
+    overtaking = (tactic == OVERTAKE_LEFT) | (tactic == OVERTAKE_RIGHT)
 
     target_car = jnp.select(
-        [tactic == AVOID, tactic == YIELD, (tactic == OVERTAKE_LEFT) | (tactic == OVERTAKE_RIGHT),
-         tactic == DEFEND, tactic == DRAFT],
+        [tactic == AVOID, tactic == YIELD, overtaking, tactic == DEFEND, tactic == DRAFT],
         [obs, lapper_idx, jnp.where(keep_pass, passed, lead), attacker, lead], -1).astype(jnp.int32)
-    passed_off = ey[passed_c] - interp_periodic(track, track.raceline_ey, s[passed_c])
-    keep_side_off = jnp.where(keep_pass,
-                              passed_off + jnp.where(ds_.tactic == OVERTAKE_LEFT, 1.0, -1.0)
-                              * (width + config.pass_clearance_m), pass_off)
+    keep_side_off = jnp.where(keep_pass, off_p + side_now * (width + config.pass_clearance_m), pass_off)
     defend_hold = jnp.where(ds_.tactic == DEFEND, ds_.offset, defend_off)
     target_off = jnp.select(
-        [tactic == AVOID, tactic == YIELD, (tactic == OVERTAKE_LEFT) | (tactic == OVERTAKE_RIGHT),
-         tactic == DEFEND, tactic == DRAFT],
-        [avoid_off, yield_off, keep_side_off, defend_hold, draft_off], follow_off)
+        [tactic == AVOID, tactic == YIELD, overtaking, tactic == DEFEND, tactic == DRAFT],
+        [avoid_off, yield_off, keep_side_off, defend_hold, off_l], jnp.zeros_like(s))
     defended = defended | (tactic == DEFEND)
 
     # --- room for cars alongside: push the target away from any overlapping car ---
-    alongside = valid & (jnp.abs(gap) < car_len + 1.0)
+    # (or one about to overlap: closing from behind within blind_spot_s)
+    alongside = valid & (gap < pi(car_len) + 1.0) & (gap > near_behind)
     target_ey = rl_here + target_off
-    too_close = alongside & (jnp.abs(ey[None, :] - target_ey[:, None]) < sep)
-    away = jnp.where(ey[None, :] > ey[:, None], -1.0, 1.0)  # move away from j
-    pushed = ey[None, :] + away * sep
+    too_close = alongside & (jnp.abs(pj(ey) - pi(target_ey)) < pi(sep))
+    away = jnp.where(pj(ey) > pi(ey), -1.0, 1.0)  # move away from j
+    correction = jnp.where(too_close, pj(ey) + away * pi(sep) - pi(target_ey), 0.0)
     # the most constraining push (largest correction) wins
-    correction = jnp.where(too_close, pushed - target_ey[:, None], 0.0)
-    corr = jnp.take_along_axis(correction, jnp.argmax(jnp.abs(correction), axis=1)[:, None], 1)[:, 0]
+    big = jnp.abs(correction) >= jnp.max(jnp.abs(correction), axis=1, keepdims=True)
+    corr = jnp.max(jnp.where(big, correction, -inf), axis=1)
     target_ey = target_ey + corr
-    lo = -(w_right - 0.5 * width - config.edge_margin_m)
-    hi = w_left - 0.5 * width - config.edge_margin_m
+    lo, hi = -edge_r, edge_l
     target_ey = jnp.clip(target_ey, lo, hi)
     target_off = target_ey - rl_here
 
@@ -406,70 +610,113 @@ def tactical_layer(config: ExpertConfig, params, state, ds_: ExpertState, ref):
     offset_ahead = offset + jnp.clip(target_off - offset, -reach, reach)
 
     # --- speed: following distance behind the nearest car in my lane ---
-    lane = ((jnp.abs(ey[None, :] - target_ey[:, None]) < width[:, None] + 0.8)
-            | (jnp.abs(dey) < width[:, None] + 0.8))
+    lane = ((jnp.abs(pj(ey) - pi(target_ey)) < pi(width) + 0.8) | (jnp.abs(dey) < pi(width) + 0.8))
     block = valid & (gap > 0) & (gap < config.perception_m) & lane
-    block_gap = jnp.where(block, gap, inf)
-    blocker = jnp.argmin(block_gap, axis=1)
-    has_block = jnp.any(block, axis=1)
-    b_gap = jnp.take_along_axis(block_gap, blocker[:, None], 1)[:, 0] - veh.length
-    g_min = 4.0 + 0.15 * v * (1.0 - 0.5 * pers.aggression)
-    v_cap = jnp.where(has_block, v[blocker] + 0.6 * (b_gap - g_min), inf)
-    v_cap = jnp.where(tactic == YIELD, 0.98 * v, v_cap)
+    has_block, blocker, b_gap, b_dv = _nearest(block, gap, gap, dv)
+    b_gap = b_gap - car_len
+    # Nose to tail behind the car being drafted or passed; traffic distance otherwise.
+    racing = ((tactic == DRAFT) | overtaking) & (blocker == target_car)
+    g_min = jnp.where(racing, g_draft, 4.0 + 0.15 * v * (1.0 - 0.5 * pers.aggression))
+    v_cap = jnp.where(has_block, v + b_dv + 0.6 * (b_gap - g_min), inf)
+    v_cap = jnp.where(tactic == YIELD, jnp.minimum(v_cap, 0.98 * v), v_cap)
     # A spun car (slow and turned across the track) stops where it is
     # instead of flailing back into traffic; the others avoid it.
-    spun = (v < 15.0) & (jnp.abs(state.epsi) > 0.6)
-    v_cap = jnp.where(spun, 0.0, v_cap)
+    v_cap = jnp.where((v < 15.0) & (jnp.abs(epsi) > 0.6), 0.0, v_cap)
     timer = jnp.where(tactic == ds_.tactic, ds_.timer + config.dt, 0.0)
     new_ds = ds_.replace(tactic=tactic, timer=timer, offset=offset, target_car=target_car, defended=defended,
                          calm=calm)
     return (offset_ahead, v_cap), new_ds
 
 
-def skilled_control(config: ExpertConfig, ctrl, params, state, ref, grip, offset, v_cap, pers):
-    """The experts' low-level controller; returns (steer, accel) for every car (C,).
+def steer_at(ctrl, vx, steer, x, kappa, kappa_tyre, max_correction_accel=None):
+    """:func:`jaxrace.control.forward.lqr_steer` on arrays of cars (any shape; x a list of 4 arrays)."""
+    sched = ctrl.schedule
+    speeds, gains = sched.speeds, sched.gains
+    # Linear between grid speeds, clamped at the ends (gain_at with a compare-all search).
+    num = speeds.shape[0]
+    idx = jnp.clip(jnp.sum(vx[..., None] >= speeds, axis=-1) - 1, 0, num - 2)
+    s0 = jnp.take(speeds, idx)
+    s1 = jnp.take(speeds, idx + 1)
+    w = jnp.clip((vx - s0) / (s1 - s0), 0.0, 1.0)
+    g0 = jnp.take(gains, idx, axis=0)
+    g1 = jnp.take(gains, idx + 1, axis=0)
+    k = [(1.0 - w) * g0[..., m] + w * g1[..., m] for m in range(gains.shape[-1])]
+    vx2 = vx * vx
+    delta_ss = sched.wheelbase * kappa + sched.understeer_gradient * vx2 * kappa_tyre
+    epsi_ss = -sched.lr * kappa + sched.epsi_ss_gradient * vx2 * kappa_tyre
+    u = delta_ss - (k[0] * x[0] + k[1] * x[1] + k[2] * x[2] + k[3] * x[3]) + k[2] * epsi_ss
+    if len(k) == 5:
+        u = u - k[4] * (steer - delta_ss)
+    if max_correction_accel is not None:
+        limit = ((sched.wheelbase + sched.understeer_gradient * vx2) * max_correction_accel
+                 / jnp.maximum(vx2, 25.0))
+        u = delta_ss + jnp.clip(u - delta_ss, -limit, limit)
+    return u
 
-    ``grip`` is the (speed, acceleration) profile the speed loop tracks.
+
+def grip_budget(vehicle: VehicleParams, vx, ay, cos_bank, sin_bank, usage=0.95):
+    """:func:`jaxrace.control.forward.grip_budget` with the bank given by its cosine and sine."""
+    q = 0.5 * vehicle.rho * vx * vx
+    down = q * jnp.minimum(vehicle.cl_a_front * vehicle.wheelbase / vehicle.lr,
+                           vehicle.cl_a_rear * vehicle.wheelbase / vehicle.lf)
+    g_road = GRAVITY * cos_bank + ay * sin_bank
+    g_eff = jnp.maximum(g_road + down / vehicle.mass, 0.1)
+    ay_tyre = ay * cos_bank - GRAVITY * sin_bank
+    mu_y = vehicle.mu * jnp.minimum(vehicle.d_f, vehicle.d_r)
+    ay_max = usage * mu_y * g_eff
+    frac = jnp.clip(jnp.abs(ay_tyre) / ay_max, 0.0, 1.0)
+    ellipse = usage * vehicle.mu * vehicle.d_x * g_eff * jnp.sqrt(jnp.maximum(1.0 - frac * frac, 0.0))
+    down_f = q * vehicle.cl_a_front
+    front = (g_road * vehicle.lr + down_f * vehicle.wheelbase / vehicle.mass
+             - jnp.abs(ay_tyre) * vehicle.lr / (usage * mu_y)) / vehicle.cog_height
+    return ellipse, jnp.clip(front, 0.0, ellipse)
+
+
+def skilled_control(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleParams, cars, s, ey, epsi, here,
+                    offset, v_cap, margin):
+    """The experts' low-level controller; returns (steer, accel) for every car (C, ...).
+
+    Tracks the race line shifted by ``offset`` (m, kept inside the track)
+    and the grip profile capped at ``v_cap`` (m/s) and scaled by ``1 +
+    margin``.
     """
-    track: Track = params.track
-    grip_v, grip_ax = grip
+    col = lambda a, name: a[..., _COL[name]]  # noqa: E731
+    vx = cars.vx
+    d = config.lookahead_m
+    half = 0.5 * veh.width + config.edge_margin_m
+    s_pre = s + vx * (veh.steer_tau + 0.02)  # one steering lag ahead
+    la, pre, prof = (lookup(table, x) for x in (s + d, s_pre, s + vx * 0.1))
 
-    def one(veh, car, s, ey, epsi, off, cap, margin):
-        # Keep the shifted path inside the track at the look-ahead point too.
-        half = 0.5 * veh.width + config.edge_margin_m
+    def path_ey(at):  # the followed path: race line + offset, kept inside the track
+        return jnp.clip(col(at, "rl") + offset, -(col(at, "w_right") - half), col(at, "w_left") - half)
 
-        def path_ey(s_at):  # the followed path: race line + offset, kept inside the track
-            rl = interp_periodic(track, ref.ey, s_at)
-            return rl, jnp.clip(rl + off, -(interp_periodic(track, track.w_right, s_at) - half),
-                                interp_periodic(track, track.w_left, s_at) - half)
-
-        d = config.lookahead_m
-        rl_la, ey_la = path_ey(s + d)
-        _, ey_here = path_ey(s)
-        # Heading of the followed path (the chord to the look-ahead point):
-        # where the offset or the edge clip bends it, it is not the race line's.
-        slope = jnp.arctan((ey_la - ey_here) / d)
-        x, _ = error_state(track, ref, car, s, ey, epsi, d, ey_la - rl_la, slope=slope)
-        vx = car.vx
-        s_pre = s + vx * (veh.steer_tau + 0.02)  # one steering lag ahead
-        kappa_pre = interp_periodic(track, ref.kappa, s_pre)
-        bank = interp_periodic(track, track.bank, s_pre)
-        # Tyre demand corrected for the bank: a_t = v^2 kappa - g sin(bank).
-        kappa_tyre = kappa_pre - 9.81 * jnp.sin(bank) / jnp.maximum(vx * vx, 1.0)
-        steer = lqr_steer(ctrl, car, x, kappa_pre, kappa_tyre, config.max_correction_accel)
-        scale = 1.0 + margin
-        v_prof = interp_periodic(track, grip_v, s + vx * 0.1) * scale
-        v_t = jnp.minimum(v_prof, cap)
-        # Feed-forward of the profile's acceleration while on the profile.
-        # (braking only: the grip profile ignores the engine, so its
-        # acceleration phases are not ones the car can follow).
-        ax_ff = jnp.where(v_prof <= cap, jnp.minimum(interp_periodic(track, grip_ax, s), 0.0) * scale * scale, 0.0)
-        accel = ax_ff + config.speed_gain * (v_t - vx) + resistance_accel(veh, vx)
-        brake, drive = grip_budget(veh, vx, vx * car.r, interp_periodic(track, track.bank, s),
-                                   config.grip_usage)
-        # Flat out means what the engine can give, not more.
-        drive = jnp.minimum(drive, drive_force_limit(veh, vx) / veh.mass)
-        return steer, jnp.clip(accel, -brake, drive)
-
-    return jax.vmap(one)(params.vehicle, state.cars, state.s, state.ey, state.epsi, offset, v_cap,
-                         pers.speed_margin)
+    ey_la, ey_here = path_ey(la), path_ey(here)
+    # Heading of the followed path (the chord to the look-ahead point):
+    # where the offset or the edge clip bends it, it is not the race line's.
+    slope = jnp.arctan((ey_la - ey_here) / d)
+    cos_e, sin_e = sincos(epsi)
+    e_psi = epsi - slope
+    cos_p, sin_p = sincos(e_psi)
+    kappa_ref = col(here, "kappa")
+    x = [ey + d * sin_e - 0.5 * col(here, "kc") * d * d - ey_la,
+         vx * sin_p + cars.vy * cos_p,
+         e_psi,
+         cars.r - vx * kappa_ref]
+    kappa_pre = col(pre, "kappa")
+    cos_b, sin_b = sincos(col(pre, "bank"))
+    # Tyre demand corrected for the bank: a_t = v^2 kappa - g sin(bank).
+    kappa_tyre = kappa_pre - GRAVITY * sin_b / jnp.maximum(vx * vx, 1.0)
+    steer = steer_at(ctrl, vx, cars.steer, x, kappa_pre, kappa_tyre, config.max_correction_accel)
+    scale = 1.0 + margin
+    v_prof = col(prof, "grip_v") * scale
+    v_t = jnp.minimum(v_prof, v_cap)
+    # Feed-forward of the profile's acceleration while on the profile.
+    # (braking only: the grip profile ignores the engine, so its
+    # acceleration phases are not ones the car can follow).
+    ax_ff = jnp.where(v_prof <= v_cap, jnp.minimum(col(here, "grip_ax"), 0.0) * scale * scale, 0.0)
+    accel = ax_ff + config.speed_gain * (v_t - vx) + resistance_accel(veh, vx)
+    cos_h, sin_h = sincos(col(here, "bank"))
+    brake, drive = grip_budget(veh, vx, vx * cars.r, cos_h, sin_h, config.grip_usage)
+    # Flat out means what the engine can give, not more.
+    drive = jnp.minimum(drive, drive_force_limit(veh, vx) / veh.mass)
+    return steer, jnp.clip(accel, -brake, drive)
