@@ -38,7 +38,20 @@ def _raceline_state(track, params, s, speed, offset=None):
     return init_state(params, s, ey, jnp.asarray(speed, jnp.float32), jnp.ones(s.shape, bool))
 
 
-@pytest.mark.parametrize("name", names())
+# drivers built from trained weights: their contracts run in tests/test_rcp.py and tests/test_learned_driver.py
+NEEDS_WEIGHTS = {"rcp": "checkpoint", "learned": "planner"}
+
+
+@pytest.mark.parametrize("name", sorted(NEEDS_WEIGHTS))
+def test_learned_drivers_ask_for_their_weights(name):
+    from jaxrace.errors import JaxraceError
+
+    assert name in names()
+    with pytest.raises(JaxraceError, match=NEEDS_WEIGHTS[name]):
+        make_driver(name, _track())
+
+
+@pytest.mark.parametrize("name", [n for n in names() if n not in NEEDS_WEIGHTS])
 def test_every_registered_driver_keeps_the_contract(name):
     track = _track()
     params = race_params(track, av21(), 3)

@@ -59,7 +59,23 @@ def _forward_centerline(track, vehicle=None, **options):
     return forward_driver(track, vehicle, reference="centerline", **options)
 
 
+def _rcp(track, vehicle=None, **options):
+    from jaxrace.drivers.rcp import rcp_driver
+
+    return rcp_driver(track, vehicle, **options)
+
+
+def _learned(track, vehicle=None, **options):
+    from jaxrace.drivers.learned import learned_from_options
+
+    return learned_from_options(track, vehicle, **options)
+
+
 register("expert", _expert, "expert heuristic drivers with random personalities (tactics + skilled control)")
 register("builtin_ai", _builtin_ai, "expert drivers with the fixed 'built-in AI' personality")
 register("forward", _forward, "the LQR forward controller alone on the race line")
 register("forward_centerline", _forward_centerline, "the LQR forward controller alone on the centre line")
+# learned drivers: their modules import lazily (and re-register the same factories when imported)
+register("rcp", _rcp, "forward controller + learned residual (needs checkpoint=<policy folder>)")
+register("learned", _learned, "a trajectory planner (planner=<folder>|'constant_velocity') tracked by the forward "
+         "controller (+ rcp=<policy folder>), plan_every_steps / plan_hz")
