@@ -1,0 +1,156 @@
+"""Open-loop trajectory metrics of any :class:`~jaxrace.models.planner.Planner`.
+
+For every horizon h (H_h future points of the feature configuration), over
+the evaluation samples i with weights w_i (0 for padding), planned points
+p_in and demonstrated points d_in (ego frame, metres):
+
+    RMSE_h = sqrt( sum_i w_i sum_{n <= H_h} |p_in - d_in|^2 / (H_h sum_i w_i) )
+    ADE_h  = sum_i w_i (1 / H_h) sum_{n <= H_h} |p_in - d_in| / sum_i w_i
+    FDE_h  = sum_i w_i |p_iH_h - d_iH_h| / sum_i w_i
+    NLL_h  = -sum_i w_i log q(d_i1..H_h) / (H_h sum_i w_i)   (nats per 2-D point, metres)
+
+NLL uses the planner's ``log_prob`` (already per point); a planner without a
+density gets NaN. A planner with ``plan_and_log_prob(features)`` (the TPP)
+answers both at once. Metric names are ``f"{metric}_{h:g}s"``, e.g. ``rmse_1.5s``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Iterable, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrace.data.features import TPPFeatures
+from jaxrace.errors import JaxraceError
+from jaxrace.models.planner import Planner
+
+METRICS = ("rmse", "nll", "ade", "fde")
+
+
+def metric_name(metric: str, horizon_s: float) -> str:
+    return f"{metric}_{horizon_s:g}s"
+
+
+def path_errors(plan, future, horizon_points: tuple[int, ...]):
+    """Per-sample errors of planned paths.
+
+    Args:
+      plan, future: (B, H, 2) planned and demonstrated points, metres.
+      horizon_points: H_h per horizon.
+
+    Returns:
+      (mean squared distance, mean distance, final distance), each (B, num_horizons).
+    """
+    if plan.shape != future.shape:
+        raise JaxraceError(f"planned paths {tuple(plan.shape)} and demonstrations {tuple(future.shape)} "
+                           "differ in shape")
+    d2 = jnp.sum((plan - future) ** 2, axis=-1)
+    d = jnp.sqrt(d2)
+    msd = jnp.stack([jnp.mean(d2[:, :n], axis=-1) for n in horizon_points], -1)
+    ade = jnp.stack([jnp.mean(d[:, :n], axis=-1) for n in horizon_points], -1)
+    fde = jnp.stack([d[:, n - 1] for n in horizon_points], -1)
+    return msd, ade, fde
+
+
+def _unpack(item) -> tuple[TPPFeatures, np.ndarray]:
+    if isinstance(item, TPPFeatures):
+        return item, np.ones(item.future.shape[0], np.float32)
+    f = getattr(item, "tpp", None)
+    if f is None:
+        raise JaxraceError(f"evaluation batches must be TPPFeatures or loader batches with TPP features, "
+                           f"got {type(item).__name__}")
+    return f, np.asarray(item.weight, np.float32)
+
+
+def evaluate(planner: Planner, batches: Iterable[Any], max_batches: int | None = None) -> dict[str, float]:
+    """Open-loop metrics of ``planner`` over ``batches``.
+
+    Args:
+      planner: a :class:`Planner`.
+      batches: TPPFeatures batches, or :class:`~jaxrace.data.loader.Batch`
+        objects (their ``weight`` masks padding).
+      max_batches: stop after this many (None: all).
+
+    Returns:
+      {"rmse_1s": ..., "nll_1s": ..., "ade_1s": ..., "fde_1s": ..., ...,
+      "samples": N} over all horizons of the planner's feature configuration.
+    """
+    cfg = planner.feature_config
+    hp = cfg.horizon_points
+    nh = len(hp)
+    sums = {m: np.zeros(nh) for m in METRICS}
+    total, has_density = 0.0, True
+    for k, item in enumerate(batches):
+        if max_batches is not None and k >= max_batches:
+            break
+        f, w = _unpack(item)
+        if f.future.shape[1:] != (cfg.num_future, 2):
+            raise JaxraceError(f"features have {f.future.shape[1]} future points, the planner "
+                               f"expects {cfg.num_future}")
+        if hasattr(planner, "plan_and_log_prob"):  # one encoder pass for both
+            plan, lp = planner.plan_and_log_prob(f)
+        else:
+            plan, lp = planner.plan(f), planner.log_prob(f)
+        msd, ade, fde = jax.device_get(path_errors(plan, f.future, hp))
+        if lp is None:
+            has_density = False
+        else:
+            sums["nll"] += -np.einsum("b,bh->h", w, np.asarray(lp, np.float64))
+        sums["rmse"] += np.einsum("b,bh->h", w, msd)
+        sums["ade"] += np.einsum("b,bh->h", w, ade)
+        sums["fde"] += np.einsum("b,bh->h", w, fde)
+        total += float(w.sum())
+    if total == 0:
+        raise JaxraceError("no evaluation samples (empty batches or all weights 0)")
+    out: dict[str, float] = {}
+    for j, h in enumerate(cfg.horizons_s):
+        out[metric_name("rmse", h)] = math.sqrt(sums["rmse"][j] / total)
+        out[metric_name("nll", h)] = sums["nll"][j] / total if has_density else float("nan")
+        out[metric_name("ade", h)] = sums["ade"][j] / total
+        out[metric_name("fde", h)] = sums["fde"][j] / total
+    out["samples"] = int(round(total))
+    return out
+
+
+def open_loop_table(planners: Mapping[str, Planner], scenes: Mapping[str, Callable[[], Iterable[Any]]],
+                    max_batches: int | None = None) -> list[dict]:
+    """Metrics of every planner on every scene.
+
+    Args:
+      planners: name -> planner.
+      scenes: scene name -> a function returning that scene's batches
+        (called once per planner so every planner sees the same samples).
+      max_batches: per scene and planner.
+
+    Returns:
+      One row per (scene, planner): {"scene", "model", metrics...}.
+    """
+    rows = []
+    for scene, make in scenes.items():
+        for name, planner in planners.items():
+            rows.append({"scene": scene, "model": name, **evaluate(planner, make(), max_batches)})
+    return rows
+
+
+def format_table(rows: list[dict], horizons_s: tuple[float, ...], metrics: tuple[str, ...] = METRICS) -> str:
+    """A Markdown table: one line per (metric, horizon, scene), one column per model."""
+    models = list(dict.fromkeys(r["model"] for r in rows))
+    scenes = list(dict.fromkeys(r["scene"] for r in rows))
+    by = {(r["scene"], r["model"]): r for r in rows}
+    lines = ["| metric | horizon (s) | scene | " + " | ".join(models) + " |",
+             "|---|---|---|" + "---|" * len(models)]
+    for m in metrics:
+        for h in horizons_s:
+            for s in scenes:
+                vals = []
+                for mod in models:
+                    v = by.get((s, mod), {}).get(metric_name(m, h), float("nan"))
+                    vals.append("-" if not math.isfinite(v) else f"{v:.3f}")
+                lines.append(f"| {m.upper()} | {h:g} | {s} | " + " | ".join(vals) + " |")
+    n = {s: by.get((s, models[0]), {}).get("samples", 0) for s in scenes}
+    lines.append("")
+    lines.append("samples: " + ", ".join(f"{s} {n[s]}" for s in scenes))
+    return "\n".join(lines)

@@ -1,0 +1,319 @@
+"""Training and evaluation of the trajectory planning policy on a dataset folder.
+
+:func:`train` does the whole recipe and leaves a run folder::
+
+    run/
+      config.json, metrics.jsonl, checkpoints/   (jaxrace.learn.trainer.fit)
+      model/                                     the trained TPP state (orbax)
+      eval.json                                  open-loop rows (TPP and constant velocity)
+      eval.md                                    the same as a Markdown table
+
+Steps: split the races (:func:`jaxrace.data.split`); measure the target
+standardisation on training batches; train with the step-weighted loss
+(:func:`jaxrace.models.tpp.step_weighted_loss`), motion dropout on the
+training samples (``features.motion_dropout``), validation NLL every epoch;
+then RMSE / NLL / ADE / FDE at every horizon on the solo and four-player
+validation scenes, for the TPP and for a constant-velocity extrapolation
+whose per-point spread is fitted on the training samples.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from jaxrace.data.features import FeatureConfig
+from jaxrace.data.loader import Loader
+from jaxrace.data.store import Dataset, split
+from jaxrace.errors import JaxraceError
+from jaxrace.eval.open_loop import format_table, open_loop_table
+from jaxrace.learn.trainer import FitConfig, FitResult, OptimConfig, fit, load_params, loader_batches, save_params
+from jaxrace.models.mobilenet import MobileNetConfig
+from jaxrace.models.naf import NAFConfig
+from jaxrace.models.planner import ConstantVelocity, horizon_means
+from jaxrace.models.tpp import TPP, PlanConfig, TPPModelConfig, TPPPlanner
+
+EVAL_SCENES = ("solo", "four_player")
+
+
+@dataclasses.dataclass(frozen=True)
+class TPPConfig:
+    """Everything a TPP run depends on (written to the run's config.json).
+
+    Attributes:
+      features: feature settings (windows, horizons, future rate, motion dropout).
+      model: TPP shape and planning search.
+      optim: optimiser.
+      steps: optimiser steps.
+      batch_size: training batch.
+      seed: initialisation, sample order, dropout and step keys.
+      val_fraction: share of races held out for validation.
+      split_seed: seed of the race split.
+      steps_per_call: optimiser steps per jitted call.
+      log_every: steps between train lines in metrics.jsonl.
+      eval_every: steps between validations (0: once per epoch).
+      val_batches: validation batches per validation (NLL and loss).
+      eval_batch_size: batch of validation and open-loop evaluation.
+      eval_batches: open-loop evaluation batches per scene (0: all).
+      standardization_batches: training batches measuring the target statistics.
+    """
+
+    features: FeatureConfig = FeatureConfig(motion_dropout=0.1)
+    model: TPPModelConfig = TPPModelConfig()
+    optim: OptimConfig = OptimConfig()
+    steps: int = 20000
+    batch_size: int = 512
+    seed: int = 0
+    val_fraction: float = 0.2
+    split_seed: int = 0
+    steps_per_call: int = 1
+    log_every: int = 50
+    eval_every: int = 0
+    val_batches: int = 8
+    eval_batch_size: int = 256
+    eval_batches: int = 16
+    standardization_batches: int = 16
+
+    def __post_init__(self):
+        if not isinstance(self.features, FeatureConfig):
+            raise JaxraceError(f"TPPConfig.features must be a FeatureConfig, got {type(self.features).__name__}")
+        if not isinstance(self.model, TPPModelConfig):
+            raise JaxraceError(f"TPPConfig.model must be a TPPModelConfig, got {type(self.model).__name__}")
+        for name in ("steps", "batch_size", "steps_per_call", "log_every", "val_batches", "eval_batch_size",
+                     "standardization_batches"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise JaxraceError(f"TPPConfig.{name} must be a positive integer, got {v!r}")
+        for name in ("seed", "split_seed", "eval_every", "eval_batches"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise JaxraceError(f"TPPConfig.{name} must be an integer >= 0, got {v!r}")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise JaxraceError(f"TPPConfig.val_fraction must be in (0, 1), got {self.val_fraction!r}")
+
+
+def cpu_recipe() -> TPPConfig:
+    """The short CPU recipe: reduced encoders and flow, minutes of training on a few car-hours.
+
+    Planning is lighter than the default (3 starts: constant velocity, mean
+    path, one random; 50 Adam steps at 0.1), which keeps its compile and the
+    evaluation short on a CPU."""
+    enc = MobileNetConfig(width=0.5, num_blocks=6, head_channels=256, out_features=64)
+    return TPPConfig(model=TPPModelConfig(encoder=enc, flow=NAFConfig(num_layers=2, hidden=128, num_units=8),
+                                          plan=PlanConfig(num_starts=3, steps=50, lr=0.1)),
+                     optim=OptimConfig(lr=2e-3, warmup_steps=50), steps=1500, batch_size=128, log_every=50,
+                     val_batches=4, eval_batch_size=256, eval_batches=8, standardization_batches=8)
+
+
+def full_recipe() -> TPPConfig:
+    """The full recipe for a GPU: the paper's encoders, batch 512, 20 k steps."""
+    return TPPConfig()
+
+
+PRESETS = {"full": full_recipe, "cpu": cpu_recipe}
+
+
+# ---------------------------------------------------------------------------
+# Pieces.
+
+
+def target_statistics(loader: Loader, num_batches: int, base_path=None) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard deviation (H, 2) of the future path (minus ``base_path(features)``,
+    (B, H, 2), when given: :meth:`TPP.base_path`) over the first ``num_batches``
+    batches of epoch 0 (weights mask padding)."""
+    s1 = s2 = 0.0
+    n = 0.0
+    for k, b in enumerate(loader.epoch(0)):
+        if k >= num_batches:
+            break
+        fut = np.asarray(b.tpp.future, np.float64)
+        if base_path is not None:
+            fut = fut - np.asarray(base_path(b.tpp), np.float64)
+        w = np.asarray(b.weight, np.float64)
+        s1 = s1 + np.einsum("b,bhd->hd", w, fut)
+        s2 = s2 + np.einsum("b,bhd->hd", w, fut * fut)
+        n += w.sum()
+    if n == 0:
+        raise JaxraceError("no samples to measure the target standardisation")
+    mean = s1 / n
+    return mean.astype(np.float32), np.sqrt(np.maximum(s2 / n - mean * mean, 0.0)).astype(np.float32)
+
+
+def make_loss_fn(graphdef, rest, features: FeatureConfig):
+    """``loss_fn(params, batch, key) -> (loss, aux)`` of the step-weighted loss for :func:`fit`.
+
+    aux holds the NLL per horizon (nats per 2-D point, metres) of the batch.
+    """
+    hp = features.horizon_points
+
+    def loss_fn(params, batch, key):
+        del key  # the loss is deterministic; dropout happened in the loader
+        model = nnx.merge(graphdef, params, rest)
+        loss, _ = model.loss(batch.tpp, batch.weight)
+        lp = horizon_means(model.step_log_prob_m(batch.tpp), hp)
+        w = batch.weight / jnp.maximum(jnp.sum(batch.weight), 1.0)
+        aux = {f"nll_{h:g}s": -jnp.sum(w * lp[:, j]) for j, h in enumerate(features.horizons_s)}
+        return loss, aux
+
+    return loss_fn
+
+
+def make_eval_fn(graphdef, rest, loader: Loader, num_batches: int, features: FeatureConfig):
+    """``eval_fn(params) -> {"loss", "nll_<h>s"...}`` on the first batches of the validation loader."""
+    hp = features.horizon_points
+
+    @jax.jit
+    def batch_metrics(params, f, w):
+        model = nnx.merge(graphdef, params, rest)
+        loss, _ = model.loss(f, w)
+        lp = horizon_means(model.step_log_prob_m(f), hp)
+        return loss * jnp.sum(w), -jnp.einsum("b,bh->h", w, lp), jnp.sum(w)
+
+    def eval_fn(params):
+        tot_loss, tot_nll, n = 0.0, np.zeros(len(hp)), 0.0
+        for k, b in enumerate(loader.epoch(0)):
+            if k >= num_batches:
+                break
+            l, nll, w = jax.device_get(batch_metrics(params, b.tpp, jnp.asarray(b.weight)))
+            tot_loss, tot_nll, n = tot_loss + float(l), tot_nll + nll, n + float(w)
+        out = {"loss": tot_loss / n}
+        out.update({f"nll_{h:g}s": float(v / n) for h, v in zip(features.horizons_s, tot_nll)})
+        return out
+
+    return eval_fn
+
+
+def _config_tree(cfg: TPPConfig) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def config_from_dict(d: dict) -> TPPConfig:
+    """Inverse of ``dataclasses.asdict`` for :class:`TPPConfig` (reads a run's config.json)."""
+    from jaxrace.models.mobilenet import BlockSpec
+
+    m = d["model"]
+    enc = dict(m["encoder"])
+    enc["blocks"] = tuple(BlockSpec(*b) for b in enc["blocks"])
+    feats = dict(d["features"])
+    feats["horizons_s"] = tuple(feats["horizons_s"])
+    model = TPPModelConfig(encoder=MobileNetConfig(**enc), flow=NAFConfig(**m["flow"]), plan=PlanConfig(**m["plan"]),
+                           relative_to_cv=m.get("relative_to_cv", False))  # runs before the option: False
+    rest = {k: v for k, v in d.items() if k not in ("features", "model", "optim")}
+    return TPPConfig(features=FeatureConfig(**feats), model=model, optim=OptimConfig(**d["optim"]), **rest)
+
+
+def build_model(cfg: TPPConfig) -> TPP:
+    return TPP(cfg.features, cfg.model, rngs=nnx.Rngs(cfg.seed))
+
+
+def load_model(run_dir: str) -> tuple[TPP, TPPConfig]:
+    """The trained TPP of a run folder written by :func:`train`, and its config."""
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        raise JaxraceError(f"{run_dir}: no config.json (not a TPP run folder)")
+    with open(path) as f:
+        cfg = config_from_dict(json.load(f)["run"])
+    model = build_model(cfg)
+    state = load_params(os.path.join(run_dir, "model"), nnx.state(model))
+    nnx.update(model, state)
+    return model, cfg
+
+
+# ---------------------------------------------------------------------------
+# Train and evaluate.
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What :func:`train` returns.
+
+    Attributes:
+      model: the trained TPP.
+      fit: the harness's result (final params, step, logged history).
+      rows: open-loop evaluation rows (:func:`jaxrace.eval.open_loop.open_loop_table`).
+      table: the rows as Markdown.
+    """
+
+    model: TPP
+    fit: FitResult
+    rows: list[dict]
+    table: str
+
+
+def scene_loaders(ds: Dataset, race_ids, cfg: TPPConfig) -> dict[str, Loader]:
+    """Validation loaders of the evaluation scenes that have samples (no dropout, padded last batch)."""
+    out = {}
+    for scene in EVAL_SCENES:
+        try:
+            out[scene] = Loader(ds, race_ids, cfg.features, batch_size=cfg.eval_batch_size, seed=cfg.seed,
+                                kind="tpp", shuffle=True, dropout=False, scene=scene, drop_last=False)
+        except JaxraceError as e:
+            if "no valid samples" not in str(e):
+                raise
+    return out
+
+
+def evaluate(model: TPP, ds: Dataset, train_ids, val_ids, cfg: TPPConfig, log=print) -> tuple[list[dict], str]:
+    """Open-loop rows of the TPP and the constant-velocity baseline on the validation scenes."""
+    fit_loader = Loader(ds, train_ids, cfg.features, batch_size=cfg.eval_batch_size, seed=cfg.seed, kind="tpp",
+                        dropout=False)
+    batches = [b for _, b in zip(range(cfg.standardization_batches), fit_loader.epoch(0))]
+    cv = ConstantVelocity(cfg.features).fit([b.tpp for b in batches], [b.weight for b in batches])
+    loaders = scene_loaders(ds, val_ids, cfg)
+    if not loaders:
+        raise JaxraceError(f"the validation races hold no {' or '.join(EVAL_SCENES)} scene")
+    planners = {"tpp": TPPPlanner(model), "const_vel": cv}
+    scenes = {s: (lambda ld=ld: ld.epoch(0)) for s, ld in loaders.items()}
+    rows = open_loop_table(planners, scenes, max_batches=cfg.eval_batches or None)
+    table = format_table(rows, cfg.features.horizons_s)
+    log(table)
+    return rows, table
+
+
+def train(data_dir: str, run_dir: str, cfg: TPPConfig, *, progress: bool = True, log=print) -> TrainResult:
+    """Train a TPP on the dataset folder ``data_dir``; resume ``run_dir`` if it holds this run.
+
+    Returns:
+      :class:`TrainResult`; the run folder also holds the model and the evaluation.
+
+    Raises:
+      JaxraceError: a bad dataset folder, too few samples, a run folder of
+        another configuration.
+    """
+    if not isinstance(cfg, TPPConfig):
+        raise JaxraceError(f"cfg must be a TPPConfig, got {type(cfg).__name__}")
+    ds = Dataset(data_dir)
+    if len(ds) < 2:
+        raise JaxraceError(f"{data_dir} holds {len(ds)} race; training needs at least 2 (train and validation)")
+    train_ids, val_ids = split(ds, cfg.val_fraction, cfg.split_seed)
+    if len(val_ids) == 0 or len(train_ids) == 0:
+        raise JaxraceError(f"{data_dir}: {len(ds)} races leave an empty train or validation split at "
+                           f"val_fraction {cfg.val_fraction}")
+    train_loader = Loader(ds, train_ids, cfg.features, batch_size=cfg.batch_size, seed=cfg.seed, kind="tpp",
+                          dropout=True)
+    val_loader = Loader(ds, val_ids, cfg.features, batch_size=cfg.eval_batch_size, seed=cfg.seed, kind="tpp",
+                        dropout=False, drop_last=False)
+    model = build_model(cfg)
+    model.set_standardization(*target_statistics(train_loader, cfg.standardization_batches, model.base_path))
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+    fit_cfg = FitConfig(steps=cfg.steps, seed=cfg.seed, optim=cfg.optim,
+                        eval_every=cfg.eval_every or min(len(train_loader), cfg.steps),
+                        log_every=min(cfg.log_every, cfg.steps), steps_per_call=cfg.steps_per_call,
+                        progress=progress)
+    result = fit(run_dir, params, make_loss_fn(graphdef, rest, cfg.features), loader_batches(train_loader),
+                 config=fit_cfg, eval_fn=make_eval_fn(graphdef, rest, val_loader, cfg.val_batches, cfg.features),
+                 run_config=_config_tree(cfg))
+    model = nnx.merge(graphdef, result.params, rest)
+    save_params(os.path.join(run_dir, "model"), nnx.state(model))
+    rows, table = evaluate(model, ds, train_ids, val_ids, cfg, log=log)
+    with open(os.path.join(run_dir, "eval.json"), "w") as f:
+        json.dump(rows, f, indent=2)
+    with open(os.path.join(run_dir, "eval.md"), "w") as f:
+        f.write(table + "\n")
+    return TrainResult(model=model, fit=result, rows=rows, table=table)

@@ -1,0 +1,370 @@
+"""Trajectory planning policy (TPP): three 1-D MobileNetV3 encoders and a conditional NAF.
+
+Context. Three encoder branches (:class:`~jaxrace.models.mobilenet.MobileNet1D`)
+read the ego-frame features (:class:`~jaxrace.data.features.TPPFeatures`):
+
+* ego past (P, 4): x, y, yaw, vx;
+* environment (A, 6): race line and both edges ahead (A, 4 without the race line);
+* opponents: the K nearest opponents' past as one sequence (P, 5 K), channels
+  (x, y, yaw, vx) of each opponent times its mask, then the K masks.
+
+Positions and speeds are divided by :data:`POSITION_SCALE_M` and
+:data:`SPEED_SCALE_MPS` on the way in. The three 128-d outputs concatenate
+into a 384-d context c.
+
+Density. The future path (H, 2) is standardised per coordinate around a
+base path b: z = (future - b - mean) / std with mean and std (H, 2) of
+future - b measured on the training set (:meth:`TPP.set_standardization`).
+The base is the constant-velocity path of the ego's current speed
+(:func:`~jaxrace.models.planner.constant_velocity_path`) when
+``TPPModelConfig.relative_to_cv`` (the default), so the flow models the
+departure from straight-line motion, else zero. The map is affine with a
+shift that depends on the features only (the current speed), so q stays a
+density of the path given the observation and its log-determinant is
+-sum log std either way. z is flattened in time order (x_1, y_1, x_2, y_2,
+...) and scored by a :class:`~jaxrace.models.naf.ConditionalNAF` on c. The
+flow is autoregressive in that order, so the per-step log-densities
+
+    log q(z_n | z_<n, c) = sum of the flow's terms of x_n and y_n
+
+exist exactly, and in metres
+
+    log q(future_n | future_<n, c) = log q(z_n | z_<n, c) - log std_xn - log std_yn.
+
+Training loss (weighted maximum likelihood, per sample, on the standardised
+target):
+
+    L = -(1 / N) sum_{n=1}^{N} n log q(z_n | z_<n, c),    N = H.
+
+Planning (:meth:`TPP.plan`): the most likely path argmax_z log q(z | c),
+by a batched multi-start Adam ascent in standardised space (start 0 at the
+constant-velocity path, start 1 at the mean path, the others drawn from
+N(0, init_scale^2)); the encoders and the flow's context terms run once per
+scene; the start with the highest final log q wins.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import optax
+from flax import nnx
+
+from jaxrace.data.features import FeatureConfig, TPPFeatures
+from jaxrace.errors import JaxraceError
+from jaxrace.models.mobilenet import MobileNet1D, MobileNetConfig
+from jaxrace.models.naf import ConditionalNAF, NAFConfig
+from jaxrace.models.planner import constant_velocity_path, horizon_means
+
+POSITION_SCALE_M = 50.0  # input positions are divided by this
+SPEED_SCALE_MPS = 50.0  # input speeds are divided by this
+MIN_STD_M = 1e-3  # floor of the target standard deviation, m
+_PAST_SCALE = np.array([1 / POSITION_SCALE_M, 1 / POSITION_SCALE_M, 1.0, 1 / SPEED_SCALE_MPS], np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanConfig:
+    """Most-likely-path search (static, hashable).
+
+    Attributes:
+      num_starts: parallel Adam ascents per scene.
+      steps: Adam steps.
+      lr: Adam learning rate, standardised units.
+      init_scale: standard deviation of the random starts, standardised units.
+      seed: key of the random starts.
+    """
+
+    num_starts: int = 5
+    steps: int = 100
+    lr: float = 0.05
+    init_scale: float = 1.0
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("num_starts", "steps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise JaxraceError(f"PlanConfig.{name} must be a positive integer, got {v!r}")
+        for name in ("lr", "init_scale"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise JaxraceError(f"PlanConfig.{name} must be a finite number >= 0, got {v!r}")
+        if self.lr == 0:
+            raise JaxraceError("PlanConfig.lr must be > 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class TPPModelConfig:
+    """Shape of the TPP (static, hashable).
+
+    Attributes:
+      encoder: the three branches' MobileNet shape (``out_features`` each).
+      flow: the conditional NAF.
+      plan: the most-likely-path search.
+      relative_to_cv: standardise the target around the constant-velocity
+        path (module docstring) instead of around zero.
+    """
+
+    encoder: MobileNetConfig = MobileNetConfig()
+    flow: NAFConfig = NAFConfig()
+    plan: PlanConfig = PlanConfig()
+    relative_to_cv: bool = True
+
+    def __post_init__(self):
+        for name, cls in (("encoder", MobileNetConfig), ("flow", NAFConfig), ("plan", PlanConfig)):
+            if not isinstance(getattr(self, name), cls):
+                raise JaxraceError(f"TPPModelConfig.{name} must be a {cls.__name__}, "
+                                   f"got {type(getattr(self, name)).__name__}")
+        if not isinstance(self.relative_to_cv, bool):
+            raise JaxraceError(f"TPPModelConfig.relative_to_cv must be a bool, got {self.relative_to_cv!r}")
+
+
+class Standardization(nnx.Variable):
+    """Target statistics (not trained): mean or std of the future path, (H, 2) metres."""
+
+
+def step_weighted_loss(step_log_prob, weight=None):
+    """-(1/N) sum_n n log q(z_n), averaged over the batch.
+
+    Args:
+      step_log_prob: (B, N) per-step log-densities.
+      weight: (B,) sample weights (padding 0) or None.
+
+    Returns:
+      () the weighted mean over samples.
+    """
+    n = step_log_prob.shape[-1]
+    per_sample = -jnp.sum(jnp.arange(1, n + 1, dtype=step_log_prob.dtype) * step_log_prob, axis=-1) / n
+    if weight is None:
+        return jnp.mean(per_sample)
+    return jnp.sum(weight * per_sample) / jnp.maximum(jnp.sum(weight), 1.0)
+
+
+class TPP(nnx.Module):
+    """The trajectory planning policy (module docstring).
+
+    Args:
+      features: the feature settings (input lengths, horizons, future rate).
+      config: model shape.
+      rngs: parameter initialisation.
+    """
+
+    def __init__(self, features: FeatureConfig, config: TPPModelConfig = TPPModelConfig(), *, rngs: nnx.Rngs):
+        if not isinstance(features, FeatureConfig):
+            raise JaxraceError(f"features must be a FeatureConfig, got {type(features).__name__}")
+        if not isinstance(config, TPPModelConfig):
+            raise JaxraceError(f"config must be a TPPModelConfig, got {type(config).__name__}")
+        self.features = features
+        self.config = config
+        p, a, k = features.num_past, features.num_ahead, features.num_opponents
+        enc = config.encoder
+        self.ego_encoder = MobileNet1D(4, p, enc, rngs=rngs)
+        self.env_encoder = MobileNet1D(len(features.env_channels), a, enc, rngs=rngs)
+        self.opponent_encoder = MobileNet1D(5 * k, p, enc, rngs=rngs)
+        self.num_future = features.num_future
+        self.flow = ConditionalNAF(2 * self.num_future, 3 * enc.out_features, config.flow, rngs=rngs)
+        self.target_mean = Standardization(jnp.zeros((self.num_future, 2)))
+        self.target_std = Standardization(jnp.ones((self.num_future, 2)))
+
+    # Standardisation.
+
+    def base_path(self, f: TPPFeatures):
+        """(B, H, 2) metres: the path the target is standardised around (module docstring)."""
+        if self.config.relative_to_cv:
+            return constant_velocity_path(f, self.features)
+        return jnp.zeros_like(f.future)
+
+    def set_standardization(self, mean, std) -> None:
+        """Set the target statistics: mean and std of ``future - base_path`` (host arrays
+        (H, 2), metres; std floored at 1 mm)."""
+        mean, std = np.asarray(mean, np.float32), np.asarray(std, np.float32)
+        shape = (self.num_future, 2)
+        if mean.shape != shape or std.shape != shape:
+            raise JaxraceError(f"standardisation mean and std must have shape {shape}, got {mean.shape} and "
+                               f"{std.shape}")
+        if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std)) and np.all(std >= 0)):
+            raise JaxraceError("standardisation mean and std must be finite, std >= 0")
+        self.target_mean.set_value(jnp.asarray(mean))
+        self.target_std.set_value(jnp.asarray(np.maximum(std, MIN_STD_M)))
+
+    def standardize(self, future, base=None):
+        """(..., H, 2) metres -> (..., 2H) standardised, time order.
+
+        Args:
+          future: paths, metres.
+          base: (..., H, 2) :meth:`base_path` of their features (None: zero).
+        """
+        if base is not None:
+            future = future - base
+        z = (future - self.target_mean[...]) / self.target_std[...]
+        return z.reshape(z.shape[:-2] + (2 * self.num_future,))
+
+    def destandardize(self, z, base=None):
+        """(..., 2H) standardised -> (..., H, 2) metres (inverse of :meth:`standardize`)."""
+        z = z.reshape(z.shape[:-1] + (self.num_future, 2))
+        out = z * self.target_std[...] + self.target_mean[...]
+        return out if base is None else out + base
+
+    # Context.
+
+    def context(self, f: TPPFeatures):
+        """(B, 384) context of a batch of features."""
+        past = f.ego_past * _PAST_SCALE
+        env = f.env / POSITION_SCALE_M
+        mask = f.opponents_mask
+        opp = f.opponents * _PAST_SCALE * mask[..., None, None]  # (B, K, P, 4)
+        b, k, p, _ = opp.shape
+        opp = jnp.swapaxes(opp, -3, -2).reshape(b, p, 4 * k)
+        opp = jnp.concatenate([opp, jnp.broadcast_to(mask[:, None, :], (b, p, k))], axis=-1)
+        return jnp.concatenate([self.ego_encoder(past), self.env_encoder(env), self.opponent_encoder(opp)], axis=-1)
+
+    # Densities.
+
+    def step_log_prob_std(self, z, cond):
+        """(..., H) per-step log q(z_n | z_<n, c) of standardised paths z (..., 2H)."""
+        dims = self.flow.log_prob_dims(z, cond)
+        return dims.reshape(dims.shape[:-1] + (self.num_future, 2)).sum(-1)
+
+    def step_log_prob(self, f: TPPFeatures, context=None):
+        """(B, H) per-step log-densities of ``f.future`` in standardised units (the training loss's terms)."""
+        c = self.context(f) if context is None else context
+        return self.step_log_prob_std(self.standardize(f.future, self.base_path(f)), self.flow.condition(c))
+
+    def step_log_prob_m(self, f: TPPFeatures, context=None):
+        """(B, H) per-step log-densities of ``f.future`` in metres: the standardised
+        ones minus the log-scale of the standardisation."""
+        return self.step_log_prob(f, context) - jnp.sum(jnp.log(self.target_std[...]), axis=-1)
+
+    def log_prob(self, f: TPPFeatures, context=None):
+        """(B, num_horizons): log q of ``f.future`` up to each horizon, nats per 2-D point (metres)."""
+        return horizon_means(self.step_log_prob_m(f, context), self.features.horizon_points)
+
+    def loss(self, f: TPPFeatures, weight=None):
+        """The step-weighted loss :func:`step_weighted_loss` and the per-step log-densities (B, H)."""
+        step = self.step_log_prob(f)
+        return step_weighted_loss(step, weight), step
+
+    # Planning.
+
+    def plan(self, f: TPPFeatures, config: PlanConfig | None = None, context=None):
+        """Most likely future paths.
+
+        Args:
+          f: features (B, ...).
+          config: search settings (default ``self.config.plan``).
+          context: (B, 384) :meth:`context` of ``f`` if already computed.
+
+        Returns:
+          (paths (B, H, 2) metres ego frame, log q (B,) of each path in
+          standardised units).
+        """
+        c = self.context(f) if context is None else context
+        cv = constant_velocity_path(f, self.features)
+        return self.plan_from_context(c, config, base=self.base_path(f), init=cv)
+
+    def plan_from_context(self, context, config: PlanConfig | None = None, base=None, init=None):
+        """:meth:`plan` given the (B, 384) context: the encoders do not run.
+
+        Args:
+          context: (B, 384).
+          config: search settings (default ``self.config.plan``).
+          base: (B, H, 2) :meth:`base_path` of the features (None: zero).
+          init: (B, H, 2) metres, the first start (:meth:`plan` passes the
+            constant-velocity path); None: the first start is the mean path.
+
+        Starts: ``init`` (if given and not the mean path), the mean path
+        (z = 0), then draws from N(0, init_scale^2) in standardised units,
+        ``num_starts`` in all.
+        """
+        cfg = self.config.plan if config is None else config
+        cond = self.flow.condition(context)
+        cond = tuple(c[:, None, :] for c in cond)  # broadcast over starts
+        b, d, s = context.shape[0], 2 * self.num_future, cfg.num_starts
+        z0 = cfg.init_scale * jr.normal(jr.PRNGKey(cfg.seed), (s, d))
+        fixed = [jnp.zeros((b, d))] if init is None else [self.standardize(init, base), jnp.zeros((b, d))]
+        fixed = jnp.stack(fixed[:s], axis=1)  # (B, F, D)
+        z0 = jnp.concatenate([fixed, jnp.broadcast_to(z0[fixed.shape[1]:], (b, s - fixed.shape[1], d))], axis=1)
+        objective = lambda z: -jnp.sum(self.step_log_prob_std(z, cond))  # noqa: E731 (starts are independent)
+        tx = optax.adam(cfg.lr)
+
+        def step(carry, _):
+            z, state = carry
+            g = jax.grad(objective)(z)
+            updates, state = tx.update(g, state, z)
+            return (optax.apply_updates(z, updates), state), None
+
+        (z, _), _ = jax.lax.scan(step, (z0, tx.init(z0)), None, length=cfg.steps)
+        score = jnp.sum(self.step_log_prob_std(z, cond), axis=-1)  # (B, S)
+        best = jnp.argmax(score, axis=-1)
+        z_best = jnp.take_along_axis(z, best[:, None, None], axis=1)[:, 0]
+        return self.destandardize(z_best, base), jnp.take_along_axis(score, best[:, None], axis=1)[:, 0]
+
+    def sample(self, key, f: TPPFeatures, num: int):
+        """(num, B, H, 2) paths drawn from q(. | c), metres."""
+        cond = self.flow.condition(self.context(f))
+        return self.destandardize(self.flow.sample(key, cond, (num,)), self.base_path(f))
+
+
+class TPPPlanner:
+    """A trained :class:`TPP` behind the :class:`~jaxrace.models.planner.Planner`
+    interface.
+
+    Three jitted pieces (one compile per batch shape each): the encoders
+    (the context), the most-likely-path search given the context, and the
+    demonstration's log-density given the context. ``plan`` and ``log_prob``
+    share the encoder compile, and :meth:`plan_and_log_prob` runs the
+    encoders once for both.
+
+    Args:
+      model: the TPP (its current parameters are captured).
+      plan_config: search settings (default the model's).
+    """
+
+    def __init__(self, model: TPP, plan_config: PlanConfig | None = None):
+        self.feature_config = model.features
+        self.plan_config = model.config.plan if plan_config is None else plan_config
+        if not isinstance(self.plan_config, PlanConfig):
+            raise JaxraceError(f"plan_config must be a PlanConfig, got {type(self.plan_config).__name__}")
+        self.graphdef, self.state = nnx.split(model)
+        cfg = self.plan_config
+
+        def _context(state, f):
+            return nnx.merge(self.graphdef, state).context(f)
+
+        def _plan(state, f, c):
+            return nnx.merge(self.graphdef, state).plan(f, cfg, context=c)
+
+        def _log_prob(state, f, c):
+            return nnx.merge(self.graphdef, state).log_prob(f, c)
+
+        self._context = jax.jit(_context)
+        self._plan = jax.jit(_plan)
+        self._log_prob = jax.jit(_log_prob)
+
+    @property
+    def model(self) -> TPP:
+        return nnx.merge(self.graphdef, self.state)
+
+    def context(self, features: TPPFeatures) -> jax.Array:
+        """(B, 384) encoder output."""
+        return self._context(self.state, features)
+
+    def plan(self, features: TPPFeatures) -> jax.Array:
+        return self.plan_with_score(features)[0]
+
+    def plan_with_score(self, features: TPPFeatures, context=None):
+        """(paths (B, H, 2), log q (B,) standardised)."""
+        return self._plan(self.state, features, self.context(features) if context is None else context)
+
+    def log_prob(self, features: TPPFeatures, context=None) -> jax.Array:
+        return self._log_prob(self.state, features, self.context(features) if context is None else context)
+
+    def plan_and_log_prob(self, features: TPPFeatures):
+        """(:meth:`plan`, :meth:`log_prob`) with one encoder pass."""
+        c = self.context(features)
+        return self.plan_with_score(features, c)[0], self.log_prob(features, c)
