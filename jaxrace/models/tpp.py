@@ -368,3 +368,14 @@ class TPPPlanner:
         """(:meth:`plan`, :meth:`log_prob`) with one encoder pass."""
         c = self.context(features)
         return self.plan_with_score(features, c)[0], self.log_prob(features, c)
+
+
+def _register():
+    from jaxrace.models.registry import register_planner
+
+    register_planner("tpp", lambda features, config, seed: TPP(features, config, rngs=nnx.Rngs(seed)),
+                     TPPModelConfig, "1-D MobileNetV3 encoders + conditional NAF (the trajectory planning policy)",
+                     overwrite=True)
+
+
+_register()
