@@ -251,7 +251,10 @@ def grip_budget(vehicle: VehicleParams, vx, ay, bank=0.0, usage=0.95):
     mu_y = vehicle.mu * jnp.minimum(vehicle.d_f, vehicle.d_r)
     ay_max = usage * mu_y * g_eff
     frac = jnp.clip(jnp.abs(ay_tyre) / ay_max, 0.0, 1.0)
-    ellipse = usage * vehicle.mu * vehicle.d_x * g_eff * jnp.sqrt(jnp.maximum(1.0 - frac * frac, 0.0))
+    rem = 1.0 - frac * frac
+    # sqrt with a finite gradient at the grip limit (rem = 0): the double where keeps NaN out of the VJP
+    ellipse = usage * vehicle.mu * vehicle.d_x * g_eff * jnp.where(rem > 0.0, jnp.sqrt(jnp.where(rem > 0.0, rem, 1.0)),
+                                                                    0.0)
     down_f = q * vehicle.cl_a_front
     front = (g_road * vehicle.lr + down_f * vehicle.wheelbase / vehicle.mass
              - jnp.abs(ay_tyre) * vehicle.lr / (usage * mu_y)) / vehicle.cog_height

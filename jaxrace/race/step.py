@@ -211,7 +211,7 @@ def _num_points(rows: _TrackRows) -> int:
 
 def _rows(table, start, size):
     """Rows start .. start + size - 1 of ``table`` per car: (cars, size, F)."""
-    return jax.vmap(lambda i: jax.lax.dynamic_slice(table, (i, 0), (size, table.shape[1])))(start)
+    return jax.vmap(lambda i: jax.lax.dynamic_slice(table, (i, jnp.zeros_like(i)), (size, table.shape[1])))(start)
 
 
 def _segment_at(rows: _TrackRows, s):
