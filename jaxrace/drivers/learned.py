@@ -1,0 +1,554 @@
+"""The learned closed-loop driver: a trajectory planner at a low rate, the forward controller (and RCP) at 100 Hz.
+
+Per driven car slot, every step (0.01 s):
+
+1. the pose history of every car is pushed
+   (:func:`jaxrace.envs.race_env.push_history`);
+2. every ``plan_every_steps`` steps the car's
+   :class:`~jaxrace.data.features.TPPFeatures` are built from that history,
+   the planner returns its ego-frame path (H, 2) and the path becomes a new
+   :class:`~jaxrace.control.forward.Reference` (below); between plans the
+   last reference is kept;
+3. the forward controller tracks the reference, plus the RCP residual when a
+   policy is given (:func:`jaxrace.drivers.rcp.policy_controls`, its inputs
+   taken relative to the planned reference).
+
+Path -> reference (a lane offset from the race line, on the track's points).
+The planned points p_1..p_H (ego frame) go to the world frame,
+``P_n = p_0 + R(yaw_0) p_n``, and to Frenet coordinates (s_n, ey_n) (a local
+search hinted by the previous point's progress). Their offsets from the race
+line, delta_n = ey_n - raceline_ey(s_n), are interpolated linearly in the
+progress d = s - s_0 (held constant before the first and beyond the last
+point) and smoothed over a few track points (a triangular kernel of
+:data:`SMOOTH_POINTS` half-width, so that the curvature stays bounded at the
+knots), so that
+
+    ey_ref(s) = clip(raceline_ey(s) + delta(s - s_0), -w_right + m, w_left - m)
+
+with m = ``edge_margin_m``. The car itself is not a knot: a plan that does
+not start where the car is (a new plan, a planner error) leaves a lateral
+error that the LQR feedback removes, as it does on any reference. A plan on
+the race line gives the race line itself (its heading and curvature
+included), so the planned reference differs from the fixed one only where
+the planner deviates from it; the slope and curvature follow from ey_ref by
+the finite differences of :func:`jaxrace.control.forward.make_reference`.
+Speed (``speed``): ``"plan"`` takes the planner's timing,
+v_n = |P_n - P_{n-1}| * rate (P_0 the car) placed at the segment's middle
+progress (held at the ends, smoothed like the offset) and ax = v dv/ds;
+``"profile"`` keeps the race line's speed profile and takes only the
+lateral path from the planner. The grid is unrolled from
+:data:`BEHIND_M` behind the car to one lap ahead; only the stretch the car
+reaches before the next plan (plus the controller's look-ahead) is read.
+
+Planning rate. A step counter in the driver state decides when a plan is
+due (``step % plan_every_steps == 0``). ``lax.cond`` alone would run the
+planner every step under ``vmap`` (a batched predicate turns it into a
+select), so the update is a custom-batched function (:func:`gated_update`)
+whose vmap rule plans the whole batch only when any member is due and keeps
+the others' references (``where``): one jitted scan with fixed shapes, the
+planner's cost paid once every ``plan_every_steps`` steps when the races
+step together (as in :func:`jaxrace.eval.closed_loop.run_closed_loop`).
+``LearnedState.num_plans`` counts the plans each car received.
+
+Any :class:`~jaxrace.models.planner.Planner` plugs in: the registry's models
+(TPP, BC, MTP, CSP, DIRL, their jitted wrappers), a raw
+:class:`~jaxrace.models.tpp.TPP`, :class:`~jaxrace.models.planner.ConstantVelocity`,
+or anything with ``feature_config`` and a pure ``plan(features) -> (B, H, 2)``.
+Registered as ``"learned"`` (:func:`learned_from_options`).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx, struct
+
+from jaxrace.control.forward import ForwardConfig, Reference, make_forward_controller, raceline_reference
+from jaxrace.data.features import FeatureConfig, RaceArrays, TPPFeatures, tpp_features
+from jaxrace.data.format import SAMPLE_RATE_HZ
+from jaxrace.envs.race_env import History, init_history, push_history
+from jaxrace.errors import JaxraceError
+from jaxrace.race.rollout import Driver
+from jaxrace.track.frenet import interp_periodic, to_frenet
+from jaxrace.track.track import Track
+from jaxrace.vehicle.dynamics import Controls
+from jaxrace.vehicle.params import VehicleParams, av21
+
+SPEEDS = ("plan", "profile")
+BEHIND_M = 50.0  # the reference keeps the car's own offset this far behind the plan's start, m
+MIN_SEGMENT_M = 1e-3  # planned progress is made strictly increasing by at least this, m
+SMOOTH_POINTS = 4  # half-width of the smoothing of the planned offset, track points (about 1 m each on lvms)
+
+
+# ---------------------------------------------------------------------------
+# Planners.
+
+
+def planner_function(planner) -> tuple[Callable[[TPPFeatures], jax.Array], FeatureConfig]:
+    """A pure batched ``plan(features (B, ...)) -> (B, H, 2)`` and the feature settings of ``planner``.
+
+    Accepts a :class:`~jaxrace.models.planner.Planner` (``feature_config`` and
+    ``plan``), a Flax NNX planner model (split once; merged inside the trace so
+    the traced plan never mutates the caller's module) or a raw TPP
+    (``features``; its ``plan`` returns ``(paths, score)``).
+
+    Raises:
+      JaxraceError: ``planner`` is none of these.
+    """
+    features = getattr(planner, "feature_config", None)
+    if features is None:
+        features = getattr(planner, "features", None)
+    if not isinstance(features, FeatureConfig) or not callable(getattr(planner, "plan", None)):
+        raise JaxraceError(f"planner must have a FeatureConfig feature_config and a plan method, got "
+                           f"{type(planner).__name__}")
+    if isinstance(planner, nnx.Module):
+        graphdef, state = nnx.split(planner)
+
+        def plan(f):
+            return nnx.merge(graphdef, state).plan(f)
+    else:
+        plan = planner.plan
+
+    def paths(f):
+        out = plan(f)
+        return out[0] if isinstance(out, tuple) else out
+
+    return paths, features
+
+
+def load_planner_checkpoint(path: str, plan_config=None):
+    """A planner from a folder: a registry planner folder (``planner.json``,
+    :func:`jaxrace.models.registry.save_planner`) or a TPP run folder
+    (``config.json`` and ``model/``, :func:`jaxrace.learn.tpp.train`).
+
+    Args:
+      path: the folder.
+      plan_config: a :class:`~jaxrace.models.tpp.PlanConfig` for a TPP's
+        most-likely-path search (None: the model's own).
+
+    Returns:
+      (name, planner): its registry name and a Planner.
+
+    Raises:
+      JaxraceError: ``path`` is neither kind of folder.
+    """
+    from jaxrace.models.registry import PLANNER_FILE, load_planner
+
+    if not isinstance(path, (str, os.PathLike)) or not os.path.isdir(path):
+        raise JaxraceError(f"planner checkpoint {path!r} is not a folder")
+    if os.path.isfile(os.path.join(path, PLANNER_FILE)):
+        name, model = load_planner(str(path))
+        if plan_config is not None and name == "tpp":
+            from jaxrace.models.tpp import TPPPlanner
+
+            return name, TPPPlanner(model, plan_config)
+        return name, model
+    if os.path.isfile(os.path.join(path, "config.json")) and os.path.isdir(os.path.join(path, "model")):
+        from jaxrace.learn.tpp import load_model
+        from jaxrace.models.tpp import TPPPlanner
+
+        model, _ = load_model(str(path))
+        return "tpp", TPPPlanner(model, plan_config)
+    raise JaxraceError(f"{path}: not a planner folder (no {PLANNER_FILE}) nor a TPP run folder "
+                       f"(config.json and model/)")
+
+
+# ---------------------------------------------------------------------------
+# The gated update: run an expensive batched function only when due.
+
+
+def _gated_core(fn_batch, treedef, num_due, num_per, num_shared, *leaves):
+    due, per, shared, old = _split_leaves(treedef, num_due, num_per, num_shared, leaves)
+
+    def update(_):
+        new = fn_batch(per, shared)
+        keep = lambda n, o: jnp.where(due.reshape(due.shape + (1,) * (n.ndim - 1)), n, o)  # noqa: E731
+        return jax.tree.map(keep, new, old)
+
+    return jax.lax.cond(jnp.any(due), update, lambda _: old, None)
+
+
+def _split_leaves(treedef, num_due, num_per, num_shared, leaves):
+    a, b, c = num_due, num_due + num_per, num_due + num_per + num_shared
+    due = leaves[0]
+    per = jax.tree.unflatten(treedef[0], leaves[a:b])
+    shared = jax.tree.unflatten(treedef[1], leaves[b:c])
+    old = jax.tree.unflatten(treedef[2], leaves[c:])
+    return due, per, shared, old
+
+
+def _gated_batch(fn_batch, due, per, shared, old):
+    """``where(due, fn_batch(per, shared), old)`` computed only when ``any(due)``.
+
+    ``due`` (N,) bool, ``per`` and ``old`` leaves with a leading N axis,
+    ``shared`` unbatched. Under ``vmap`` the mapped axis is merged into N (so
+    the cond stays a cond); a mapped ``shared`` leaf falls back to the plain
+    batching of the cond (correct, the function then runs on every call).
+    """
+    per_leaves, per_def = jax.tree.flatten(per)
+    shared_leaves, shared_def = jax.tree.flatten(shared)
+    old_leaves, old_def = jax.tree.flatten(old)
+    treedef = (per_def, shared_def, old_def)
+    n_per, n_shared = len(per_leaves), len(shared_leaves)
+    core = lambda *xs: _gated_core(fn_batch, treedef, 1, n_per, n_shared, *xs)  # noqa: E731
+    gated = jax.custom_batching.custom_vmap(core)
+
+    @gated.def_vmap
+    def rule(axis_size, in_batched, *xs):
+        shared_batched = in_batched[1 + n_per:1 + n_per + n_shared]
+        if any(shared_batched):
+            axes = [0 if b else None for b in in_batched]
+            out = jax.vmap(core, in_axes=axes)(*xs)
+            return out, jax.tree.map(lambda _: True, out)
+        n = xs[0].shape[-1] if not in_batched[0] else xs[0].shape[1]
+
+        def merge(x, b):
+            x = x if b else jnp.broadcast_to(x[None], (axis_size,) + x.shape)
+            return x.reshape((axis_size * n,) + x.shape[2:])
+
+        merged = list(xs)
+        for i, b in enumerate(in_batched):
+            if not (1 + n_per <= i < 1 + n_per + n_shared):
+                merged[i] = merge(xs[i], b)
+        d, p, sh, o = _split_leaves(treedef, 1, n_per, n_shared, merged)
+        out = _gated_batch(fn_batch, d, p, sh, o)
+        out = jax.tree.map(lambda y: y.reshape((axis_size, n) + y.shape[1:]), out)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return gated(due, *per_leaves, *shared_leaves, *old_leaves)
+
+
+def gated_update(fn_batch: Callable, due, per, shared, old):
+    """``fn(per, shared) if due else old`` for one sample, with a cheap batching rule.
+
+    Args:
+      fn_batch: ``(per with a leading M axis, shared) -> new (M, ...)``, a
+        pytree shaped like ``old`` with the leading axis.
+      due: () bool.
+      per: pytree of the sample's inputs.
+      shared: pytree of inputs common to every sample (the track).
+      old: pytree returned when not due.
+
+    Returns:
+      the new or the old pytree. Under (nested) ``vmap`` the batch runs
+      ``fn_batch`` once on all its members when any is due (see module
+      docstring), else not at all.
+    """
+    add = lambda x: jnp.asarray(x)[None]  # noqa: E731
+    out = _gated_batch(fn_batch, add(due).astype(bool), jax.tree.map(add, per), shared, jax.tree.map(add, old))
+    return jax.tree.map(lambda y: y[0], out)
+
+
+# ---------------------------------------------------------------------------
+# Path -> reference.
+
+
+def reference_from_offsets(track: Track, ey, v, ax) -> Reference:
+    """:func:`jaxrace.control.forward.make_reference` in JAX (traced offsets (N,))."""
+    ds = track.ds
+    dey = (jnp.roll(ey, -1) - jnp.roll(ey, 1)) / (2 * ds)
+    slope = jnp.arctan(dey)
+    dslope = (jnp.roll(slope, -1) - jnp.roll(slope, 1)) / (2 * ds)
+    kc = track.curvature
+    kappa = (kc + dslope) / (jnp.cos(slope) * (1 - kc * ey))
+    return Reference(ey=ey, slope=slope, kappa=kappa, v=v, ax=ax)
+
+
+def path_frenet(track: Track, path, origin, s0):
+    """Frenet (s (H,), ey (H,)) of an ego-frame path (H, 2) of a car at world pose
+    ``origin`` (x, y, yaw) and progress ``s0`` (m, counts laps).
+
+    Each point is searched near the previous point's progress plus the
+    distance between them (global fallback off the track).
+    """
+    c, sn = jnp.cos(origin[2]), jnp.sin(origin[2])
+    world = origin[:2] + jnp.stack([c * path[:, 0] - sn * path[:, 1], sn * path[:, 0] + c * path[:, 1]], -1)
+
+    def step(carry, p):
+        s_prev, p_prev = carry
+        hint = s_prev + jnp.linalg.norm(p - p_prev)
+        s, ey, _ = to_frenet(track, p, 0.0, hint)
+        return (s, p), (s, ey)
+
+    _, (s, ey) = jax.lax.scan(step, (s0, origin[:2]), world)
+    return s, ey
+
+
+def _smooth_periodic(x, half_width: int, passes: int = 2):
+    """Moving average over 2 half_width + 1 neighbouring points of a periodic (N,) array, ``passes`` times
+    (two passes: a triangular kernel)."""
+    if half_width <= 0:
+        return x
+    n = x.shape[0]
+    for _ in range(passes):
+        padded = jnp.concatenate([x[n - half_width - 1:], x, x[:half_width]])
+        c = jnp.cumsum(padded)
+        x = (c[2 * half_width + 1:] - c[:n]) / (2 * half_width + 1)
+    return x
+
+
+def plan_reference(track: Track, path, origin, s0, speed: str = "plan", rate_hz: float = 10.0,
+                   edge_margin_m: float = 1.5, smooth_points: int = SMOOTH_POINTS) -> Reference:
+    """The Reference the forward controller tracks for a planned path (module docstring).
+
+    Args:
+      track: the track (with a race line).
+      path: (H, 2) planned ego-frame path, m, at ``rate_hz``.
+      origin: (3,) the car's world x, y (m) and yaw (rad) at planning time.
+      s0: its progress, m (counts laps).
+      speed: "plan" or "profile".
+      rate_hz: the path's sampling rate, Hz.
+      edge_margin_m: the reference stays this far inside the track edges, m.
+      smooth_points: half-width, in track points, of the smoothing of the offset.
+
+    Returns:
+      Reference with (N,) leaves on the track's points.
+    """
+    s_pts, ey_pts = path_frenet(track, path, origin, s0)
+    d = s_pts - s0
+    delta = ey_pts - interp_periodic(track, track.raceline_ey, s_pts)
+    # jnp.interp needs increasing knots: a plan that stops or backs up is pinned just ahead.
+    d = jax.lax.associative_scan(jnp.maximum, d) + MIN_SEGMENT_M * jnp.arange(d.shape[0])
+    n_pts = track.xy.shape[0]
+    s_grid = jnp.arange(n_pts, dtype=jnp.float32) * track.ds
+    rel = jnp.mod(s_grid - s0 + BEHIND_M, track.length) - BEHIND_M  # progress of each point past the car
+    offset = _smooth_periodic(jnp.interp(rel, d, delta), smooth_points)
+    ey = jnp.clip(track.raceline_ey + offset, -track.w_right + edge_margin_m, track.w_left - edge_margin_m)
+    if speed == "profile":
+        v, ax = track.raceline_v, track.raceline_ax
+    else:
+        seg = jnp.linalg.norm(jnp.diff(jnp.concatenate([jnp.zeros((1, 2)), path]), axis=0), axis=-1) * rate_hz
+        mid = 0.5 * (jnp.concatenate([jnp.zeros((1,)), d[:-1]]) + d)
+        v = _smooth_periodic(jnp.interp(rel, mid, seg), smooth_points)
+        dv = (jnp.roll(v, -1) - jnp.roll(v, 1)) / (2 * track.ds)
+        ax = v * dv
+    return reference_from_offsets(track, ey, v.astype(jnp.float32), ax.astype(jnp.float32))
+
+
+# ---------------------------------------------------------------------------
+# The driver.
+
+
+@struct.dataclass
+class LearnedState:
+    """Driver state of the learned driver (per race; K driven cars).
+
+    Attributes:
+      history: pose history of every car (:class:`~jaxrace.envs.race_env.History`).
+      ref: Reference with (K, N) leaves: each driven car's current planned reference.
+      plan: (K, H, 2) the last planned ego-frame paths, m.
+      step: () int32 steps acted.
+      num_plans: (K,) int32 plans made for each driven car.
+    """
+
+    history: History
+    ref: Reference
+    plan: jnp.ndarray
+    step: jnp.ndarray
+    num_plans: jnp.ndarray
+
+
+def _policy(rcp_policy):
+    from jaxrace.drivers.rcp import Policy, load_policy
+
+    if rcp_policy is None or isinstance(rcp_policy, Policy):
+        return rcp_policy
+    if isinstance(rcp_policy, (str, os.PathLike)):
+        return load_policy(str(rcp_policy))
+    raise JaxraceError(f"rcp_policy must be a policy folder path or a jaxrace.drivers.rcp.Policy, got "
+                       f"{type(rcp_policy).__name__}")
+
+
+def _car_slots(cars) -> tuple[int, ...]:
+    slots = (cars,) if isinstance(cars, (int, np.integer)) and not isinstance(cars, bool) else cars
+    try:
+        slots = tuple(slots)
+    except TypeError:
+        slots = None
+    if (not slots or any(isinstance(c, bool) or not isinstance(c, (int, np.integer)) or c < 0 for c in slots)
+            or len(set(slots)) != len(slots)):
+        raise JaxraceError(f"cars must be a car slot or distinct car slots (integers >= 0), got {cars!r}")
+    return tuple(int(c) for c in slots)
+
+
+def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: int = 10,
+                   features: FeatureConfig | None = None, cars: int | Sequence[int] = 0, speed: str = "plan",
+                   vehicle: VehicleParams | None = None, forward_config: ForwardConfig | None = None,
+                   edge_margin_m: float = 1.5) -> Driver:
+    """A trajectory planner plus the forward controller (and RCP residual) as a Driver.
+
+    Args:
+      track: the track (with a race line).
+      planner: any planner (see :func:`planner_function`).
+      rcp_policy: None (forward controller alone), a policy folder path or a
+        :class:`jaxrace.drivers.rcp.Policy` (residual and/or learned Q/R).
+      plan_every_steps: steps between plans (10: 10 Hz at dt = 0.01 s).
+      features: the planner's feature settings (default its own; if given it
+        must equal them).
+      cars: the car slot(s) it drives (static); other slots get zero commands
+        (:func:`jaxrace.race.rollout.mix_drivers` gives them to another driver).
+      speed: "plan" (the planner's timing) or "profile" (race line speed profile).
+      vehicle: parameters the LQR gains are designed for (AV-21 defaults).
+      forward_config: the forward controller's tuning. Default: ``ForwardConfig()``
+        with ``speed="profile"``; with ``speed="plan"`` the same with
+        ``speed_scale=1`` (a plan's speed is already the target: a scale below
+        one would compound over replans, each plan starting from the speed the
+        last one left). Pass the tuning the RCP was trained with when it matters.
+      edge_margin_m: m the reference keeps inside the track edges.
+
+    Returns:
+      Driver(init, act) with :class:`LearnedState` as its state.
+
+    Raises:
+      JaxraceError: a bad option, a track without a race line, or mismatched features.
+    """
+    from jaxrace.drivers.rcp import policy_controls, residual_fn
+    from jaxrace.models import rcp as M
+
+    if not isinstance(track, Track):
+        raise JaxraceError(f"track must be a jaxrace Track, got {type(track).__name__}")
+    if not track.has_raceline:
+        raise JaxraceError(f"track {track.name!r} has no race line")
+    plan_fn, own = planner_function(planner)
+    if features is not None and features != own:
+        raise JaxraceError(f"features {features} differ from the planner's feature_config {own}")
+    features = own
+    if isinstance(plan_every_steps, bool) or not isinstance(plan_every_steps, (int, np.integer)) \
+            or plan_every_steps < 1:
+        raise JaxraceError(f"plan_every_steps must be an integer >= 1, got {plan_every_steps!r}")
+    plan_every_steps = int(plan_every_steps)
+    if speed not in SPEEDS:
+        raise JaxraceError(f"speed must be one of {', '.join(SPEEDS)}, got {speed!r}")
+    if not isinstance(edge_margin_m, (int, float)) or isinstance(edge_margin_m, bool) or edge_margin_m < 0:
+        raise JaxraceError(f"edge_margin_m must be a number >= 0, got {edge_margin_m!r}")
+    if forward_config is None:
+        forward_config = ForwardConfig(speed_scale=1.0) if speed == "plan" else ForwardConfig()
+    if not isinstance(forward_config, ForwardConfig):
+        raise JaxraceError(f"forward_config must be a ForwardConfig, got {type(forward_config).__name__}")
+    slots = _car_slots(cars)
+    policy = _policy(rcp_policy)
+    vehicle = av21() if vehicle is None else vehicle
+    ctrl = make_forward_controller(vehicle, forward_config, q=None if policy is None else policy.q,
+                                   r=None if policy is None else policy.r)
+    residual = None
+    if policy is not None and policy.model is not None:
+        residual = residual_fn(*M.split_model(policy.model))
+    rate = float(features.future_rate_hz)
+    num_future, rows = features.num_future, features.past_steps
+    pad = features.future_steps
+    car_idx = jnp.asarray(slots, jnp.int32)
+    ref0 = raceline_reference(track)
+
+    def plan_batch(per, trk):
+        hist, car = per
+
+        def feats(h, c):
+            # The extractor also reads the future rows; pad them with the current pose (unused).
+            pose = jnp.concatenate([h.pose, jnp.broadcast_to(h.pose[-1], (pad,) + h.pose.shape[1:])])
+            s = jnp.concatenate([h.s, jnp.broadcast_to(h.s[-1], (pad,) + h.s.shape[1:])])
+            return tpp_features(features, trk, RaceArrays(pose=pose, s=s), rows, c)
+
+        f = jax.vmap(feats)(hist, car)
+        paths = plan_fn(f).astype(jnp.float32)
+
+        def one_ref(h, c, path):
+            return plan_reference(trk, path, h.pose[-1, c, :3], h.s[-1, c], speed, rate, edge_margin_m)
+
+        return jax.vmap(one_ref)(hist, car, paths), paths
+
+    def init(key, params, state) -> LearnedState:
+        if state.active.shape[0] <= max(slots):
+            raise JaxraceError(f"car slot {max(slots)} does not exist in a race of {state.active.shape[0]} cars")
+        k = len(slots)
+        ref = jax.tree.map(lambda x: jnp.broadcast_to(x, (k,) + x.shape), ref0)
+        return LearnedState(history=init_history(features, state), ref=ref,
+                            plan=jnp.zeros((k, num_future, 2), jnp.float32), step=jnp.zeros((), jnp.int32),
+                            num_plans=jnp.zeros((k,), jnp.int32))
+
+    def act(ds: LearnedState, params, state, key):
+        hist = push_history(ds.history, state)
+        due = ds.step % plan_every_steps == 0
+
+        def update(car, ref, plan):
+            return gated_update(plan_batch, due, (hist, car), params.track, (ref, plan))
+
+        ref, plan = jax.vmap(update)(car_idx, ds.ref, ds.plan)
+
+        def control(car, r):
+            take = lambda x: x[car]  # noqa: E731
+            veh = jax.tree.map(take, params.vehicle)
+            return policy_controls(residual, ctrl, forward_config, veh, params.track, r,
+                                   jax.tree.map(take, state.cars), state.s[car], state.ey[car], state.epsi[car])
+
+        u = jax.vmap(control)(car_idx, ref)
+        c = state.active.shape[0]
+        zeros = jnp.zeros(c, jnp.float32)
+        controls = Controls(steer=zeros.at[car_idx].set(u.steer), accel=zeros.at[car_idx].set(u.accel))
+        new = LearnedState(history=hist, ref=ref, plan=plan, step=ds.step + 1,
+                           num_plans=ds.num_plans + due.astype(jnp.int32))
+        return controls, new
+
+    return Driver(init, act)
+
+
+# ---------------------------------------------------------------------------
+# Registry.
+
+
+def _plan_steps(plan_every_steps, plan_hz) -> int:
+    if plan_hz is None:
+        return plan_every_steps
+    if isinstance(plan_hz, bool) or not isinstance(plan_hz, (int, float)) or not plan_hz > 0:
+        raise JaxraceError(f"plan_hz must be a positive number, got {plan_hz!r}")
+    steps = SAMPLE_RATE_HZ / float(plan_hz)
+    if abs(steps - round(steps)) > 1e-6 or round(steps) < 1:
+        raise JaxraceError(f"plan_hz must divide {SAMPLE_RATE_HZ:g} Hz (a whole number of steps), got {plan_hz!r}")
+    return int(round(steps))
+
+
+def learned_from_options(track, vehicle=None, *, planner: str | None = None, rcp: str | None = None,
+                         plan_every_steps: int = 10, plan_hz: float | None = None, features: FeatureConfig | None = None,
+                         plan_steps: int | None = None, **options) -> Driver:
+    """The ``"learned"`` registry factory.
+
+    Options:
+      planner: a planner folder or TPP run folder (:func:`load_planner_checkpoint`),
+        or ``"constant_velocity"`` (needs ``features``, default FeatureConfig()).
+      rcp: an RCP policy folder (None: the forward controller alone).
+      plan_every_steps / plan_hz: the planning rate (plan_hz must divide 100 Hz).
+      plan_steps: Adam steps of a TPP's most-likely-path search (None: the model's).
+      the rest: :func:`planner_driver`'s keywords (cars, speed, forward_config, edge_margin_m).
+    """
+    from jaxrace.models.planner import ConstantVelocity
+
+    if planner is None:
+        raise JaxraceError("the learned driver needs planner=<planner folder, TPP run folder or 'constant_velocity'>")
+    if plan_steps is not None and (isinstance(plan_steps, bool) or not isinstance(plan_steps, int) or plan_steps < 1):
+        raise JaxraceError(f"plan_steps must be an integer >= 1, got {plan_steps!r}")
+    steps = _plan_steps(plan_every_steps, plan_hz)
+    if planner == "constant_velocity":
+        model = ConstantVelocity(FeatureConfig() if features is None else features)
+    else:
+        plan_config = None
+        if plan_steps is not None:
+            from jaxrace.models.tpp import PlanConfig
+
+            plan_config = PlanConfig(steps=plan_steps)
+        _, model = load_planner_checkpoint(planner, plan_config)
+    return planner_driver(track, model, rcp_policy=rcp, plan_every_steps=steps, features=features, vehicle=vehicle,
+                          **options)
+
+
+def _register():
+    from jaxrace.drivers.registry import register
+
+    register("learned", learned_from_options,
+             "a trajectory planner (planner=<folder>|'constant_velocity') tracked by the forward controller "
+             "(+ rcp=<policy folder>), plan_every_steps / plan_hz")
+
+
+_register()
