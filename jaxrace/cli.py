@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from jaxrace.errors import JaxraceError
@@ -267,7 +268,137 @@ def _add_replay(sub):
     p.set_defaults(func=_cmd_replay)
 
 
-COMMANDS = [_add_tracks, _add_race, _add_data, _add_replay]
+# --- evaluate: closed-loop evaluation tables (sub-commands) -----------------
+
+
+def _cmd_evaluate_rcp(args) -> int:
+    import os
+
+    from jaxrace.eval.rcp_eval import LapConfig, TableConfig, rcp_table, to_markdown
+
+    checkpoints = None
+    if args.checkpoint:
+        checkpoints = {}
+        for item in args.checkpoint:
+            name, sep, path = item.partition("=")
+            name, path = (name, path) if sep else ("rcp", item)
+            if not os.path.isdir(path):
+                raise JaxraceError(f"--checkpoint {item!r}: {path} is not a policy folder")
+            checkpoints[name] = path
+    if args.laps < 1:
+        raise JaxraceError(f"--laps must be >= 1, got {args.laps}")
+    work = args.work or os.path.join("out", "rcp", args.track.replace(":", "_").replace("/", "_"))
+    config = TableConfig(hours=args.hours, seed=args.seed, laps=LapConfig(num_laps=args.laps, seed=args.seed),
+                         references=tuple(args.reference) if args.reference else ("raceline", "centerline"))
+    log = (lambda *a, **k: print(*a, file=sys.stderr, **k)) if not args.quiet else (lambda *a, **k: None)
+    rows = rcp_table(args.track, work, config, checkpoints=checkpoints, progress=not args.quiet, log=log)
+    print(json.dumps(rows, indent=1) if args.json else to_markdown(rows))
+    log(f"saved {os.path.join(work, 'rcp_table.json')} and .md")
+    return 0
+
+
+def _add_evaluate(sub) -> None:
+    p = sub.add_parser("evaluate", help="closed-loop evaluation tables")
+    esub = p.add_subparsers(dest="table", metavar="TABLE", required=True)
+    r = esub.add_parser("rcp", help="tracking error and lap time of the forward controller, the residual "
+                                    "policy (supervised, fine-tuned) and learned Q/R (Table II)")
+    r.add_argument("--track", default="lvms", help="lvms (default), procedural:<seed> or a track CSV")
+    r.add_argument("--work", help="work folder for data, runs and the table (default out/rcp/<track>)")
+    r.add_argument("--checkpoint", action="append", metavar="[NAME=]FOLDER",
+                   help="evaluate this policy folder instead of training (repeatable; default name rcp)")
+    r.add_argument("--reference", action="append", choices=("raceline", "centerline"),
+                   help="reference(s) to track (default both)")
+    r.add_argument("--laps", type=int, default=8, help="laps per controller and reference (default 8)")
+    r.add_argument("--hours", type=float, default=0.3, help="car-hours of demonstrations generated (default 0.3)")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--json", action="store_true", help="print the rows as JSON instead of markdown")
+    r.add_argument("--quiet", action="store_true", help="no progress output")
+    r.set_defaults(func=_cmd_evaluate_rcp)
+
+    t = esub.add_parser("tables", help="the original study's Tables I-III from a dataset and trained models "
+                                       "(makes what is missing under --work)")
+    t.add_argument("--work", default=os.path.join("out", "tables"), help="work folder (default out/tables)")
+    t.add_argument("--data", help="dataset folder (default: generate --hours into WORK/data)")
+    t.add_argument("--preset", choices=("cpu", "full"), default="cpu",
+                   help="cpu: reduced models and steps (default); full: the paper's sizes, for a GPU")
+    t.add_argument("--hours", type=float, default=2.0, help="car-hours generated when --data is not given")
+    t.add_argument("--table", type=int, action="append", choices=(1, 2, 3), help="make only these (repeatable)")
+    t.add_argument("--tpp-steps", type=int, default=0, help="TPP steps (0: the preset's)")
+    t.add_argument("--baseline-steps", type=int, default=0, help="steps of each baseline (0: the preset's)")
+    t.add_argument("--ablation-steps", type=int, default=0, help="steps of each ablation TPP (0: half the TPP's)")
+    t.add_argument("--eval-batches", type=int, default=8, help="evaluation batches per scene and model (0: all)")
+    t.add_argument("--rcp-laps", type=int, default=8, help="laps per controller and reference in Table II")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--json", action="store_true", help="print the result as JSON instead of markdown")
+    t.add_argument("--quiet", action="store_true", help="no progress output")
+    t.set_defaults(func=_cmd_evaluate_tables)
+    c = esub.add_parser("closed-loop", help="an ego driver racing ten expert opponents: positions, overtakes, "
+                                            "contacts, off-track time, courtesy")
+    c.add_argument("--track", default="lvms")
+    c.add_argument("--ego", default="expert", help="registered driver of the ego (default expert); see "
+                                                   "`jaxrace race --help` for names")
+    c.add_argument("--ego-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="option of the ego driver (repeatable), e.g. checkpoint=DIR")
+    c.add_argument("--races", type=int, default=16)
+    c.add_argument("--laps", type=int, default=5)
+    c.add_argument("--cars", type=int, default=11, help="cars per race, the ego included (default 11)")
+    c.add_argument("--grid-slot", default="mid", help="mid (default), random, front, back or a number")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--json", action="store_true", help="print JSON lines instead of markdown")
+    c.set_defaults(func=_cmd_evaluate_closed_loop)
+
+
+def _cmd_evaluate_tables(args) -> int:
+    from jaxrace.eval.tables import TablesConfig, make_tables, to_markdown
+
+    cfg = TablesConfig(preset=args.preset, hours=args.hours, seed=args.seed, tpp_steps=args.tpp_steps,
+                       baseline_steps=args.baseline_steps, ablation_steps=args.ablation_steps,
+                       eval_batches=args.eval_batches, rcp_laps=args.rcp_laps,
+                       tables=tuple(sorted(set(args.table))) if args.table else (1, 2, 3))
+    log = (lambda *a, **k: None) if args.quiet else (lambda *a, **k: print(*a, file=sys.stderr, **k))
+    result = make_tables(args.work, cfg, data_dir=args.data, progress=not args.quiet, log=log)
+    print(json.dumps(result, indent=1, default=str) if args.json else to_markdown(result))
+    log(f"saved {os.path.join(args.work, 'tables.json')} and tables.md ({result['seconds']:.0f} s)")
+    return 0
+
+
+def _option_value(text: str):
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return {"true": True, "false": False}.get(text.lower(), text)
+
+
+def _cmd_evaluate_closed_loop(args) -> int:
+    from jaxrace.drivers.registry import make_driver
+    from jaxrace.eval.closed_loop import ClosedLoopConfig, json_rows, markdown_table, report_rows, run_closed_loop
+    from jaxrace.track.io import get_track
+
+    options = {}
+    for item in args.ego_option:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise JaxraceError(f"--ego-option {item!r}: expected KEY=VALUE")
+        options[key] = _option_value(value)
+    if args.races < 1:
+        raise JaxraceError(f"--races must be >= 1, got {args.races}")
+    slot = int(args.grid_slot) if args.grid_slot.isdigit() else args.grid_slot
+    track = get_track(args.track)
+    config = ClosedLoopConfig(num_cars=args.cars, laps=args.laps, grid_slot=slot)
+    ego = make_driver(args.ego, track, **options)
+    result = run_closed_loop(track, ego, num_races=args.races, config=config, seed=args.seed, latency=True)
+    rows = report_rows(result, ego_label=args.ego)
+    print(json_rows(rows, track=track.name, races=args.races, laps=args.laps, cars=args.cars)
+          if args.json else markdown_table(rows))
+    return 0
+
+
+# --- end of evaluate ---------------------------------------------------------
+
+
+COMMANDS = [_add_tracks, _add_race, _add_data, _add_replay, _add_evaluate]
 
 
 def build_parser() -> argparse.ArgumentParser:
