@@ -241,10 +241,15 @@ def grip_budget(vehicle: VehicleParams, vx, ay, bank=0.0, usage=0.95):
     Returns:
       (most deceleration, most acceleration), both >= 0, m/s^2.
     """
+    return grip_budget_banked(vehicle, vx, ay, jnp.cos(bank), jnp.sin(bank), usage)
+
+
+def grip_budget_banked(vehicle: VehicleParams, vx, ay, cos_bank, sin_bank, usage=0.95):
+    """:func:`grip_budget` with the bank given by its cosine and sine (callers that have them skip the trig)."""
     q = 0.5 * vehicle.rho * vx * vx
     down = q * jnp.minimum(vehicle.cl_a_front * vehicle.wheelbase / vehicle.lr,
                            vehicle.cl_a_rear * vehicle.wheelbase / vehicle.lf)
-    cb, sb = jnp.cos(bank), jnp.sin(bank)
+    cb, sb = cos_bank, sin_bank
     g_road = 9.81 * cb + ay * sb
     g_eff = jnp.maximum(g_road + down / vehicle.mass, 0.1)
     ay_tyre = ay * cb - 9.81 * sb

@@ -50,6 +50,7 @@ import numpy as np
 from jaxrace.control.forward import (
     RCP_LOOKAHEADS_M,
     ForwardConfig,
+    grip_budget_banked,
     make_forward_controller,
     raceline_reference,
 )
@@ -58,7 +59,6 @@ from jaxrace.data.format import CAR_FIELDS, SAMPLES_PER_CAR_HOUR
 from jaxrace.drivers.expert import (
     TABLE_COLUMNS,
     expert_driver,
-    grip_budget,
     lookup,
     race_minor,
     steer_at,
@@ -178,7 +178,7 @@ def lane_forward_commands(track, vehicle=None, config: ForwardConfig = ForwardCo
         ax_ff = here[..., col["ax"]] * scale * scale
         accel = ax_ff + config.speed_gain * (v_target - vx) + resistance_accel(veh, vx)
         cos_b, sin_b = sincos(here[..., col["bank"]])
-        brake, drive = grip_budget(veh, vx, vx * cars.r, cos_b, sin_b)
+        brake, drive = grip_budget_banked(veh, vx, vx * cars.r, cos_b, sin_b)
         return jnp.stack(steer, axis=-1), jnp.clip(accel, -brake, drive)
 
     batched = race_minor(commands)

@@ -75,6 +75,7 @@ from flax import struct
 
 from jaxrace.control.forward import (
     ForwardConfig,
+    grip_budget_banked,
     make_forward_controller,
     raceline_reference,
 )
@@ -654,24 +655,6 @@ def steer_at(ctrl, vx, steer, x, kappa, kappa_tyre, max_correction_accel=None):
     return u
 
 
-def grip_budget(vehicle: VehicleParams, vx, ay, cos_bank, sin_bank, usage=0.95):
-    """:func:`jaxrace.control.forward.grip_budget` with the bank given by its cosine and sine."""
-    q = 0.5 * vehicle.rho * vx * vx
-    down = q * jnp.minimum(vehicle.cl_a_front * vehicle.wheelbase / vehicle.lr,
-                           vehicle.cl_a_rear * vehicle.wheelbase / vehicle.lf)
-    g_road = GRAVITY * cos_bank + ay * sin_bank
-    g_eff = jnp.maximum(g_road + down / vehicle.mass, 0.1)
-    ay_tyre = ay * cos_bank - GRAVITY * sin_bank
-    mu_y = vehicle.mu * jnp.minimum(vehicle.d_f, vehicle.d_r)
-    ay_max = usage * mu_y * g_eff
-    frac = jnp.clip(jnp.abs(ay_tyre) / ay_max, 0.0, 1.0)
-    ellipse = usage * vehicle.mu * vehicle.d_x * g_eff * jnp.sqrt(jnp.maximum(1.0 - frac * frac, 0.0))
-    down_f = q * vehicle.cl_a_front
-    front = (g_road * vehicle.lr + down_f * vehicle.wheelbase / vehicle.mass
-             - jnp.abs(ay_tyre) * vehicle.lr / (usage * mu_y)) / vehicle.cog_height
-    return ellipse, jnp.clip(front, 0.0, ellipse)
-
-
 def skilled_control(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleParams, cars, s, ey, epsi, here,
                     offset, v_cap, margin):
     """The experts' low-level controller; returns (steer, accel) for every car (C, ...).
@@ -716,7 +699,7 @@ def skilled_control(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleP
     ax_ff = jnp.where(v_prof <= v_cap, jnp.minimum(col(here, "grip_ax"), 0.0) * scale * scale, 0.0)
     accel = ax_ff + config.speed_gain * (v_t - vx) + resistance_accel(veh, vx)
     cos_h, sin_h = sincos(col(here, "bank"))
-    brake, drive = grip_budget(veh, vx, vx * cars.r, cos_h, sin_h, config.grip_usage)
+    brake, drive = grip_budget_banked(veh, vx, vx * cars.r, cos_h, sin_h, config.grip_usage)
     # Flat out means what the engine can give, not more.
     drive = jnp.minimum(drive, drive_force_limit(veh, vx) / veh.mass)
     return steer, jnp.clip(accel, -brake, drive)
