@@ -85,6 +85,7 @@ import numpy as np
 from flax import struct
 
 from jaxrace.errors import JaxraceError
+from jaxrace.eval.race_metrics import attribute_contacts
 from jaxrace.race.state import RaceConfig, RaceState, StepRecord
 from jaxrace.track.frenet import interp_periodic, wrap_progress
 from jaxrace.track.track import Track
@@ -350,15 +351,9 @@ def update_courtesy(config: CourtesyConfig, track: Track, car_length, car_width,
 
     # --- contacts, with the attribution rule of race_metrics ---
     partner = jnp.where((step.contact >= 0) & active, step.contact, -1)
-    onset = (partner >= 0) & ((partner != tally.prev_partner) | (tally.since_contact > config.contact_repeat_s))
-    last_partner = jnp.where(partner >= 0, partner, tally.prev_partner)
-    since_contact = jnp.where(partner >= 0, 0.0, tally.since_contact + dt)
+    onset, caused, last_partner, since_contact = attribute_contacts(
+        partner, tally.prev_partner, tally.since_contact, s, ey, lat, car_length, length, dt, config.contact_repeat_s)
     p = jnp.clip(partner, 0, c - 1)
-    p_gap = wrap_progress(s[p] - s, length)  # > 0: partner ahead
-    p_along = jnp.abs(p_gap) < 0.5 * car_length
-    toward_me = lat * jnp.sign(ey[p] - ey)
-    toward_partner = lat[p] * jnp.sign(ey - ey[p])
-    caused = onset & jnp.where(p_along, toward_me > toward_partner, p_gap > 0)
     suffered = onset & caused[p] & (partner[p] == idx)
 
     ds_ = jnp.where(active & tally.started, s - tally.prev_s, 0.0)

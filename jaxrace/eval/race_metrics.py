@@ -78,6 +78,40 @@ def init_metrics(state: RaceState) -> RaceMetrics:
         prev_spun=jnp.zeros(c, bool))
 
 
+def attribute_contacts(partner, prev_partner, since_contact, s, ey, lateral_speed, car_length, track_length, dt,
+                       repeat_s: float = 1.0):
+    """Contact onsets of one race's cars and the car that caused each.
+
+    A contact starts when a car touches a partner other than its last one,
+    or the same one again after ``repeat_s`` without contact. It was caused
+    by the car behind (the partner ahead in progress), or, when the two are
+    alongside (progress gap under half a car length), by the car that moved
+    toward the other faster.
+
+    Args:
+      partner: (C,) int32 partner in contact now, -1 for none.
+      prev_partner, since_contact: (C,) the last partner and the seconds
+        since the last contact (carried between steps).
+      s, ey: (C,) Frenet progress and offset, m.
+      lateral_speed: (C,) speed across the track, m/s.
+      car_length: (C,) or scalar, m.
+      track_length: m; dt: s.
+
+    Returns:
+      (onset (C,) bool, caused (C,) bool, new prev_partner, new since_contact).
+    """
+    onset = (partner >= 0) & ((partner != prev_partner) | (since_contact > repeat_s))
+    last_partner = jnp.where(partner >= 0, partner, prev_partner)
+    since = jnp.where(partner >= 0, 0.0, since_contact + dt)
+    p = jnp.clip(partner, 0, partner.shape[-1] - 1)
+    gap = wrap_progress(s[p] - s, track_length)  # > 0: partner ahead of me
+    alongside = jnp.abs(gap) < 0.5 * car_length
+    toward_me = lateral_speed * jnp.sign(ey[p] - ey)
+    toward_partner = lateral_speed[p] * jnp.sign(ey - ey[p])
+    caused = onset & jnp.where(alongside, toward_me > toward_partner, gap > 0)
+    return onset, caused, last_partner, since
+
+
 def _lateral_speed(state: RaceState):
     cars = state.cars
     return cars.vx * jnp.sin(state.epsi) + cars.vy * jnp.cos(state.epsi)
@@ -105,16 +139,9 @@ def update_metrics(m: RaceMetrics, params: RaceParams, old: RaceState, new: Race
     suffered = jnp.sum(swap, axis=0).astype(jnp.int32)
     # contacts at onset, with attribution
     partner = jnp.where(new.contact.in_contact & active, new.contact.partner, -1)
-    onset = (partner >= 0) & ((partner != m.prev_partner) | (m.since_contact > 1.0))
-    last_partner = jnp.where(partner >= 0, partner, m.prev_partner)
-    since = jnp.where(partner >= 0, 0.0, m.since_contact + dt)
-    p = jnp.clip(partner, 0, c - 1)
-    gap = wrap_progress(new.s[p] - new.s, track.length)  # > 0: partner ahead of me
-    alongside = jnp.abs(gap) < 0.5 * params.vehicle.length
-    lat = _lateral_speed(new)
-    toward_me = lat * jnp.sign(new.ey[p] - new.ey)
-    toward_partner = lat[p] * jnp.sign(new.ey - new.ey[p])
-    caused = onset & jnp.where(alongside, toward_me > toward_partner, gap > 0)
+    onset, caused, last_partner, since = attribute_contacts(
+        partner, m.prev_partner, m.since_contact, new.s, new.ey, _lateral_speed(new), params.vehicle.length,
+        track.length, dt)
     speed = jnp.where(onset, new.contact.rel_speed, 0.0)
     # tactics
     tactic = jnp.where(active, tactic, 0)
