@@ -8,9 +8,13 @@ steps with ``max_cars`` slots. Each race is a rolling start of a pack at a
 random place on the track (gaps, offsets and speeds drawn; see
 :func:`jaxrace.race.grid.random_pack`), so even short episodes hold drafting,
 overtaking and yielding; the field size is 1 (a solo lap) with probability
-``solo_fraction`` and otherwise uniform in 2..max_cars. Personalities are
-drawn per car, and vehicle parameters and road friction are optionally
-randomised.
+``solo_fraction`` and otherwise uniform in 2..max_cars. The field sizes of a
+shard are a stratified sample of that mix (its quantiles at (k + 1/2) / R,
+in an order drawn from the shard's key), so the car count of every shard is
+known before it is simulated and the dataset holds at least the requested
+car-hours (:meth:`GenerateConfig.plan`) instead of missing them by the luck
+of the draw. Personalities are drawn per car, and vehicle parameters and
+road friction are optionally randomised.
 
 Per car and step the shard keeps the state the expert acted on (pose,
 velocities, yaw rate, steering, Frenet s/ey/epsi, laps, the last contact
@@ -75,6 +79,9 @@ from jaxrace.track.io import get_track
 from jaxrace.vehicle.params import av21, broadcast, randomize
 
 
+RETIRE_MARGIN = 0.005
+
+
 @dataclasses.dataclass(frozen=True)
 class GenerateConfig:
     """What ``jaxrace generate`` makes (all of it goes into the manifest)."""
@@ -106,27 +113,43 @@ class GenerateConfig:
         multi = (2 + self.max_cars) / 2 if self.max_cars > 1 else 1.0
         return self.solo_fraction * 1.0 + (1 - self.solo_fraction) * multi
 
+    def field_sizes(self, num_races: int) -> np.ndarray:
+        """Field sizes of a shard of ``num_races`` races, ascending: the mix's quantiles at (k + 1/2) / R."""
+        u = (np.arange(num_races) + 0.5) / num_races
+        if self.max_cars == 1:
+            return np.ones(num_races, np.int32)
+        p = self.solo_fraction
+        multi = 2 + np.floor((u - p) / max(1.0 - p, 1e-12) * (self.max_cars - 1))
+        return np.where(u < p, 1, np.clip(multi, 2, self.max_cars)).astype(np.int32)
+
+    def plan(self) -> tuple[int, int]:
+        """(shards, races per shard): the fewest shards of at most ``races_per_shard`` races, then the
+        fewest races per shard, whose field sizes hold at least the requested car-hours plus
+        :data:`RETIRE_MARGIN` (cars that retire before the episode ends stop being logged)."""
+        target = self.hours * SAMPLES_PER_CAR_HOUR * (1.0 + RETIRE_MARGIN)
+        cap, steps = self.races_per_shard, self.episode_steps
+        shards = max(1, math.ceil(target / (cap * steps * self.expected_cars)))
+        while True:
+            start = max(1, math.floor(target / (shards * steps * self.expected_cars)) - self.max_cars)
+            for r in range(min(start, cap), cap + 1):
+                if shards * int(self.field_sizes(r).sum()) * steps >= target:
+                    return shards, r
+            shards += 1
+
     def num_shards(self) -> int:
-        per_shard = self.races_per_shard * self.episode_steps * self.expected_cars
-        return max(1, math.ceil(self.hours * SAMPLES_PER_CAR_HOUR / per_shard))
+        return self.plan()[0]
 
     def sized(self) -> "GenerateConfig":
-        """The same configuration with the races spread evenly over the shards.
-
-        The shard count is what ``races_per_shard`` needs for the hours; the
-        races per shard are then cut so the last shard is not mostly surplus.
-        """
-        need = math.ceil(self.hours * SAMPLES_PER_CAR_HOUR / (self.episode_steps * self.expected_cars))
-        per_shard = math.ceil(need / self.num_shards())
-        return dataclasses.replace(self, races_per_shard=max(1, min(self.races_per_shard, per_shard)))
+        """The same configuration with ``races_per_shard`` cut to what :meth:`plan` needs."""
+        return dataclasses.replace(self, races_per_shard=self.plan()[1])
 
 
 def _shard_races(config: GenerateConfig, track, key):
     """Race params, initial states and field sizes of one shard (pure in the key)."""
     r, c = config.races_per_shard, config.max_cars
     k_n, k_solo, k_veh, k_mu, k_start, k_drv = jr.split(key, 6)
-    solo = jr.uniform(k_solo, (r,)) < config.solo_fraction
-    n = jnp.where(solo, 1, jr.randint(k_n, (r,), 2, c + 1)) if c > 1 else jnp.ones(r, jnp.int32)
+    del k_solo  # (kept so the other keys of a shard stay what they were)
+    n = jr.permutation(k_n, jnp.asarray(config.field_sizes(r)))
     base = broadcast(av21(), c)
     if config.randomize > 0:
         veh = jax.vmap(lambda k: randomize(k, base, config.randomize))(jr.split(k_veh, r))
