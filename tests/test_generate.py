@@ -55,6 +55,33 @@ def test_dataset_holds_what_the_manifest_says(reference):
     samples = sum(int(ds.race(k)["active"].sum()) for k in range(ds.num_races))
     assert samples == manifest["totals"]["samples"]
     assert abs(manifest["totals"]["car_hours"] - samples / 360000) < 1e-9
+    assert samples >= SMALL.hours * 360000  # at least the hours asked for
+
+
+@pytest.mark.parametrize("hours, kwargs", [
+    (60.0, {}), (0.5, {}), (0.02, dict(races_per_shard=6, episode_steps=150)),
+    (0.3, dict(max_cars=3, solo_fraction=0.6, episode_steps=3000, races_per_shard=64)),
+    (5.0, dict(max_cars=1, races_per_shard=7)), (1.0, dict(solo_fraction=1.0)), (1.0, dict(solo_fraction=0.0)),
+])
+def test_the_shard_plan_holds_the_hours_asked_for(hours, kwargs):
+    from jaxrace.data.generate import RETIRE_MARGIN
+
+    config = GenerateConfig(hours=hours, **kwargs)
+    shards, races = config.plan()
+    sizes = config.field_sizes(races)
+    slots = shards * int(sizes.sum()) * config.episode_steps
+    assert 1 <= races <= config.races_per_shard
+    assert slots >= hours * 360000 * (1 + RETIRE_MARGIN)
+    # One race fewer per shard would not do, or the shards are full.
+    fewer = shards * int(config.field_sizes(races - 1).sum()) * config.episode_steps if races > 1 else 0
+    assert fewer < hours * 360000 * (1 + RETIRE_MARGIN) or races == config.races_per_shard
+    # The sizes are the mix: solo with solo_fraction, the rest spread over 2..max_cars.
+    assert sizes.min() >= 1 and sizes.max() <= config.max_cars
+    if 0 < config.solo_fraction < 1 and config.max_cars > 1:
+        assert abs(np.mean(sizes == 1) - config.solo_fraction) <= 1.0 / races + 1e-9
+        assert set(np.unique(sizes[sizes > 1])) <= set(range(2, config.max_cars + 1))
+    # The sized configuration plans the same shards.
+    assert config.sized().plan() == (shards, races) and config.sized().num_shards() == shards
 
 
 def test_same_seed_gives_the_same_bytes_and_another_seed_does_not(reference, tmp_path):
