@@ -31,8 +31,11 @@ import jax
 jax.config.update("jax_platforms", "cpu")
 from jaxrace._cache import enable_compilation_cache
 enable_compilation_cache()
+# Generous heartbeat and shutdown timeouts: on a loaded 2-core machine one
+# worker can starve long enough (compiling) for the defaults to declare it dead.
 jax.distributed.initialize(coordinator_address=sys.argv[1], num_processes=2, process_id=int(sys.argv[2]),
-                           initialization_timeout=120)
+                           initialization_timeout=300, heartbeat_timeout_seconds=600,
+                           shutdown_timeout_seconds=600)
 from jaxrace.data.generate import GenerateConfig, generate
 config = GenerateConfig(**json.loads(sys.argv[4]))
 manifest = generate(sys.argv[3], config, progress=False)
