@@ -142,6 +142,11 @@ def _tpp_config(cfg: TablesConfig, features: FeatureConfig | None = None, steps:
     return dataclasses.replace(base, **changes)
 
 
+def _plan_config(cfg: TablesConfig):
+    """The most-likely-path search of the tables: the preset's, also for models trained with another."""
+    return _tpp_config(cfg).model.plan
+
+
 def _baseline_config(cfg: TablesConfig, name: str, features: FeatureConfig):
     from jaxrace.learn import baselines as LB
 
@@ -202,7 +207,7 @@ def table1(data_dir: str, work_dir: str, cfg: TablesConfig, *, progress: bool = 
         log(f"Table I: training the TPP ({tcfg.steps} steps) in {tpp_dir}")
         L.train(data_dir, tpp_dir, tcfg, progress=progress, log=log)
     model, tcfg = L.load_model(tpp_dir)
-    planners = {"tpp": TPPPlanner(model)}
+    planners = {"tpp": TPPPlanner(model, _plan_config(cfg))}
     ids = {"tpp": checkpoint_identity(tpp_dir)}
     for name in BASELINES:
         out = os.path.join(work_dir, "baselines", name)
@@ -259,7 +264,7 @@ def table3(data_dir: str, work_dir: str, cfg: TablesConfig, *, progress: bool = 
         _, val_ids = split(ds, tcfg.val_fraction, tcfg.split_seed)
         scene = _eval_scenes(ds, val_ids, dataclasses.replace(tcfg.features, motion_dropout=0.0),
                              tcfg.eval_batch_size, cfg.seed, scenes=(None,))["all"]
-        m = evaluate(TPPPlanner(model), scene(), max_batches=cfg.eval_batches or None)
+        m = evaluate(TPPPlanner(model, _plan_config(cfg)), scene(), max_batches=cfg.eval_batches or None)
         rows.append({"variant": name, "past_interval_s": dt, "raceline_input": rl, **m})
         ids[name] = checkpoint_identity(run)
     return rows, ids

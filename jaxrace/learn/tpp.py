@@ -101,12 +101,12 @@ class TPPConfig:
 def cpu_recipe() -> TPPConfig:
     """The short CPU recipe: reduced encoders and flow, minutes of training on a few car-hours.
 
-    Planning is lighter than the default (3 starts: constant velocity, mean
-    path, one random; 50 Adam steps at 0.1), which keeps its compile and the
-    evaluation short on a CPU."""
+    Planning uses two starts (the constant-velocity and the mean path) of
+    the default 400-step search: fewer steps leave the most likely path
+    unconverged (see :class:`~jaxrace.models.tpp.PlanConfig`)."""
     enc = MobileNetConfig(width=0.5, num_blocks=6, head_channels=256, out_features=64)
     return TPPConfig(model=TPPModelConfig(encoder=enc, flow=NAFConfig(num_layers=2, hidden=128, num_units=8),
-                                          plan=PlanConfig(num_starts=3, steps=50, lr=0.1)),
+                                          plan=PlanConfig(num_starts=2)),
                      optim=OptimConfig(lr=2e-3, warmup_steps=50), steps=1500, batch_size=128, log_every=50,
                      val_batches=4, eval_batch_size=256, eval_batches=8, standardization_batches=8)
 
