@@ -87,11 +87,21 @@ def test_local_search_matches_global_for_moving_points():
     track = _procedural(5)
     s, ey, epsi = _random_frenet(track, 2000, jax.random.PRNGKey(1), lap_range=(0, 4))
     xy, heading = _to_world(track, s, ey)
-    # The previous progress is up to 1 m behind (a car at 100 m/s over 0.01 s).
-    hint = s - jax.random.uniform(jax.random.PRNGKey(2), s.shape, minval=-0.3, maxval=1.0)
+    # The previous progress is up to 2.5 m behind (a car at 100 m/s moves 1 m
+    # in a step; the rest is margin for collision corrections) or 1.5 m ahead.
+    hint = s - jax.random.uniform(jax.random.PRNGKey(2), s.shape, minval=-1.5, maxval=2.5)
     s_loc, ey_loc, _ = _local(track, xy, heading, hint)
     np.testing.assert_allclose(np.asarray(s_loc), np.asarray(s), atol=0.01)
     np.testing.assert_allclose(np.asarray(ey_loc), np.asarray(ey), atol=0.01)
+
+
+def test_a_spacing_too_fine_for_the_local_search_is_refused():
+    xy = np.stack([100 * np.cos(np.linspace(0, 2 * np.pi, 200, endpoint=False)),
+                   60 * np.sin(np.linspace(0, 2 * np.pi, 200, endpoint=False))], axis=-1)
+    w = np.full(200, 6.0)
+    with pytest.raises(JaxraceError, match="spacing must be at least 0.3 m, got 0.1"):
+        make_track(xy, w, w, name="fine", spacing=0.1, raceline=False)
+    assert make_track(xy, w, w, name="ok", spacing=0.3, raceline=False).ds > 0.29
 
 
 def test_to_frenet_falls_back_to_global_search_with_a_wrong_hint():

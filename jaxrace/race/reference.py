@@ -48,8 +48,8 @@ from jaxrace.track.track import Track, track_arrays64
 from jaxrace.vehicle.dynamics import CarState, Controls
 from jaxrace.vehicle.reference import STATE_FIELDS, params_to_numpy, reference_step_batch
 
-WINDOW_BACK = 6  # points behind the hint searched by the local Frenet search (as frenet.py)
-WINDOW_AHEAD = 10  # points ahead
+WINDOW_BACK = 3  # points behind the hint searched by the local Frenet search (as frenet.py)
+WINDOW_AHEAD = 5  # points ahead
 RETIRE_EPSI = 0.6  # rad: a car turned further across the track ...
 RETIRE_SPEED = 2.0  # m/s: ... and slower than this retires (as step.py)
 

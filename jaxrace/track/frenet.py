@@ -34,8 +34,8 @@ import jax.numpy as jnp
 
 from jaxrace.track.track import Track
 
-WINDOW_BACK = 6  # points behind the hint searched by the local search
-WINDOW_AHEAD = 10  # points ahead
+WINDOW_BACK = 3  # points behind the hint searched by the local search
+WINDOW_AHEAD = 5  # points ahead
 
 
 def wrap_angle(a):

@@ -243,6 +243,11 @@ def make_track(
       vehicle: VehicleParams for the speed profile (AV-21 defaults if None).
     """
     source = source or name
+    min_spacing = 0.3  # m
+    if not (isinstance(spacing, (int, float)) and spacing >= min_spacing):
+        raise JaxraceError(f"{source}: spacing must be at least {min_spacing} m, got {spacing!r} (the race step's "
+                           "local Frenet search looks 5 points ahead, which must exceed a step at 100 m/s plus "
+                           "collision corrections)")
     xy, w_left, w_right, bank = validate_outline(source, xy, w_left, w_right, bank)
     p, heading, curvature, wl, wr, bk, length = resample_closed(xy, w_left, w_right, bank, spacing)
     fold = np.maximum(wl, wr) * np.abs(curvature)
