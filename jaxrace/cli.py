@@ -216,7 +216,8 @@ def _add_data(sub):
     p.add_argument("--track", default="lvms", help="lvms (default), procedural:<seed> or a track CSV")
     p.add_argument("--cars", type=int, default=11, help="most cars per race (default 11)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--races-per-shard", type=int, default=512, help="most races per jitted chunk and shard (default 512; the plan may use fewer)")
+    p.add_argument("--races-per-shard", type=int, default=512,
+                   help="most races per jitted chunk and shard (default 512; the plan may use fewer)")
     p.add_argument("--episode-steps", type=int, default=1000, help="steps per race (100 Hz)")
     p.add_argument("--randomize", type=float, default=0.0, help="relative jitter of vehicle parameters")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
