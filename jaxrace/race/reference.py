@@ -44,12 +44,11 @@ import numpy as np
 from jaxrace.race.collision import CollisionConfig, ContactRecord
 from jaxrace.race.slipstream import SlipstreamConfig
 from jaxrace.race.state import RaceConfig, RaceParams, RaceState, StepRecord, WallConfig
+from jaxrace.track.frenet import WINDOW_AHEAD, WINDOW_BACK  # the local Frenet search's window
 from jaxrace.track.track import Track, track_arrays64
 from jaxrace.vehicle.dynamics import CarState, Controls
 from jaxrace.vehicle.reference import STATE_FIELDS, params_to_numpy, reference_step_batch
 
-WINDOW_BACK = 3  # points behind the hint searched by the local Frenet search (as frenet.py)
-WINDOW_AHEAD = 5  # points ahead
 RETIRE_EPSI = 0.6  # rad: a car turned further across the track ...
 RETIRE_SPEED = 2.0  # m/s: ... and slower than this retires (as step.py)
 
