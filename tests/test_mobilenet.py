@@ -11,8 +11,8 @@ import pytest
 from flax import nnx
 
 from jaxrace.errors import JaxraceError
-from jaxrace.models.mobilenet import (MOBILENET_V3_SMALL, BlockSpec, InvertedResidual, MobileNet1D, MobileNetConfig,
-                                      make_divisible, stride_schedule)
+from jaxrace.models.mobilenet import (MOBILENET_V3_SMALL, BlockSpec, DepthwiseConv1D, InvertedResidual, MobileNet1D,
+                                      MobileNetConfig, depthwise_conv1d, make_divisible, stride_schedule)
 
 TINY = MobileNetConfig(width=0.25, num_blocks=4, head_channels=32, out_features=8, divisor=4)
 
@@ -70,6 +70,33 @@ def test_full_encoder_on_tpp_inputs(length, channels):
     assert out.shape == (7, 128)
     n = sum(x.size for x in jax.tree.leaves(params))
     assert 0.8e6 < n < 1.1e6  # MobileNetV3-small without its classifier
+
+
+@pytest.mark.parametrize("length,kernel,stride", [(13, 3, 1), (13, 5, 2), (4, 5, 2), (1, 3, 2), (50, 5, 2)])
+def test_depthwise_equals_grouped_convolution(length, kernel, stride):
+    """The slice-sum depthwise convolution is nnx.Conv(feature_group_count=C): same draw, values, gradients."""
+    c = 8
+    ours = DepthwiseConv1D(c, kernel, stride, rngs=nnx.Rngs(3))
+    ref = nnx.Conv(c, c, (kernel,), strides=(stride,), feature_group_count=c, use_bias=False, rngs=nnx.Rngs(3))
+    np.testing.assert_array_equal(np.asarray(ours.kernel[...]), np.asarray(ref.kernel[...]))
+    x = jr.normal(jr.PRNGKey(0), (2, 3, length, c))
+    y = ours(x)
+    assert y.shape == (2, 3, -(-length // stride), c)
+    np.testing.assert_allclose(np.asarray(y), np.asarray(ref(x)), rtol=1e-5, atol=1e-6)
+    weights = jr.normal(jr.PRNGKey(1), y.shape)
+
+    def grouped(w, x):
+        flat = x.reshape((-1,) + x.shape[-2:])
+        out = jax.lax.conv_general_dilated(flat, w, (stride,), "SAME", dimension_numbers=("NWC", "WIO", "NWC"),
+                                           feature_group_count=c)
+        return out.reshape(x.shape[:-2] + out.shape[-2:])
+
+    w = ref.kernel[...]
+    np.testing.assert_allclose(np.asarray(grouped(w, x)), np.asarray(y), rtol=1e-5, atol=1e-6)
+    g_ref = jax.grad(lambda w, x: jnp.sum(grouped(w, x) * weights), argnums=(0, 1))(w, x)
+    g_ours = jax.grad(lambda w, x: jnp.sum(depthwise_conv1d(x, w, stride) * weights), argnums=(0, 1))(w, x)
+    for a, b in zip(g_ours, g_ref):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
 
 
 def test_stride_schedule_reduces_strides_only_for_short_inputs():

@@ -194,6 +194,39 @@ def stride_schedule(config: MobileNetConfig, length: int) -> tuple[tuple[int, ..
     return tuple(strides), length
 
 
+class DepthwiseConv1D(nnx.Module):
+    """Depthwise 1-D convolution with SAME padding: (..., L, C) -> (..., ceil(L / stride), C).
+
+    The same parameter (``kernel`` (k, 1, C), LeCun-normal initialisation,
+    drawn like ``nnx.Conv(C, C, (k,), feature_group_count=C)`` draws it) and
+    the same values as that grouped convolution to float32 rounding, computed
+    as a sum of k strided slices times the tap weights. XLA:CPU runs a
+    grouped convolution, and its gradients, several times slower than these
+    element-wise products (``benchmarks/train_throughput.py``).
+    """
+
+    def __init__(self, channels: int, kernel: int, stride: int = 1, *, rngs: nnx.Rngs):
+        self.kernel = nnx.Param(nnx.initializers.lecun_normal()(rngs.params(), (kernel, 1, channels), jnp.float32))
+        self.stride = stride
+
+    def __call__(self, x):
+        return depthwise_conv1d(x, self.kernel[...], self.stride)
+
+
+def depthwise_conv1d(x, kernel, stride: int = 1):
+    """:class:`DepthwiseConv1D` as a function: x (..., L, C), kernel (k, 1, C) -> (..., ceil(L / stride), C)."""
+    k, length = kernel.shape[0], x.shape[-2]
+    out = _out_length(length, stride)
+    total = max((out - 1) * stride + k - length, 0)  # lax's SAME padding
+    lo = total // 2
+    xp = jnp.pad(x, [(0, 0)] * (x.ndim - 2) + [(lo, total - lo), (0, 0)])
+    span = (out - 1) * stride + 1
+    y = xp[..., 0:span:stride, :] * kernel[0, 0]
+    for t in range(1, k):
+        y = y + xp[..., t:t + span:stride, :] * kernel[t, 0]
+    return y
+
+
 class SqueezeExcite(nnx.Module):
     """Channel gates from the sequence mean: x * hard_sigmoid(W2 relu(W1 mean(x)))."""
 
@@ -218,8 +251,7 @@ class InvertedResidual(nnx.Module):
         expand = exp != in_channels
         self.expand = nnx.Conv(in_channels, exp, (1,), use_bias=False, rngs=rngs) if expand else None
         self.expand_norm = nnx.LayerNorm(exp, rngs=rngs) if expand else None
-        self.depthwise = nnx.Conv(exp, exp, (spec.kernel,), strides=(stride,), feature_group_count=exp,
-                                  use_bias=False, rngs=rngs)
+        self.depthwise = DepthwiseConv1D(exp, spec.kernel, stride, rngs=rngs)
         self.depthwise_norm = nnx.LayerNorm(exp, rngs=rngs)
         self.se = SqueezeExcite(exp, make_divisible(exp / 4, config.divisor), rngs=rngs) if spec.se else None
         self.project = nnx.Conv(exp, out, (1,), use_bias=False, rngs=rngs)
