@@ -291,7 +291,7 @@ def main(argv=None) -> int:
     naf_params = None
     for m in args.models:
         if m == "tpp":
-            rec, model = bench_tpp(features, args.tpp_preset, args.batch, args.steps, args.repeats)
+            rec, _ = bench_tpp(features, args.tpp_preset, args.batch, args.steps, args.repeats)
         elif m == "naf":
             rec = bench_naf(features, args.tpp_preset, args.batch, args.steps, args.repeats)
             naf_params = rec["params"]
@@ -302,6 +302,7 @@ def main(argv=None) -> int:
                     2 * features.num_future, ctx, flow_cfg, rngs=nnx.Rngs(0))), nnx.Param))
             rec = bench_flowjax(m, features, args.tpp_preset, args.batch, args.steps, args.repeats, naf_params)
         else:
+            # A fresh model: the train step donated the buffers of the one bench_tpp trained.
             if model is None:
                 cfg = {"full": full_recipe, "cpu": cpu_recipe}[args.tpp_preset]()
                 model = TPP(features, cfg.model, rngs=nnx.Rngs(0))
