@@ -52,6 +52,14 @@ def test_dataset_holds_what_the_manifest_says(reference):
     assert np.corrcoef(dv.ravel(), race["ax"][:-1, :n].ravel())[0, 1] > 0.2
     # Progress is continuous (no jumps beyond one step at 100 m/s).
     assert np.abs(np.diff(race["s"][:, :n], axis=0)).max() < 1.2
+    # Races are simulated packed into shared slots (several per world) and
+    # unpacked on writing: every race's contacts are with its own cars, and
+    # the slots beyond its field hold nothing.
+    for k in range(ds.num_races):
+        rk = ds.race(k)
+        nk = int(rk["meta"]["cars"])
+        assert rk["contact"].max() < nk and (rk["contact"][:, nk:] == -1).all()
+        assert not rk["active"][:, nk:].any() and (rk["x"][:, nk:] == 0).all()
     samples = sum(int(ds.race(k)["active"].sum()) for k in range(ds.num_races))
     assert samples == manifest["totals"]["samples"]
     assert abs(manifest["totals"]["car_hours"] - samples / 360000) < 1e-9

@@ -16,6 +16,14 @@ car-hours (:meth:`GenerateConfig.plan`) instead of missing them by the luck
 of the draw. Personalities are drawn per car, and vehicle parameters and
 road friction are optionally randomised.
 
+Packing: a race of n cars needs n slots, not ``max_cars``, so the races of
+a shard are packed into worlds of ``max_cars`` slots (first-fit decreasing
+by field size: about 5.7 cars fill 11 slots per race on average, the packed
+worlds are more than 99 % full) and simulated together; cars of different
+races in one world do not interact (:attr:`jaxrace.race.state.RaceParams.group`).
+Each race is unpacked into its own ``max_cars`` slots before it is written,
+so the files hold one race per race index with its cars in slots 0..n-1.
+
 Per car and step the shard keeps the state the expert acted on (pose,
 velocities, yaw rate, steering, Frenet s/ey/epsi, laps, the last contact
 and wall flags), the expert's commands and tactic, and the forward
@@ -144,8 +152,93 @@ class GenerateConfig:
         return dataclasses.replace(self, races_per_shard=self.plan()[1])
 
 
+def pack_worlds(sizes, max_cars: int) -> list[list[int]]:
+    """First-fit decreasing of races (``sizes`` cars each) into worlds of ``max_cars`` slots.
+
+    Returns the race indices of every world, largest races first (ties by
+    index), so the packing is a pure function of ``sizes``.
+    """
+    sizes = np.asarray(sizes)
+    if sizes.size and (sizes.min() < 1 or sizes.max() > max_cars):
+        raise JaxraceError(f"field sizes must be in 1..{max_cars}, got {sizes.min()}..{sizes.max()}")
+    worlds, room = [], []
+    for r in sorted(range(len(sizes)), key=lambda r: (-int(sizes[r]), r)):
+        n = int(sizes[r])
+        for w, left in enumerate(room):
+            if left >= n:
+                worlds[w].append(r)
+                room[w] -= n
+                break
+        else:
+            worlds.append([r])
+            room.append(max_cars - n)
+    return worlds
+
+
+class Packing:
+    """Where every car of a shard's races sits in the packed worlds.
+
+    Attributes:
+      src: (W, C) int, flat index race * C + car of the car in each world slot
+        (an inactive car's slot for an empty world slot).
+      group: (W, C) int32, the race's place in its world (-1: empty slot).
+      world: (R, C) int, world of each race slot (-1: beyond the field).
+      slot: (R, C) int, slot within that world.
+    """
+
+    def __init__(self, sizes, max_cars: int):
+        sizes = np.asarray(sizes)
+        c = max_cars
+        worlds = pack_worlds(sizes, c)
+        spare = np.flatnonzero(sizes < c)
+        empty = int(spare[0]) * c + c - 1 if spare.size else 0  # an inactive car of some race
+        self.src = np.full((len(worlds), c), empty, np.int64)
+        self.group = np.full((len(worlds), c), -1, np.int32)
+        self.world = np.full((len(sizes), c), -1, np.int64)
+        self.slot = np.zeros((len(sizes), c), np.int64)
+        for w, races in enumerate(worlds):
+            j = 0
+            for g, r in enumerate(races):
+                n = int(sizes[r])
+                self.src[w, j:j + n] = r * c + np.arange(n)
+                self.group[w, j:j + n] = g
+                self.world[r, :n] = w
+                self.slot[r, :n] = j + np.arange(n)
+                j += n
+
+    @property
+    def num_worlds(self) -> int:
+        return self.src.shape[0]
+
+    def pack(self, tree, num_races: int):
+        """Gathers every (R, C, ...) leaf into (W, C, ...); other leaves are kept."""
+        c = self.src.shape[1]
+        src = jnp.asarray(self.src)
+
+        def one(x):
+            if jnp.ndim(x) < 2 or jnp.shape(x)[:2] != (num_races, c):
+                return x
+            return jnp.reshape(x, (num_races * c,) + jnp.shape(x)[2:])[src]
+
+        return jax.tree_util.tree_map(one, tree)
+
+    def unpack(self, x, car_axis: int = 1, fill=0):
+        """A world array (world axis first, the car axis at ``car_axis``) -> the same layout per race.
+
+        Race r's cars land in slots 0..n_r - 1; the slots beyond its field hold ``fill``.
+        """
+        x = np.moveaxis(np.asarray(x), car_axis, 1)  # (W, C, ...)
+        out = x[np.maximum(self.world, 0), self.slot]  # (R, C, ...)
+        mask = (self.world >= 0).reshape(self.world.shape + (1,) * (x.ndim - 2))
+        out = np.where(mask, out, np.asarray(fill, x.dtype))
+        return np.moveaxis(out, 1, car_axis)
+
+
 def _shard_races(config: GenerateConfig, track, key):
-    """Race params, initial states and field sizes of one shard (pure in the key)."""
+    """Race params, initial states and field sizes of one shard (pure in the key), packed into worlds.
+
+    Returns (world params, world states, field sizes (R,), world driver keys, race params, Packing).
+    """
     r, c = config.races_per_shard, config.max_cars
     k_n, k_solo, k_veh, k_mu, k_start, k_drv = jr.split(key, 6)
     del k_solo  # (kept so the other keys of a shard stay what they were)
@@ -163,7 +256,13 @@ def _shard_races(config: GenerateConfig, track, key):
         return random_pack(k, p, nc, c, speed_min=config.speed_range[0], speed_max=config.speed_range[1])
 
     states = jax.vmap(one)(jr.split(k_start, r), veh, mu, n)
-    return params, states, n, jr.split(k_drv, r)
+    packing = Packing(np.asarray(n), c)
+    w = packing.num_worlds
+    world_params = RaceParams(track=track, vehicle=packing.pack(veh, r), mu_scale=packing.pack(mu, r),
+                              group=jnp.asarray(packing.group))
+    world_states = packing.pack(states, r)
+    world_states = world_states.replace(t=jnp.zeros((w,), world_states.t.dtype))
+    return world_params, world_states, n, jr.split(k_drv, w), params, packing
 
 
 def lane_forward_commands(track, vehicle=None, config: ForwardConfig = ForwardConfig(),
@@ -234,12 +333,14 @@ def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceC
                 "tactic": ds.tactic.astype(jnp.int8), "active": race.active.astype(jnp.uint8),
             }
             new, _ = race_step(params, race, controls, race_config)
+            # Position swaps, counted for the car that moved ahead (i), within its own race.
             swaps = jnp.sum((race.s[:, None] < race.s[None, :]) & (new.s[:, None] > new.s[None, :])
-                            & race.active[:, None] & race.active[None, :])
+                            & race.active[:, None] & race.active[None, :]
+                            & (params.group[:, None] == params.group[None, :]), axis=1)
             return (new, ds), (out, swaps)
 
         (_, ds), (rec, swaps) = jax.lax.scan(body, (state, dstate), jnp.arange(config.episode_steps))
-        return rec, jnp.sum(swaps), ds.personality
+        return rec, jnp.sum(swaps, axis=0), ds.personality
 
     @jax.jit
     def chunk(params, states, keys):
@@ -248,9 +349,13 @@ def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceC
     return chunk
 
 
-def _to_host(rec):
-    # (T, R, C) from the scan inside vmap comes out as (R, T, C): vmap is outermost.
-    return {k: np.asarray(v) for k, v in rec.items()}
+# What a slot beyond a race's field holds in the files (its car is absent: no contact partner).
+_FILL = {"contact": -1}
+
+
+def _to_host(rec, packing: Packing):
+    # (T, W, C) from the scan inside vmap comes out as (W, T, C): vmap is outermost.
+    return {k: packing.unpack(v, car_axis=2, fill=_FILL.get(k, 0)) for k, v in rec.items()}
 
 
 def _shared_meta(track):
@@ -335,13 +440,20 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     def write(k, rec, metas):
         return store.write_shard(store.shard_path(out, k), rec, metas, _shared_meta(track))
 
-    for j, k in enumerate(todo):
-        params, states, n, keys = _shard_races(config, track, jr.fold_in(base_key, k))
-        r = config.races_per_shard
-        params_s, states_s, keys_s = _mesh_put((params.replace(track=None), states, keys), r)
-        rec, swaps, pers = chunk(params_s.replace(track=track), states_s, keys_s)
-        rec, swaps, pers = jax.tree_util.tree_map(lambda x: x[:r], (rec, swaps, pers))
-        rec = _to_host(rec)
+    def launch(k):
+        """Dispatches shard k's chunk."""
+        world_params, states, n, keys, params, packing = _shard_races(config, track, jr.fold_in(base_key, k))
+        w = packing.num_worlds
+        params_s, states_s, keys_s = _mesh_put((world_params.replace(track=None), states, keys), w)
+        out = chunk(params_s.replace(track=track), states_s, keys_s)
+        return k, jax.tree_util.tree_map(lambda x: x[:w], out), n, params, packing
+
+    def finish(j, k, out, n, params, packing):
+        nonlocal samples_done
+        rec, swaps, pers = out
+        rec = _to_host(rec, packing)
+        swaps = packing.unpack(swaps).sum(axis=1)
+        pers = jax.tree_util.tree_map(packing.unpack, pers)
         metas = _race_meta(config, k, n, swaps, pers, params)
         # Compression and the file write run in a thread while the next chunk computes.
         pending.append(pool.submit(write, k, rec, metas))
@@ -353,6 +465,9 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
             print(f"\rgenerating shard {j + 1}/{len(todo)}  {samples_done / 1e6:6.2f} M samples  "
                   f"{samples_done / SAMPLES_PER_CAR_HOUR:6.2f} car-h  {rate / 1e3:7.1f} k samples/s  "
                   f"ETA {left:5.0f} s", end="", file=sys.stderr, flush=True)
+
+    for j, k in enumerate(todo):
+        finish(j, *launch(k))
     for f in pending:
         f.result()
     pool.shutdown()

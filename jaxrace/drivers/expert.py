@@ -368,8 +368,8 @@ def expert_driver(track: Track, vehicle: VehicleParams | None = None, config: Ex
     table = track_table(track, ref, grip_v, grip_ax)
     fcfg = ForwardConfig(lookahead_m=config.lookahead_m, q=config.q, r=config.r)
     ctrl = make_forward_controller(vehicle, fcfg, dt=config.dt)
-    step = race_minor(lambda veh, cars, frenet, active, ds_: expert_step(
-        config, table, ctrl, veh, cars, frenet, active, ds_))
+    step = race_minor(lambda veh, cars, frenet, active, ds_, group: expert_step(
+        config, table, ctrl, veh, cars, frenet, active, ds_, group))
 
     def init(key, params, state) -> ExpertState:
         c = state.active.shape[0]
@@ -392,7 +392,7 @@ def expert_driver(track: Track, vehicle: VehicleParams | None = None, config: Ex
         # as the whole tactical layer.
         del key
         steer, accel, new_ds = step(params.vehicle, state.cars, (state.s, state.ey, state.epsi), state.active,
-                                    ds_)
+                                    ds_, params.group)
         return Controls(steer=steer, accel=accel), new_ds
 
     return Driver(init, act, tactic=lambda ds_: ds_.tactic)
@@ -418,11 +418,12 @@ def _white_noise(rng):
 
 
 def expert_step(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleParams, cars, frenet, active,
-                ds_: ExpertState):
+                ds_: ExpertState, group=None):
     """Tactics, then skilled control; returns (steer (C,), accel (C,), new ExpertState)."""
     s, ey, epsi = frenet
     here = lookup(table, s)
-    (offset_ahead, v_cap), new_ds = tactical_layer(config, table, veh, s, ey, epsi, cars.vx, active, here, ds_)
+    (offset_ahead, v_cap), new_ds = tactical_layer(config, table, veh, s, ey, epsi, cars.vx, active, here, ds_,
+                                                   group)
     steer, accel = skilled_control(config, table, ctrl, veh, cars, s, ey, epsi, here, offset_ahead, v_cap,
                                    new_ds.personality.speed_margin)
     pers = new_ds.personality
@@ -433,7 +434,7 @@ def expert_step(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleParam
 
 
 def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, s, ey, epsi, v, active, here,
-                   ds_: ExpertState):
+                   ds_: ExpertState, group=None):
     """Chooses each car's tactic, target offset from the race line (m) and target speed cap (m/s).
 
     Args:
@@ -443,6 +444,8 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
         mask (C, ...).
       here: :func:`lookup` at s, (C, ..., F).
       ds_: ExpertState.
+      group: None, or (C, ...) int32: a car sees only the cars of its own
+        group (:attr:`jaxrace.race.state.RaceParams.group`).
 
     Returns:
       ((offset previewed at the look-ahead point, speed cap), new ExpertState).
@@ -456,6 +459,8 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
     pj = lambda x: x[None, :]  # noqa: E731  the perceived car j
     eye = pi(idx) == pj(idx)
     valid = pi(active) & pj(active) & ~eye
+    if group is not None:
+        valid = valid & (pi(group) == pj(group))
     raw = pj(s) - pi(s)
     gap = raw - jnp.floor(raw / length + 0.5) * length  # (i, j): > 0 when j is ahead of i
     dey = pj(ey) - pi(ey)

@@ -414,11 +414,12 @@ def _pair_tables(num_cars: int):
     return ia.astype(np.int32), ib.astype(np.int32), tri @ perm, keep, np.concatenate([eye, eye])
 
 
-def _broad_phase(px, py, c, s, h, w, active, twice_eye, keep):
+def _broad_phase(px, py, c, s, h, w, active, twice_eye, keep, group=None):
     """Conservative SAT of all pairs with the batch's largest body: (K C, R) bool.
 
     px, py, c, s, active: (R, C); h, w: largest half length / width
-    (scalars); rows in the cyclic order of :func:`_pair_tables`.
+    (scalars); rows in the cyclic order of :func:`_pair_tables`. ``group``
+    (R, C) or None: pairs of different groups are never candidates.
 
     The overlap of b along a's long axis is h_a + h_b |cos| + w_b |sin| <=
     h (1 + |cos|) + w |sin| for the largest half extents h, w, and likewise
@@ -438,7 +439,8 @@ def _broad_phase(px, py, c, s, h, w, active, twice_eye, keep):
     # partner of row i at shift k is row i + k, a contiguous slice, so the
     # pair loop reads no gather (XLA:CPU fuses a gather into the pair loop
     # and runs it 1.5-2x slower) and no pair array is written to memory.
-    twice = jnp.einsum("kc,rc->kr", jnp.asarray(twice_eye, dtype), jnp.concatenate([px, py, c, s], axis=0))
+    fields = [px, py, c, s] + ([] if group is None else [group.astype(dtype)])
+    twice = jnp.einsum("kc,rc->kr", jnp.asarray(twice_eye, dtype), jnp.concatenate(fields, axis=0))
     field = lambda f, k: twice[k:k + num_cars, f * num_races:(f + 1) * num_races]  # noqa: E731
     blocks = []
     for k in range(1, num_cars // 2 + 1):
@@ -448,12 +450,13 @@ def _broad_phase(px, py, c, s, h, w, active, twice_eye, keep):
         asr = jnp.abs(ca * sb - sa * cb)
         r_long = h * (1.0 + acr) + w * asr
         r_lat = w * (1.0 + acr) + h * asr
-        blocks.append(
-            (jnp.abs(dx * ca + dy * sa) < r_long)
-            & (jnp.abs(dy * ca - dx * sa) < r_lat)
-            & (jnp.abs(dx * cb + dy * sb) < r_long)
-            & (jnp.abs(dy * cb - dx * sb) < r_lat)
-        )
+        hit = ((jnp.abs(dx * ca + dy * sa) < r_long)
+               & (jnp.abs(dy * ca - dx * sa) < r_lat)
+               & (jnp.abs(dx * cb + dy * sb) < r_long)
+               & (jnp.abs(dy * cb - dx * sb) < r_lat))
+        if group is not None:
+            hit = hit & (field(4, k) == field(4, 0))
+        blocks.append(hit)
     return jnp.concatenate(blocks, axis=0) & jnp.asarray(keep)
 
 
@@ -463,7 +466,7 @@ def _kth_pair(cum, k):
     return jnp.sum((cum <= k).astype(jnp.int32), axis=0)
 
 
-def _collide(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, length, width, active,
+def _collide(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, length, width, active, group=None,
              batched=False):
     """Collision kernel for R races: per-car arrays (R, C), pos and vel (R, C, 2).
 
@@ -490,7 +493,7 @@ def _collide(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, length, wi
     length, width = finite(length), finite(width)
     h = 0.5 * jnp.max(length)
     w = 0.5 * jnp.max(width)
-    candidate = _broad_phase(px, py, c, s, h, w, active, twice_eye, keep)
+    candidate = _broad_phase(px, py, c, s, h, w, active, twice_eye, keep, group)
     cand_f = candidate.astype(dtype)  # (K C, R), cyclic order
     tri = jnp.asarray(tri, dtype)  # cyclic order -> inclusive counts in pair order
     count = jnp.minimum(jnp.sum(cand_f, axis=0), k_max).astype(jnp.int32)  # (R,) slots per race
@@ -709,7 +712,8 @@ def _resolver(config: CollisionConfig):
     return batched_over_races(functools.partial(_collide, config))
 
 
-def resolve_collisions(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, length, width, active):
+def resolve_collisions(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, length, width, active,
+                       group=None):
     """Detects and resolves all car-car contacts of one race.
 
     Args:
@@ -719,6 +723,8 @@ def resolve_collisions(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, 
         mass: (C,) kg. iz: (C,) yaw inertia, kg m^2.
         length, width: (C,) body rectangle, m, centred on the CoG.
         active: (C,) bool; inactive cars neither collide nor move.
+        group: None, or (C,) int32: cars of different groups pass through
+            each other (:attr:`jaxrace.race.state.RaceParams.group`).
 
     Returns:
         (pos, vel, omega, ContactRecord) with the corrected positions and
@@ -730,4 +736,5 @@ def resolve_collisions(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, 
     num_cars = jnp.shape(pos)[0]
     if not config.enabled or num_cars < 2:
         return pos, vel, omega, ContactRecord.empty(num_cars, jnp.result_type(pos))
-    return _resolver(config)(pos, yaw, vel, omega, mass, iz, length, width, active)
+    args = (pos, yaw, vel, omega, mass, iz, length, width, active) + (() if group is None else (group,))
+    return _resolver(config)(*args)

@@ -114,7 +114,8 @@ def rollout(params: RaceParams, state: RaceState, driver: Driver, driver_state, 
 
 def params_axes(params: RaceParams) -> RaceParams:
     """vmap in_axes for RaceParams of a batch of races sharing one track."""
-    return RaceParams(track=None, vehicle=jax.tree_util.tree_map(lambda _: 0, params.vehicle), mu_scale=0)
+    return RaceParams(track=None, vehicle=jax.tree_util.tree_map(lambda _: 0, params.vehicle), mu_scale=0,
+                      group=None if params.group is None else 0)
 
 
 @functools.partial(jax.jit, static_argnames=("driver", "num_steps", "config", "record"))

@@ -174,7 +174,7 @@ def _per_car_max(signed, num_cars, num_shifts):
     return jnp.maximum(taken, 0.0), jnp.maximum(given, 0.0)
 
 
-def _slipstream(config: SlipstreamConfig, pos, yaw, vel, length, active, batched=False):
+def _slipstream(config: SlipstreamConfig, pos, yaw, vel, length, active, group=None, batched=False):
     """Slipstream kernel for R races: per-car arrays (R, C), pos and vel (R, C, 2).
 
     Pair arrays are race-minor, (C, R) per shift k. One exact one-hot matmul
@@ -191,17 +191,17 @@ def _slipstream(config: SlipstreamConfig, pos, yaw, vel, length, active, batched
     # 0 * NaN from the one-hot matmul reaches a real car's pairs.
     finite = lambda x: jnp.where(active, x, 0.0)  # noqa: E731
     raw = (pos[..., 0], pos[..., 1], yaw, vel[..., 0], vel[..., 1], length)
-    raw = [finite(x) for x in raw] + [active.astype(dtype)]
+    raw = [finite(x) for x in raw] + [active.astype(dtype)] + ([] if group is None else [group.astype(dtype)])
     # (2C, 7R): [I; I] @ X^T with X the raw fields stacked along the race
     # axis (a plain copy); the per-car maths below then runs race-minor,
     # where it vectorises (fused into the concatenation it ran as scalar code).
     twice = jnp.einsum("kc,rc->kr", jnp.asarray(twice_eye, dtype), jnp.concatenate(raw, axis=0))
     field = lambda f: twice[:, f * num_races:(f + 1) * num_races]  # noqa: E731
-    px, py, yaw_t, vx, vy, length_t, active_t = (field(f) for f in range(len(raw)))
+    px, py, yaw_t, vx, vy, length_t, active_t = (field(f) for f in range(7))
     c, s = sincos(yaw_t)
     ok = ((active_t > 0.5) & (vx**2 + vy**2 >= config.min_speed**2)).astype(dtype)
-    cars = (px, py, c, s, length_t, ok)
-    px, py, ca, sa, len_a, ok_a = (x[:num_cars] for x in cars)
+    cars = (px, py, c, s, length_t, ok) + (() if group is None else (field(7),))
+    px, py, ca, sa, len_a, ok_a = (x[:num_cars] for x in cars[:6])
 
     reach = config.range_m - config.gap_offset_m
     w2 = config.lateral_width_m**2
@@ -209,7 +209,7 @@ def _slipstream(config: SlipstreamConfig, pos, yaw, vel, length, active, batched
     u_max = math.sin(0.5 * config.max_heading_diff) ** 2
     signed = []
     for k in range(1, num_shifts + 1):
-        qx, qy, cb, sb, len_b, ok_b = (x[k:k + num_cars] for x in cars)
+        qx, qy, cb, sb, len_b, ok_b = (x[k:k + num_cars] for x in cars[:6])
         dx, dy = qx - px, qy - py
         hx, hy = ca + cb, sa + sb
         # 1 / |h_a + h_b| = 1 / (2 cos(dyaw / 2)) = 1 / (2 sqrt(1 - u)), u =
@@ -228,6 +228,8 @@ def _slipstream(config: SlipstreamConfig, pos, yaw, vel, length, active, batched
             & (gap < config.range_m)
             & (jnp.abs(lateral) < config.lateral_cutoff_m)
         )
+        if group is not None:  # cars of different groups are in different races
+            valid = valid & (cars[6][k:k + num_cars] == cars[6][:num_cars])
         x = jnp.maximum(gap - config.gap_offset_m, 0.0)
         lat_w = jnp.maximum((jnp.exp(-(lateral**2) / w2) - lat_floor) / (1.0 - lat_floor), 0.0)
         # The floor only keeps a padded zero-length pair finite (value and gradient).
@@ -255,7 +257,7 @@ def _factors(config: SlipstreamConfig):
     return batched_over_races(functools.partial(_slipstream, config))
 
 
-def slipstream_factors(config: SlipstreamConfig, pos, yaw, vel, length, active):
+def slipstream_factors(config: SlipstreamConfig, pos, yaw, vel, length, active, group=None):
     """Aero drag and downforce multipliers from the cars around each car.
 
     Args:
@@ -263,6 +265,8 @@ def slipstream_factors(config: SlipstreamConfig, pos, yaw, vel, length, active):
         pos: (C, 2) CoG positions, m (world frame). yaw: (C,) rad.
         vel: (C, 2) velocities, m/s (world frame). length: (C,) body length, m.
         active: (C,) bool; inactive cars neither give nor take a draft.
+        group: None, or (C,) int32: no draft between cars of different
+            groups (:attr:`jaxrace.race.state.RaceParams.group`).
 
     Returns:
         drag_scale: (C,) in (0, 1], multiplies each car's aero drag.
@@ -274,4 +278,4 @@ def slipstream_factors(config: SlipstreamConfig, pos, yaw, vel, length, active):
     if not config.enabled or num_cars < 2:
         ones = jnp.ones((num_cars,), dtype)
         return ones, ones
-    return _factors(config)(pos, yaw, vel, length, active)
+    return _factors(config)(pos, yaw, vel, length, active, *(() if group is None else (group,)))

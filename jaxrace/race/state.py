@@ -65,11 +65,16 @@ class RaceParams:
       track: the track (shared by all cars of the race).
       vehicle: VehicleParams with leaves of shape (C,) (or (C, 6) for gears).
       mu_scale: (C,) road friction multiplier seen by each car.
+      group: None (one race), or (C,) int32 group of each slot: several
+        independent races share the slots, cars of different groups do not
+        interact (no collision, no slipstream, ranked apart; the drivers do
+        not see each other). ``jaxrace generate`` packs small races this way.
     """
 
     track: Track
     vehicle: VehicleParams
     mu_scale: jnp.ndarray
+    group: jnp.ndarray | None = None
 
 
 @struct.dataclass

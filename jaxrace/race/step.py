@@ -403,7 +403,7 @@ RETIRE_EPSI = 0.6  # rad: turned across the track ...
 RETIRE_SPEED = 2.0  # m/s: ... and stopped
 
 
-def _rank_kernel(s, active, batched=False):
+def _rank_kernel(s, active, group=None, batched=False):
     """Race positions for R races, (R, C) arrays.
 
     Computed race-minor, (C, R), with the sum over the other cars unrolled:
@@ -417,9 +417,12 @@ def _rank_kernel(s, active, batched=False):
     other = jnp.where(active, s, -jnp.inf).T
     count = jnp.zeros(s_t.shape, jnp.int32)
     slot = jnp.arange(c)[:, None]
+    g_t = None if group is None else group.T
     for j in range(c):
         s_j = other[j][None, :]
         ahead = (s_j > s_t) | ((s_j == s_t) & (j < slot))
+        if g_t is not None:  # ranked within its own group
+            ahead = ahead & (g_t[j][None, :] == g_t)
         count = count + ahead.astype(jnp.int32)
     return count.T
 
@@ -427,12 +430,12 @@ def _rank_kernel(s, active, batched=False):
 _ranks_batched = batched_over_races(_rank_kernel)
 
 
-def _ranks(s, active):
+def _ranks(s, active, group=None):
     """Race position of every car, 0 = leader, by progress among active cars (ties: lower slot first).
 
-    s, active: (C,); returns (C,) int32.
+    s, active: (C,); group: None or (C,), positions within each group; returns (C,) int32.
     """
-    return _ranks_batched(s, active)
+    return _ranks_batched(s, active, *(() if group is None else (group,)))
 
 
 # ---------------------------------------------------------------------------
@@ -462,7 +465,8 @@ def race_step(params: RaceParams, state: RaceState, controls: Controls,
     bank, vel = _per_car(_road, rows, cars, state.s)
     # slipstream
     pos = jnp.stack([cars.x, cars.y], axis=-1)
-    drag_scale, downforce_scale = slipstream_factors(config.slipstream, pos, cars.yaw, vel, veh.length, active)
+    drag_scale, downforce_scale = slipstream_factors(config.slipstream, pos, cars.yaw, vel, veh.length, active,
+                                                     params.group)
     road = Road(bank=bank, epsi=state.epsi, mu_scale=params.mu_scale,
                 drag_scale=drag_scale, downforce_scale=downforce_scale)
     # dynamics
@@ -470,7 +474,8 @@ def race_step(params: RaceParams, state: RaceState, controls: Controls,
                                  veh, cars, controls, road)
     # collisions
     pos, vel, omega, contact = resolve_collisions(
-        config.collision, pos, stepped.yaw, vel, stepped.r, veh.mass, veh.iz, veh.length, veh.width, active)
+        config.collision, pos, stepped.yaw, vel, stepped.r, veh.mass, veh.iz, veh.length, veh.width, active,
+        params.group)
     stepped = _per_car(_apply_contact, rows, stepped, pos, vel, omega, contact.in_contact)
     # frenet, walls, laps (per car)
     per_car_state = state.replace(contact=None, t=None)
@@ -491,7 +496,7 @@ def race_step(params: RaceParams, state: RaceState, controls: Controls,
         last_cross_t=last_cross_t,
         last_lap_s=last_lap_s,
         best_lap_s=best_lap_s,
-        rank=_ranks(s, new_active),
+        rank=_ranks(s, new_active, params.group),
         contact=contact,
         wall_contact=wall_hit,
         wall_speed=wall_speed,
