@@ -55,12 +55,13 @@ def test_dataset_holds_what_the_manifest_says(reference):
     # Races are simulated packed into shared slots (several per world) and
     # unpacked on writing: every race's contacts are with its own cars, and
     # the slots beyond its field hold nothing.
+    samples = 0
     for k in range(ds.num_races):
         rk = ds.race(k)
         nk = int(rk["meta"]["cars"])
         assert rk["contact"].max() < nk and (rk["contact"][:, nk:] == -1).all()
         assert not rk["active"][:, nk:].any() and (rk["x"][:, nk:] == 0).all()
-    samples = sum(int(ds.race(k)["active"].sum()) for k in range(ds.num_races))
+        samples += int(rk["active"].sum())
     assert samples == manifest["totals"]["samples"]
     assert abs(manifest["totals"]["car_hours"] - samples / 360000) < 1e-9
     assert samples >= SMALL.hours * 360000  # at least the hours asked for

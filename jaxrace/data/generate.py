@@ -440,17 +440,12 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     def write(k, rec, metas):
         return store.write_shard(store.shard_path(out, k), rec, metas, _shared_meta(track))
 
-    def launch(k):
-        """Dispatches shard k's chunk."""
+    for j, k in enumerate(todo):
         world_params, states, n, keys, params, packing = _shard_races(config, track, jr.fold_in(base_key, k))
         w = packing.num_worlds
         params_s, states_s, keys_s = _mesh_put((world_params.replace(track=None), states, keys), w)
-        out = chunk(params_s.replace(track=track), states_s, keys_s)
-        return k, jax.tree_util.tree_map(lambda x: x[:w], out), n, params, packing
-
-    def finish(j, k, out, n, params, packing):
-        nonlocal samples_done
-        rec, swaps, pers = out
+        rec, swaps, pers = chunk(params_s.replace(track=track), states_s, keys_s)
+        rec, swaps, pers = jax.tree_util.tree_map(lambda x: x[:w], (rec, swaps, pers))
         rec = _to_host(rec, packing)
         swaps = packing.unpack(swaps).sum(axis=1)
         pers = jax.tree_util.tree_map(packing.unpack, pers)
@@ -465,9 +460,6 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
             print(f"\rgenerating shard {j + 1}/{len(todo)}  {samples_done / 1e6:6.2f} M samples  "
                   f"{samples_done / SAMPLES_PER_CAR_HOUR:6.2f} car-h  {rate / 1e3:7.1f} k samples/s  "
                   f"ETA {left:5.0f} s", end="", file=sys.stderr, flush=True)
-
-    for j, k in enumerate(todo):
-        finish(j, *launch(k))
     for f in pending:
         f.result()
     pool.shutdown()

@@ -200,8 +200,9 @@ def _slipstream(config: SlipstreamConfig, pos, yaw, vel, length, active, group=N
     px, py, yaw_t, vx, vy, length_t, active_t = (field(f) for f in range(7))
     c, s = sincos(yaw_t)
     ok = ((active_t > 0.5) & (vx**2 + vy**2 >= config.min_speed**2)).astype(dtype)
-    cars = (px, py, c, s, length_t, ok) + (() if group is None else (field(7),))
-    px, py, ca, sa, len_a, ok_a = (x[:num_cars] for x in cars[:6])
+    cars = (px, py, c, s, length_t, ok)
+    px, py, ca, sa, len_a, ok_a = (x[:num_cars] for x in cars)
+    group_t = None if group is None else field(7)
 
     reach = config.range_m - config.gap_offset_m
     w2 = config.lateral_width_m**2
@@ -209,7 +210,7 @@ def _slipstream(config: SlipstreamConfig, pos, yaw, vel, length, active, group=N
     u_max = math.sin(0.5 * config.max_heading_diff) ** 2
     signed = []
     for k in range(1, num_shifts + 1):
-        qx, qy, cb, sb, len_b, ok_b = (x[k:k + num_cars] for x in cars[:6])
+        qx, qy, cb, sb, len_b, ok_b = (x[k:k + num_cars] for x in cars)
         dx, dy = qx - px, qy - py
         hx, hy = ca + cb, sa + sb
         # 1 / |h_a + h_b| = 1 / (2 cos(dyaw / 2)) = 1 / (2 sqrt(1 - u)), u =
@@ -228,8 +229,8 @@ def _slipstream(config: SlipstreamConfig, pos, yaw, vel, length, active, group=N
             & (gap < config.range_m)
             & (jnp.abs(lateral) < config.lateral_cutoff_m)
         )
-        if group is not None:  # cars of different groups are in different races
-            valid = valid & (cars[6][k:k + num_cars] == cars[6][:num_cars])
+        if group_t is not None:  # cars of different groups are in different races
+            valid = valid & (group_t[k:k + num_cars] == group_t[:num_cars])
         x = jnp.maximum(gap - config.gap_offset_m, 0.0)
         lat_w = jnp.maximum((jnp.exp(-(lateral**2) / w2) - lat_floor) / (1.0 - lat_floor), 0.0)
         # The floor only keeps a padded zero-length pair finite (value and gradient).
