@@ -90,6 +90,12 @@ def test_forward_ego_finishes_from_the_back_and_the_report_adds_up(forward_ego):
     assert rows[0]["latency_ms"] is not None and rows[0]["latency_ms"] > 0
     assert rows[0]["position_change"] == pytest.approx(float(cars["gain"][:, 0].mean()), abs=1e-3)
     assert isinstance(rows[0]["quality_bar_met"], bool)
+    # the courtesy breakdown: the tally's rule counts per car per race
+    opp = np.ones(cars["grid"].shape, bool)
+    opp[:, 0] = False
+    for rule in ("contacts_caused", "crowding", "weaves", "blue_flag_failures", "unsafe_rejoins"):
+        assert rows[0][f"courtesy_{rule}"] == pytest.approx(float(cars[rule][:, 0].mean()), abs=1e-4)
+        assert rows[1][f"courtesy_{rule}"] == pytest.approx(float(cars[rule][opp].mean()), abs=1e-4)
     table = markdown_table(rows)
     assert table.count("\n") == 3 and "| forward |" in table
     parsed = [json.loads(line) for line in json_rows(rows, track="lvms").splitlines()]

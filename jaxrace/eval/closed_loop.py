@@ -326,6 +326,9 @@ def per_car(result: dict) -> dict[str, np.ndarray]:
     }
 
 
+RULE_COUNTS = ("contacts_caused", "crowding", "weaves", "blue_flag_failures", "unsafe_rejoins")
+
+
 def _row(cars: dict[str, np.ndarray], sel: np.ndarray, label: str, num_races: int) -> dict:
     def mean(name):
         v = cars[name][sel].astype(np.float64)
@@ -350,13 +353,18 @@ def _row(cars: dict[str, np.ndarray], sel: np.ndarray, label: str, num_races: in
         "off_track_s": round(per_race("off_track_s") / max(sel.sum() / num_races, 1), 3),
         "spins": round(per_race("spins") / max(sel.sum() / num_races, 1), 4),
         "courtesy": round(mean("courtesy"), 2),
+        # what the courtesy score charged, per car per race (see jaxrace.eval.courtesy)
+        **{f"courtesy_{name}": round(per_race(name) / max(sel.sum() / num_races, 1), 4) for name in RULE_COUNTS},
     }
 
 
 def report_rows(result: dict, ego_label: str = "ego") -> list[dict]:
     """Rows per driver: the ego (slot 0) and the opponents pooled (per car per race averages).
 
-    The counts (overtakes, contacts, off-track seconds, spins) are per car per race.
+    The counts (overtakes, contacts, off-track seconds, spins) are per car per race;
+    so are the ``courtesy_<rule>`` counts of what the courtesy score charged
+    (:data:`RULE_COUNTS`: contacts caused, crowding, weaves, blue-flag failures,
+    unsafe rejoins).
     """
     cars = per_car(result)
     b, c = cars["grid"].shape
