@@ -200,7 +200,7 @@ def test_tiny_training_run_reduces_the_loss(tmp_path):
     target = np.stack([0.03 * np.tanh(x[:, 0] - x[:, 3]), 2.0 * x[:, 1] * x[:, 2] + 1.0], axis=1).astype(np.float32)
     smp = L.RCPSamples(inputs=x, forward=f, expert=f + target)
     cfg = L.RCPConfig(model=M.RCPModelConfig(hidden=(32, 32)), steps=200, batch_size=128, lr=1e-2, eval_every=200,
-                      log_every=50, steps_per_call=10, warmup_steps=10)
+                      log_every=50, steps_per_call=10, warmup_steps=10, input_noise=0.2)
     model, result = L.train_rcp(smp, str(tmp_path / "run"), cfg, val=smp, progress=False)
     train = [h for h in result.history if h.get("split") != "val"]
     val = [h for h in result.history if h.get("split") == "val"]

@@ -29,7 +29,8 @@ def main(argv=None) -> int:
     p.add_argument("--lr", type=float, default=3e-3)
     p.add_argument("--steer-weight", type=float, default=0.3, help="lambda of the loss (default 0.3)")
     p.add_argument("--hidden", default="64,64", help="hidden widths, comma separated")
-    p.add_argument("--max-offset", type=float, default=0.3, help="lane offset kept, m (<= 0: every lane)")
+    p.add_argument("--max-offset", type=float, default=0.05, help="lane offset kept, m (<= 0: every lane)")
+    p.add_argument("--input-noise", type=float, default=1.0, help="training input noise, in input stds")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--finetune", action="store_true", help="then fine-tune through the simulator")
     p.add_argument("--qr", action="store_true", help="then learn Q/R per speed band (with the residual)")
@@ -46,7 +47,7 @@ def main(argv=None) -> int:
         hidden = tuple(int(h) for h in args.hidden.split(",") if h)
         cfg = RCPConfig(steps=args.steps, batch_size=args.batch, lr=args.lr, steer_weight=args.steer_weight,
                         model=RCPModelConfig(hidden=hidden), seed=args.seed,
-                        max_offset_m=args.max_offset if args.max_offset > 0 else None)
+                        max_offset_m=args.max_offset if args.max_offset > 0 else None, input_noise=args.input_noise)
         model, result = train_rcp_on_dataset(args.data, args.out, cfg, progress=not args.quiet)
         print(f"supervised: step {result.step}, policy in {os.path.join(args.out, 'policy')}")
         if args.finetune or args.qr:

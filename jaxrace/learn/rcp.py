@@ -62,7 +62,12 @@ class RCPConfig:
       seed: initial weights, sample order and split.
       val_fraction: races held out for validation.
       max_offset_m: keep samples whose lane is within this of the race line, m
-        (None: keep every lane).
+        (None: keep every lane). It must be small against the experts' own
+        tracking error (about 0.13 m): a sample steering toward a lane 0.3 m
+        away, labelled as if the lane were the race line, teaches the wrong
+        feedback. On the `evaluate rcp` data (three seeds, December 2026)
+        0.3 m left the residual 18 % worse than the forward controller in
+        closed loop, 0.1 m and 0.05 m 47-50 % better.
       follow_only: keep only samples in the ``follow`` tactic.
       solo_radius_m: keep only samples with no other active car this close, m
         (0: keep all).
@@ -75,7 +80,10 @@ class RCPConfig:
         in units of each input's std. The forward commands at the four
         look-aheads are nearly collinear and the actual steer lags the
         command; without noise the net leans on small differences between
-        them, which are exact on the data but run away in closed loop.
+        them, which are exact on the data but run away in closed loop. With
+        max_offset_m = 0.05, noise 0.2 / 0.5 / 1.0 / 2.0 gave closed-loop laps
+        0.13-0.48 % / 0.48 % / 0.54-0.56 % / 0.57 % faster than the forward
+        controller and tracking errors 50 / 51-54 / 48-50 / 43 % lower.
       eval_every, log_every, steps_per_call: training harness settings.
     """
 
@@ -89,10 +97,10 @@ class RCPConfig:
     clip_norm: float = 1.0
     seed: int = 0
     val_fraction: float = 0.1
-    max_offset_m: float | None = 0.3
+    max_offset_m: float | None = 0.05
     follow_only: bool = True
     solo_radius_m: float = 60.0
-    input_noise: float = 0.2
+    input_noise: float = 1.0
     drop_saturated: bool = True
     eval_every: int = 500
     log_every: int = 100
