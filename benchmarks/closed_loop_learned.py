@@ -53,6 +53,8 @@ def main(argv=None):
     ap.add_argument("--plan-every", type=int, default=10, help="steps between plans (10: 10 Hz)")
     ap.add_argument("--plan-steps", type=int, default=None, help="Adam steps of the TPP's path search")
     ap.add_argument("--speed", default="plan", choices=("plan", "profile"))
+    ap.add_argument("--keep-distance", action="store_true",
+                    help="cap the learned driver's acceleration by the experts' following-distance rule")
     ap.add_argument("--no-references", action="store_true", help="skip the constant-velocity and forward rows")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -73,10 +75,11 @@ def main(argv=None):
         if i == 0:
             features = planner_function(planner)[1]
         egos.append((label, planner_driver(track, planner, rcp_policy=args.rcp, plan_every_steps=args.plan_every,
-                                           speed=args.speed), name))
+                                           speed=args.speed, keep_distance=args.keep_distance), name))
     if not args.no_references:
         egos.append(("constant_velocity", planner_driver(track, ConstantVelocity(features), rcp_policy=args.rcp,
-                                                         plan_every_steps=args.plan_every, speed=args.speed),
+                                                         plan_every_steps=args.plan_every, speed=args.speed,
+                                                         keep_distance=args.keep_distance),
                      "constant_velocity"))
         egos.append(("forward (race line)", forward_driver(track), "-"))
     if not egos:
@@ -89,7 +92,7 @@ def main(argv=None):
         out = report_rows(result, ego_label=label)
         cond = {"planner": name, "track": args.track, "laps": args.laps, "cars": args.cars,
                 "grid_slot": args.grid_slot, "plan_every_steps": args.plan_every, "speed": args.speed,
-                "rcp": args.rcp, "steps": result["steps"], "wall_s": round(result["wall_s"], 2),
+                "keep_distance": args.keep_distance, "rcp": args.rcp, "steps": result["steps"], "wall_s": round(result["wall_s"], 2),
                 "first_chunk_s": round(result["first_chunk_s"], 2), "total_s": round(time.perf_counter() - t0, 2),
                 "device": jax.devices()[0].platform}
         print(json_rows(out, **cond), flush=True)

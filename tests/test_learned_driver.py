@@ -11,6 +11,11 @@ import pytest
 from jaxrace.control.forward import forward_driver, raceline_reference
 from jaxrace.data.features import FeatureConfig, RaceArrays, tpp_features
 from jaxrace.drivers.learned import (
+    FOLLOW_GAIN,
+    FOLLOW_GAP_M,
+    FOLLOW_GAP_S,
+    FOLLOW_SPEED_GAIN,
+    following_accel_cap,
     learned_from_options,
     load_planner_checkpoint,
     plan_reference,
@@ -21,10 +26,10 @@ from jaxrace.drivers.registry import make_driver
 from jaxrace.errors import JaxraceError
 from jaxrace.models.planner import ConstantVelocity
 from jaxrace.models.registry import make_planner, save_planner
-from jaxrace.race.grid import race_batch, race_params, rolling_grid
+from jaxrace.race.grid import init_state, race_batch, race_params, rolling_grid
 from jaxrace.race.rollout import batched_rollout, params_axes, rollout
 from jaxrace.track import builtin_track
-from jaxrace.vehicle.params import av21
+from jaxrace.vehicle.params import av21, resistance_accel
 
 FC = FeatureConfig(past_s=0.1, past_interval_s=0.02, ahead_m=60.0, ahead_step_m=2.0, horizons_s=(0.5,),
                    future_rate_hz=10.0)
@@ -220,6 +225,7 @@ def test_checkpoint_round_trip_and_registry(track, tmp_path):
     (dict(cars=(0, 0)), "cars"),
     (dict(cars="ego"), "cars"),
     (dict(edge_margin_m=-1.0), "edge_margin_m"),
+    (dict(keep_distance="yes"), "keep_distance"),
     (dict(features=FeatureConfig()), "feature_config"),
     (dict(rcp_policy=3), "rcp_policy"),
 ])
@@ -247,3 +253,40 @@ def test_bad_planner_and_registry_options(track, tmp_path):
     drv = planner_driver(track, ConstantVelocity(FC), cars=3)
     with pytest.raises(JaxraceError, match="car slot 3"):
         drv.init(None, params, state)
+
+
+def test_following_cap_is_the_experts_traffic_rule_behind_the_car_in_my_lane(track):
+    veh = av21()
+    params = race_params(track, veh, 4)
+    # car 0 at 80 m/s; car 1 20 m ahead in its lane at 75 m/s; car 2 10 m ahead but 4 m aside;
+    # car 3 behind. Only car 1 caps car 0.
+    state = init_state(params, [100.0, 120.0, 110.0, 80.0], [0.0, 0.3, 4.0, 0.0], [80.0, 75.0, 80.0, 90.0],
+                       [True, True, True, True])
+    v_cap = 75.0 + FOLLOW_GAIN * (20.0 - float(veh.length) - (FOLLOW_GAP_M + FOLLOW_GAP_S * 80.0))
+    want = FOLLOW_SPEED_GAIN * (v_cap - 80.0) + float(resistance_accel(veh, 80.0))
+    got = following_accel_cap(params, state, 0, track.length)
+    assert float(got) == pytest.approx(want, rel=1e-3, abs=1e-3)
+    assert want < 0  # too close at this closing speed: it brakes
+    # the car in the other lane caps nobody once car 1 is gone; the leader is never capped
+    alone = state.replace(active=jnp.asarray([True, False, True, True]))
+    assert np.isinf(float(following_accel_cap(params, alone, 0, track.length)))
+    assert np.isinf(float(following_accel_cap(params, state, 1, track.length)))
+    # across the start/finish seam: car 3 (behind car 0 by 20 m) sees car 0 ahead
+    seam = init_state(params, [5.0, 600.0, 1200.0, track.length - 15.0], [0.0, 0.0, 0.0, 0.0],
+                      [80.0, 80.0, 80.0, 85.0], [True, True, True, True])
+    v_cap = 80.0 + FOLLOW_GAIN * (20.0 - float(veh.length) - (FOLLOW_GAP_M + FOLLOW_GAP_S * 85.0))
+    want = FOLLOW_SPEED_GAIN * (v_cap - 85.0) + float(resistance_accel(veh, 85.0))
+    assert float(following_accel_cap(params, seam, 3, track.length)) == pytest.approx(want, rel=1e-3, abs=1e-3)
+
+
+def test_keep_distance_brakes_behind_a_slow_car(track):
+    veh = av21()
+    params = race_params(track, veh, 2)
+    state = init_state(params, [100.0, 125.0], [0.0, 0.0], [80.0, 60.0], [True, True])
+    plain = planner_driver(track, RaceLinePlanner(FC), speed="profile")
+    kept = planner_driver(track, RaceLinePlanner(FC), speed="profile", keep_distance=True)
+    u0, _ = plain.act(plain.init(None, params, state), params, state, jr.PRNGKey(0))
+    u1, _ = kept.act(kept.init(None, params, state), params, state, jr.PRNGKey(0))
+    assert float(u1.accel[0]) < 0.0 < float(u0.accel[0])  # the plan alone would not brake
+    assert float(u1.accel[0]) == pytest.approx(float(following_accel_cap(params, state, 0, track.length)), rel=1e-4)
+    np.testing.assert_allclose(np.asarray(u1.steer), np.asarray(u0.steer))

@@ -82,6 +82,42 @@ SPEEDS = ("plan", "profile")
 BEHIND_M = 50.0  # the reference keeps the car's own offset this far behind the plan's start, m
 MIN_SEGMENT_M = 1e-3  # planned progress is made strictly increasing by at least this, m
 SMOOTH_POINTS = 4  # half-width of the smoothing of the planned offset, track points (about 1 m each on lvms)
+# Following distance (``keep_distance``): the experts' traffic rule, v <= v_lead + k (gap - g_min).
+FOLLOW_GAP_M = 4.0  # g_min = FOLLOW_GAP_M + FOLLOW_GAP_S * v, bumper to bumper
+FOLLOW_GAP_S = 0.15
+FOLLOW_GAIN = 0.6  # k, 1/s
+FOLLOW_SPEED_GAIN = 3.0  # 1/s, of the acceleration cap toward the capped speed
+FOLLOW_LANE_M = 0.8  # a car ahead is in my lane when |dey| < my width + this
+FOLLOW_RANGE_M = 120.0  # cars further ahead are not looked at
+
+
+def following_accel_cap(params, state, car, track_length):
+    """The acceleration the following-distance rule allows car ``car`` (one race), m/s^2.
+
+    The nearest active car ahead on the same lap in the car's lane
+    (|ey_j - ey_i| < width_i + :data:`FOLLOW_LANE_M`, within
+    :data:`FOLLOW_RANGE_M`) caps the speed at
+    ``v_j + FOLLOW_GAIN * (bumper gap - FOLLOW_GAP_M - FOLLOW_GAP_S * v_i)``
+    (the experts' traffic distance, :mod:`jaxrace.drivers.expert`), and the
+    acceleration at ``FOLLOW_SPEED_GAIN * (v_cap - v_i)`` plus what holds the
+    speed against drag and rolling resistance. +inf with no such car.
+    """
+    from jaxrace.vehicle.params import resistance_accel
+
+    c = state.active.shape[0]
+    take = lambda x: x[car]  # noqa: E731
+    veh = jax.tree.map(take, params.vehicle)
+    raw = state.s - state.s[car]
+    gap = raw - jnp.floor(raw / track_length + 0.5) * track_length
+    v = state.cars.vx
+    lane = jnp.abs(state.ey - state.ey[car]) < veh.width + FOLLOW_LANE_M
+    ahead = state.active & (jnp.arange(c) != car) & (gap > 0.0) & (gap < FOLLOW_RANGE_M) & lane
+    bumper = jnp.where(ahead, gap - 0.5 * (veh.length + params.vehicle.length), jnp.inf)
+    j = jnp.argmin(bumper)
+    v_i = v[car]
+    v_cap = v[j] + FOLLOW_GAIN * (bumper[j] - (FOLLOW_GAP_M + FOLLOW_GAP_S * v_i))
+    cap = FOLLOW_SPEED_GAIN * (v_cap - v_i) + resistance_accel(veh, v_i)
+    return jnp.where(jnp.any(ahead), cap, jnp.inf)
 
 
 # ---------------------------------------------------------------------------
@@ -378,7 +414,7 @@ def _car_slots(cars) -> tuple[int, ...]:
 def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: int = 10,
                    features: FeatureConfig | None = None, cars: int | Sequence[int] = 0, speed: str = "plan",
                    vehicle: VehicleParams | None = None, forward_config: ForwardConfig | None = None,
-                   edge_margin_m: float = 1.5) -> Driver:
+                   edge_margin_m: float = 1.5, keep_distance: bool = False) -> Driver:
     """A trajectory planner plus the forward controller (and RCP residual) as a Driver.
 
     Args:
@@ -399,6 +435,9 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
         one would compound over replans, each plan starting from the speed the
         last one left). Pass the tuning the RCP was trained with when it matters.
       edge_margin_m: m the reference keeps inside the track edges.
+      keep_distance: cap the acceleration by the experts' following-distance
+        rule behind the nearest car in the lane (:func:`following_accel_cap`),
+        a safety layer outside the learned policy (off: the study's driver).
 
     Returns:
       Driver(init, act) with :class:`LearnedState` as its state.
@@ -425,6 +464,8 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
         raise JaxraceError(f"speed must be one of {', '.join(SPEEDS)}, got {speed!r}")
     if not isinstance(edge_margin_m, (int, float)) or isinstance(edge_margin_m, bool) or edge_margin_m < 0:
         raise JaxraceError(f"edge_margin_m must be a number >= 0, got {edge_margin_m!r}")
+    if not isinstance(keep_distance, (bool, np.bool_)):
+        raise JaxraceError(f"keep_distance must be True or False, got {keep_distance!r}")
     if forward_config is None:
         forward_config = ForwardConfig(speed_scale=1.0) if speed == "plan" else ForwardConfig()
     if not isinstance(forward_config, ForwardConfig):
@@ -485,6 +526,9 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
                                    jax.tree.map(take, state.cars), state.s[car], state.ey[car], state.epsi[car])
 
         u = jax.vmap(control)(car_idx, ref)
+        if keep_distance:
+            cap = jax.vmap(lambda car: following_accel_cap(params, state, car, params.track.length))(car_idx)
+            u = u.replace(accel=jnp.minimum(u.accel, cap))
         c = state.active.shape[0]
         zeros = jnp.zeros(c, jnp.float32)
         controls = Controls(steer=zeros.at[car_idx].set(u.steer), accel=zeros.at[car_idx].set(u.accel))
