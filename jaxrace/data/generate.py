@@ -466,9 +466,7 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     if progress and todo:
         print(file=sys.stderr)
     if nproc > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices("jaxrace-generate-shards")
+        _wait_for_all_processes("jaxrace-generate-shards")
     manifest = None
     if pid == 0:
         infos = [store.shard_info(store.shard_path(out, k)) for k in range(num_shards)]
@@ -479,6 +477,28 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
             "generation_s": round(time.perf_counter() - t0, 2)})
         manifest = store.load_manifest(out)
     return manifest
+
+
+BARRIER_TIMEOUT_S = 24 * 3600  # processes may finish their shards hours apart
+
+
+def _wait_for_all_processes(name: str) -> None:
+    """Blocks until every process of the ``jax.distributed`` job gets here.
+
+    A barrier of the coordination service, not a device collective: the
+    first CPU collective (``multihost_utils.sync_global_devices``) sets up
+    its Gloo context with a fixed 30 s wait, which a process that finishes
+    its shards earlier than the others (or a loaded machine) exceeds.
+    """
+    from jax._src import distributed
+
+    client = distributed.global_state.client
+    if client is None:  # not initialised through jax.distributed: the collective is all there is
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+        return
+    client.wait_at_barrier(name, timeout_in_ms=BARRIER_TIMEOUT_S * 1000)
 
 
 def _config_dict(config: GenerateConfig) -> dict:
