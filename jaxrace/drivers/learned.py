@@ -94,7 +94,8 @@ FOLLOW_RANGE_M = 120.0  # cars further ahead are not looked at
 def following_accel_cap(params, state, car, track_length):
     """The acceleration the following-distance rule allows car ``car`` (one race), m/s^2.
 
-    The nearest active car ahead on the same lap in the car's lane
+    The nearest active car physically ahead (progress gap wrapped to the
+    nearest lap, so a car being lapped counts) in the car's lane
     (|ey_j - ey_i| < width_i + :data:`FOLLOW_LANE_M`, within
     :data:`FOLLOW_RANGE_M`) caps the speed at
     ``v_j + FOLLOW_GAIN * (bumper gap - FOLLOW_GAP_M - FOLLOW_GAP_S * v_i)``
