@@ -92,7 +92,8 @@ def main(argv=None):
         out = report_rows(result, ego_label=label)
         cond = {"planner": name, "track": args.track, "laps": args.laps, "cars": args.cars,
                 "grid_slot": args.grid_slot, "plan_every_steps": args.plan_every, "speed": args.speed,
-                "keep_distance": args.keep_distance, "rcp": args.rcp, "steps": result["steps"], "wall_s": round(result["wall_s"], 2),
+                "keep_distance": args.keep_distance, "rcp": args.rcp, "steps": result["steps"],
+                "wall_s": round(result["wall_s"], 2),
                 "first_chunk_s": round(result["first_chunk_s"], 2), "total_s": round(time.perf_counter() - t0, 2),
                 "device": jax.devices()[0].platform}
         print(json_rows(out, **cond), flush=True)

@@ -264,19 +264,19 @@ def test_following_cap_is_the_experts_traffic_rule_behind_the_car_in_my_lane(tra
                        [True, True, True, True])
     v_cap = 75.0 + FOLLOW_GAIN * (20.0 - float(veh.length) - (FOLLOW_GAP_M + FOLLOW_GAP_S * 80.0))
     want = FOLLOW_SPEED_GAIN * (v_cap - 80.0) + float(resistance_accel(veh, 80.0))
-    got = following_accel_cap(params, state, 0, track.length)
+    got = following_accel_cap(params, state, 0)
     assert float(got) == pytest.approx(want, rel=1e-3, abs=1e-3)
     assert want < 0  # too close at this closing speed: it brakes
     # the car in the other lane caps nobody once car 1 is gone; the leader is never capped
     alone = state.replace(active=jnp.asarray([True, False, True, True]))
-    assert np.isinf(float(following_accel_cap(params, alone, 0, track.length)))
-    assert np.isinf(float(following_accel_cap(params, state, 1, track.length)))
+    assert np.isinf(float(following_accel_cap(params, alone, 0)))
+    assert np.isinf(float(following_accel_cap(params, state, 1)))
     # across the start/finish seam: car 3 (behind car 0 by 20 m) sees car 0 ahead
     seam = init_state(params, [5.0, 600.0, 1200.0, track.length - 15.0], [0.0, 0.0, 0.0, 0.0],
                       [80.0, 80.0, 80.0, 85.0], [True, True, True, True])
     v_cap = 80.0 + FOLLOW_GAIN * (20.0 - float(veh.length) - (FOLLOW_GAP_M + FOLLOW_GAP_S * 85.0))
     want = FOLLOW_SPEED_GAIN * (v_cap - 85.0) + float(resistance_accel(veh, 85.0))
-    assert float(following_accel_cap(params, seam, 3, track.length)) == pytest.approx(want, rel=1e-3, abs=1e-3)
+    assert float(following_accel_cap(params, seam, 3)) == pytest.approx(want, rel=1e-3, abs=1e-3)
 
 
 def test_keep_distance_brakes_behind_a_slow_car(track):
@@ -288,5 +288,5 @@ def test_keep_distance_brakes_behind_a_slow_car(track):
     u0, _ = plain.act(plain.init(None, params, state), params, state, jr.PRNGKey(0))
     u1, _ = kept.act(kept.init(None, params, state), params, state, jr.PRNGKey(0))
     assert float(u1.accel[0]) < 0.0 < float(u0.accel[0])  # the plan alone would not brake
-    assert float(u1.accel[0]) == pytest.approx(float(following_accel_cap(params, state, 0, track.length)), rel=1e-4)
+    assert float(u1.accel[0]) == pytest.approx(float(following_accel_cap(params, state, 0)), rel=1e-4)
     np.testing.assert_allclose(np.asarray(u1.steer), np.asarray(u0.steer))

@@ -21,17 +21,21 @@ from jaxrace.errors import JaxraceError
 
 
 def main(argv=None) -> int:
+    from jaxrace.learn.rcp import RCPConfig
+
+    d = RCPConfig()  # the defaults, so the CLI cannot drift from the library
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", required=True, help="dataset folder (jaxrace generate)")
     p.add_argument("--out", required=True, help="run folder")
-    p.add_argument("--steps", type=int, default=1500)
-    p.add_argument("--batch", type=int, default=256)
-    p.add_argument("--lr", type=float, default=3e-3)
-    p.add_argument("--steer-weight", type=float, default=0.3, help="lambda of the loss (default 0.3)")
-    p.add_argument("--hidden", default="64,64", help="hidden widths, comma separated")
-    p.add_argument("--max-offset", type=float, default=0.05, help="lane offset kept, m (<= 0: every lane)")
-    p.add_argument("--input-noise", type=float, default=1.0, help="training input noise, in input stds")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--batch", type=int, default=d.batch_size)
+    p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument("--steer-weight", type=float, default=d.steer_weight,
+                   help=f"lambda of the loss (default {d.steer_weight})")
+    p.add_argument("--hidden", default=",".join(map(str, d.model.hidden)), help="hidden widths, comma separated")
+    p.add_argument("--max-offset", type=float, default=d.max_offset_m, help="lane offset kept, m (<= 0: every lane)")
+    p.add_argument("--input-noise", type=float, default=d.input_noise, help="training input noise, in input stds")
+    p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--finetune", action="store_true", help="then fine-tune through the simulator")
     p.add_argument("--qr", action="store_true", help="then learn Q/R per speed band (with the residual)")
     p.add_argument("--closed-loop-steps", type=int, default=20)
@@ -39,7 +43,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     from jaxrace._cache import enable_compilation_cache
-    from jaxrace.learn.rcp import RCPConfig, train_rcp_on_dataset
+    from jaxrace.learn.rcp import train_rcp_on_dataset
     from jaxrace.models.rcp import RCPModelConfig
 
     try:

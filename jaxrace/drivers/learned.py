@@ -91,7 +91,7 @@ FOLLOW_LANE_M = 0.8  # a car ahead is in my lane when |dey| < my width + this
 FOLLOW_RANGE_M = 120.0  # cars further ahead are not looked at
 
 
-def following_accel_cap(params, state, car, track_length):
+def following_accel_cap(params, state, car):
     """The acceleration the following-distance rule allows car ``car`` (one race), m/s^2.
 
     The nearest active car physically ahead (progress gap wrapped to the
@@ -106,6 +106,7 @@ def following_accel_cap(params, state, car, track_length):
     from jaxrace.vehicle.params import resistance_accel
 
     c = state.active.shape[0]
+    track_length = params.track.length
     take = lambda x: x[car]  # noqa: E731
     veh = jax.tree.map(take, params.vehicle)
     raw = state.s - state.s[car]
@@ -528,7 +529,7 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
 
         u = jax.vmap(control)(car_idx, ref)
         if keep_distance:
-            cap = jax.vmap(lambda car: following_accel_cap(params, state, car, params.track.length))(car_idx)
+            cap = jax.vmap(lambda car: following_accel_cap(params, state, car))(car_idx)
             u = u.replace(accel=jnp.minimum(u.accel, cap))
         c = state.active.shape[0]
         zeros = jnp.zeros(c, jnp.float32)

@@ -335,7 +335,9 @@ def _row(cars: dict[str, np.ndarray], sel: np.ndarray, label: str, num_races: in
         v = v[np.isfinite(v)]
         return float(v.mean()) if v.size else float("nan")
 
-    per_race = lambda name: float(cars[name][sel].sum()) / max(num_races, 1)  # noqa: E731
+    def per_car_race(name):  # total over the selected cars, per race, per selected car in a race
+        return float(cars[name][sel].sum()) / max(num_races, 1) / max(sel.sum() / num_races, 1)
+
     finished = cars["finished"][sel]
     clean = finished & (cars["contacts_caused"][sel] == 0)
     best = cars["best_lap"][sel]
@@ -346,15 +348,15 @@ def _row(cars: dict[str, np.ndarray], sel: np.ndarray, label: str, num_races: in
         "clean_finish_rate": round(float(clean.mean()), 4),
         "lap_mean_s": round(mean("lap_mean"), 3), "best_lap_s": round(float(best.min()), 3) if best.size else None,
         "position_change": round(mean("gain"), 3),
-        "overtakes_made": round(per_race("overtakes_made") / max(sel.sum() / num_races, 1), 3),
-        "overtakes_suffered": round(per_race("overtakes_suffered") / max(sel.sum() / num_races, 1), 3),
-        "contacts_caused": round(per_race("contacts_caused") / max(sel.sum() / num_races, 1), 4),
-        "contacts_suffered": round(per_race("contacts_suffered") / max(sel.sum() / num_races, 1), 4),
-        "off_track_s": round(per_race("off_track_s") / max(sel.sum() / num_races, 1), 3),
-        "spins": round(per_race("spins") / max(sel.sum() / num_races, 1), 4),
+        "overtakes_made": round(per_car_race("overtakes_made"), 3),
+        "overtakes_suffered": round(per_car_race("overtakes_suffered"), 3),
+        "contacts_caused": round(per_car_race("contacts_caused"), 4),
+        "contacts_suffered": round(per_car_race("contacts_suffered"), 4),
+        "off_track_s": round(per_car_race("off_track_s"), 3),
+        "spins": round(per_car_race("spins"), 4),
         "courtesy": round(mean("courtesy"), 2),
         # what the courtesy score charged, per car per race (see jaxrace.eval.courtesy)
-        **{f"courtesy_{name}": round(per_race(name) / max(sel.sum() / num_races, 1), 4) for name in RULE_COUNTS},
+        **{f"courtesy_{name}": round(per_car_race(name), 4) for name in RULE_COUNTS},
     }
 
 
