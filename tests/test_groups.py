@@ -7,6 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxrace.data import generate as generate_mod
+from jaxrace.data.format import CAR_FIELDS
 from jaxrace.data.generate import GenerateConfig, Packing, pack_worlds
 from jaxrace.drivers.expert import expert_driver
 from jaxrace.errors import JaxraceError
@@ -142,3 +144,23 @@ def test_pack_then_unpack_gives_every_race_its_cars_back():
     back = packing.unpack(rec, car_axis=2, fill=-1)
     want = np.where(present[:, None, :], cars[:, None, :] + np.arange(5)[None, :, None], -1)
     np.testing.assert_array_equal(back, want.astype(back.dtype))
+
+
+def test_records_unpacked_on_the_device_match_the_host_unpack_in_the_files_dtypes():
+    rng = np.random.default_rng(2)
+    sizes = np.array([3, 1, 4, 2, 4, 1])
+    packing = Packing(sizes, 4)
+    w, t, c = packing.num_worlds + 1, 6, 4  # one padding world, as _mesh_put may add
+    rec = {"x": rng.normal(size=(w, t, c)).astype(np.float32) * 300.0,
+           "vy": rng.normal(size=(w, t, c)).astype(np.float32),
+           "fwd_steer": rng.normal(size=(w, t, c, 4)).astype(np.float32),
+           "contact": rng.integers(-1, 4, size=(w, t, c)).astype(np.int8)}
+    out = generate_mod._to_host({k: jnp.asarray(v) for k, v in rec.items()}, packing)
+    for name, x in rec.items():
+        want = packing.unpack(x[:packing.num_worlds], car_axis=2, fill=-1 if name == "contact" else 0)
+        want = want.astype(CAR_FIELDS[name].np_dtype)  # NumPy's float16 rounding
+        assert out[name].dtype == CAR_FIELDS[name].np_dtype and out[name].flags.c_contiguous
+        np.testing.assert_array_equal(out[name].view(np.uint8), np.ascontiguousarray(want).view(np.uint8))
+    rec["vy"][1, 2, 0] = 7e4  # beyond float16
+    with pytest.raises(JaxraceError, match=r"record fields \['vy'\]: values beyond the range of float16"):
+        generate_mod._to_host({k: jnp.asarray(v) for k, v in rec.items()}, packing)

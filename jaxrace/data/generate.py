@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
-import functools
 import math
 import pathlib
 import sys
@@ -213,12 +212,12 @@ class Packing:
     def pack(self, tree, num_races: int):
         """Gathers every (R, C, ...) leaf into (W, C, ...); other leaves are kept."""
         c = self.src.shape[1]
-        src = jnp.asarray(self.src)
 
         def one(x):
-            if jnp.ndim(x) < 2 or jnp.shape(x)[:2] != (num_races, c):
+            if np.ndim(x) < 2 or np.shape(x)[:2] != (num_races, c):
                 return x
-            return jnp.reshape(x, (num_races * c,) + jnp.shape(x)[2:])[src]
+            # On the host: a device gather here would compile one program per leaf shape.
+            return jnp.asarray(np.reshape(np.asarray(x), (num_races * c,) + np.shape(x)[2:])[self.src])
 
         return jax.tree_util.tree_map(one, tree)
 
@@ -234,28 +233,16 @@ class Packing:
         return np.moveaxis(out, 1, car_axis)
 
 
-def _shard_races(config: GenerateConfig, track, key):
+def _shard_races(config: GenerateConfig, track, key, arrays=None):
     """Race params, initial states and field sizes of one shard (pure in the key), packed into worlds.
 
+    ``arrays``: :func:`_shard_arrays` of ``config``, built once per run (made here if None).
     Returns (world params, world states, field sizes (R,), world driver keys, race params, Packing).
     """
     r, c = config.races_per_shard, config.max_cars
-    k_n, k_solo, k_veh, k_mu, k_start, k_drv = jr.split(key, 6)
-    del k_solo  # (kept so the other keys of a shard stay what they were)
-    n = jr.permutation(k_n, jnp.asarray(config.field_sizes(r)))
-    base = broadcast(av21(), c)
-    if config.randomize > 0:
-        veh = jax.vmap(lambda k: randomize(k, base, config.randomize))(jr.split(k_veh, r))
-    else:
-        veh = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (r,) + x.shape), base)
-    mu = jr.uniform(k_mu, (r, 1), minval=config.mu_range[0], maxval=config.mu_range[1]) * jnp.ones((1, c))
+    arrays = _shard_arrays(config) if arrays is None else arrays
+    n, veh, mu, states, k_drv = arrays(key, track)
     params = RaceParams(track=track, vehicle=veh, mu_scale=mu)
-
-    def one(k, v, m, nc):
-        p = RaceParams(track=track, vehicle=v, mu_scale=m)
-        return random_pack(k, p, nc, c, speed_min=config.speed_range[0], speed_max=config.speed_range[1])
-
-    states = jax.vmap(one)(jr.split(k_start, r), veh, mu, n)
     packing = Packing(np.asarray(n), c)
     w = packing.num_worlds
     world_params = RaceParams(track=track, vehicle=packing.pack(veh, r), mu_scale=packing.pack(mu, r),
@@ -263,6 +250,38 @@ def _shard_races(config: GenerateConfig, track, key):
     world_states = packing.pack(states, r)
     world_states = world_states.replace(t=jnp.zeros((w,), world_states.t.dtype))
     return world_params, world_states, n, jr.split(k_drv, w), params, packing
+
+
+def _shard_arrays(config: GenerateConfig):
+    """``(key, track) -> (field sizes, vehicles, friction, initial states, driver key)`` of one shard, jitted.
+
+    One compiled call instead of the few hundred small ones that running it
+    op by op dispatches and compiles: the first shard's set-up took 5.4 s
+    op by op and takes 2.6 s so (1.5 s of it this compile; this 2-core CPU).
+    """
+    r, c = config.races_per_shard, config.max_cars
+    sizes = config.field_sizes(r)
+
+    @jax.jit
+    def arrays(key, track):
+        k_n, k_solo, k_veh, k_mu, k_start, k_drv = jr.split(key, 6)
+        del k_solo  # (kept so the other keys of a shard stay what they were)
+        n = jr.permutation(k_n, jnp.asarray(sizes))
+        base = broadcast(av21(), c)
+        if config.randomize > 0:
+            veh = jax.vmap(lambda k: randomize(k, base, config.randomize))(jr.split(k_veh, r))
+        else:
+            veh = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (r,) + x.shape), base)
+        mu = jr.uniform(k_mu, (r, 1), minval=config.mu_range[0], maxval=config.mu_range[1]) * jnp.ones((1, c))
+
+        def one(k, v, m, nc):
+            p = RaceParams(track=track, vehicle=v, mu_scale=m)
+            return random_pack(k, p, nc, c, speed_min=config.speed_range[0], speed_max=config.speed_range[1])
+
+        states = jax.vmap(one)(jr.split(k_start, r), veh, mu, n)
+        return n, veh, mu, states, k_drv
+
+    return arrays
 
 
 def lane_forward_commands(track, vehicle=None, config: ForwardConfig = ForwardConfig(),
@@ -353,9 +372,44 @@ def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceC
 _FILL = {"contact": -1}
 
 
+@jax.jit
+def _unpack_records(rec, index, present):
+    """The chunk's world records -> per-race records in the files' layout and dtypes, on the device.
+
+    ``rec`` leaves are (W, T, C, ...) (the scan inside vmap puts the world
+    axis first); ``index`` (R, C) is world * C + slot of each race's car
+    slot and ``present`` (R, C) whether the race has a car there. Returns
+    ((R, T, C, ...) arrays, each float16 field in float16, the rounding the
+    same as NumPy's; {field: bool} where a finite value overflowed float16).
+    Done here, not with NumPy on the host: the strided (C, T) transposes and
+    the float16 casts took about 1.6 s of the 3.8 s write of a 512-race shard.
+    """
+    out, overflow = {}, {}
+    for name, x in rec.items():
+        w, t, c = x.shape[:3]
+        y = jnp.swapaxes(x, 1, 2).reshape((w * c, t) + x.shape[3:])[index]  # (R, C, T, ...)
+        y = jnp.where(present.reshape(present.shape + (1,) * (y.ndim - 2)), y,
+                      jnp.asarray(_FILL.get(name, 0), y.dtype))
+        y = jnp.swapaxes(y, 1, 2)
+        dtype = CAR_FIELDS[name].np_dtype
+        if dtype == np.float16 and y.dtype != jnp.float16:
+            y16 = y.astype(jnp.float16)
+            overflow[name] = jnp.any(jnp.isfinite(y) & ~jnp.isfinite(y16))
+            y = y16
+        out[name] = y
+    return out, overflow
+
+
 def _to_host(rec, packing: Packing):
-    # (T, W, C) from the scan inside vmap comes out as (W, T, C): vmap is outermost.
-    return {k: packing.unpack(v, car_axis=2, fill=_FILL.get(k, 0)) for k, v in rec.items()}
+    """Per-race host records of a chunk (:func:`_unpack_records`); float16 overflow is an error."""
+    c = packing.world.shape[1]
+    index = jnp.asarray(np.maximum(packing.world, 0) * c + packing.slot, jnp.int32)
+    out, overflow = _unpack_records(rec, index, jnp.asarray(packing.world >= 0))
+    bad = sorted(name for name, flag in overflow.items() if bool(flag))
+    if bad:
+        raise JaxraceError(f"record fields {bad}: values beyond the range of float16 "
+                           f"(max {np.finfo(np.float16).max})")
+    return {name: np.asarray(x) for name, x in out.items()}
 
 
 def _shared_meta(track):
@@ -431,6 +485,7 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     todo = [k for k in mine if k not in done]
     t0 = time.perf_counter()
     chunk = make_chunk_fn(config, track)
+    arrays = _shard_arrays(config)
     base_key = jr.PRNGKey(config.seed)
     samples_done = 0
     target = config.hours * SAMPLES_PER_CAR_HOUR
@@ -441,12 +496,12 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
         return store.write_shard(store.shard_path(out, k), rec, metas, _shared_meta(track))
 
     for j, k in enumerate(todo):
-        world_params, states, n, keys, params, packing = _shard_races(config, track, jr.fold_in(base_key, k))
+        world_params, states, n, keys, params, packing = _shard_races(config, track, jr.fold_in(base_key, k), arrays)
         w = packing.num_worlds
         params_s, states_s, keys_s = _mesh_put((world_params.replace(track=None), states, keys), w)
         rec, swaps, pers = chunk(params_s.replace(track=track), states_s, keys_s)
-        rec, swaps, pers = jax.tree_util.tree_map(lambda x: x[:w], (rec, swaps, pers))
-        rec = _to_host(rec, packing)
+        rec = _to_host(rec, packing)  # (the padding worlds of _mesh_put are never read)
+        swaps, pers = jax.tree_util.tree_map(lambda x: x[:w], (swaps, pers))
         swaps = packing.unpack(swaps).sum(axis=1)
         pers = jax.tree_util.tree_map(packing.unpack, pers)
         metas = _race_meta(config, k, n, swaps, pers, params)
