@@ -151,16 +151,22 @@ def test_records_unpacked_on_the_device_match_the_host_unpack_in_the_files_dtype
     sizes = np.array([3, 1, 4, 2, 4, 1])
     packing = Packing(sizes, 4)
     w, t, c = packing.num_worlds + 1, 6, 4  # one padding world, as _mesh_put may add
-    rec = {"x": rng.normal(size=(w, t, c)).astype(np.float32) * 300.0,
-           "vy": rng.normal(size=(w, t, c)).astype(np.float32),
-           "fwd_steer": rng.normal(size=(w, t, c, 4)).astype(np.float32),
-           "contact": rng.integers(-1, 4, size=(w, t, c)).astype(np.int8)}
-    out = generate_mod._to_host({k: jnp.asarray(v) for k, v in rec.items()}, packing)
-    for name, x in rec.items():
+    worlds = {"x": rng.normal(size=(w, t, c)).astype(np.float32) * 300.0,  # (W, T, C, ...) per field
+              "vy": rng.normal(size=(w, t, c)).astype(np.float32),
+              "fwd_steer": rng.normal(size=(w, t, c, 4)).astype(np.float32),
+              "contact": rng.integers(-1, 4, size=(w, t, c)).astype(np.int8)}
+    assert "fwd_steer" in generate_mod.CAR_MAJOR_FIELDS and "x" not in generate_mod.CAR_MAJOR_FIELDS
+
+    def chunk_layout(worlds):  # as make_chunk_fn stacks them
+        return {k: jnp.asarray(np.moveaxis(v, (0, 1, 2), (2, 0, 1)) if k in generate_mod.CAR_MAJOR_FIELDS
+                               else np.moveaxis(v, 1, 0)) for k, v in worlds.items()}  # (T, C, W, ...) / (T, W, C, ...)
+
+    out = generate_mod._to_host(chunk_layout(worlds), packing)
+    for name, x in worlds.items():
         want = packing.unpack(x[:packing.num_worlds], car_axis=2, fill=-1 if name == "contact" else 0)
         want = want.astype(CAR_FIELDS[name].np_dtype)  # NumPy's float16 rounding
         assert out[name].dtype == CAR_FIELDS[name].np_dtype and out[name].flags.c_contiguous
         np.testing.assert_array_equal(out[name].view(np.uint8), np.ascontiguousarray(want).view(np.uint8))
-    rec["vy"][1, 2, 0] = 7e4  # beyond float16
+    worlds["vy"][1, 2, 0] = 7e4  # beyond float16
     with pytest.raises(JaxraceError, match=r"record fields \['vy'\]: values beyond the range of float16"):
-        generate_mod._to_host({k: jnp.asarray(v) for k, v in rec.items()}, packing)
+        generate_mod._to_host(chunk_layout(worlds), packing)

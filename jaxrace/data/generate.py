@@ -327,43 +327,67 @@ def lane_forward_commands(track, vehicle=None, config: ForwardConfig = ForwardCo
                                                  offset)
 
 
+# Record fields computed by the drivers, which run car-major and race-minor
+# (:func:`jaxrace.drivers.expert.race_minor`): the chunk stacks them (T, C,
+# W, ...) so that each step writes them as they are computed. Stacked (T, W, C) like
+# the state fields, every step's write held a transpose that XLA:CPU fused
+# with the forward controller's maths and ran as scalar code (about 15 % of
+# a chunk in a profile).
+CAR_MAJOR_FIELDS = frozenset({"steer_cmd", "accel_cmd", "fwd_steer", "fwd_accel", "tactic"})
+
+
+def _car_major(x):
+    """(W, C, ...) -> (C, W, ...): the layout in which the drivers compute a field."""
+    return jnp.swapaxes(x, 0, 1)
+
+
 def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceConfig()):
-    """The jitted function that simulates one shard and returns its records."""
+    """The jitted function that simulates one shard and returns its records.
+
+    ``chunk(world params, world states, world keys) -> (records, swaps (W, C),
+    personalities)``: records stacked over the T steps, (T, W, C, ...) per
+    field, (T, C, W, ...) for :data:`CAR_MAJOR_FIELDS`.
+    """
     drv = expert_driver(track)
     forward = lane_forward_commands(track)
 
-    def one_race(params: RaceParams, state, key):
-        dstate = drv.init(jr.fold_in(key, 0), params, state)
-
-        def body(carry, i):
-            race, ds = carry
-            controls, ds = drv.act(ds, params, race, jr.fold_in(key, i + 1))
-            # The forward controller on the same state, tracking the lane the
-            # expert follows (the race line shifted by its tactical offset).
-            fwd = forward(params, race, ds.offset)
-            cars = race.cars
-            out = {
-                "x": cars.x, "y": cars.y, "yaw": cars.yaw, "vx": cars.vx, "vy": cars.vy, "r": cars.r,
-                "steer": cars.steer, "ax": cars.ax, "steer_cmd": controls.steer, "accel_cmd": controls.accel,
-                "fwd_steer": fwd[0], "fwd_accel": fwd[1], "s": race.s, "ey": race.ey, "epsi": race.epsi,
-                "laps": race.laps.astype(jnp.int16),
-                "contact": jnp.where(race.contact.in_contact, race.contact.partner, -1).astype(jnp.int8),
-                "contact_speed": race.contact.rel_speed, "wall": race.wall_contact.astype(jnp.uint8),
-                "tactic": ds.tactic.astype(jnp.int8), "active": race.active.astype(jnp.uint8),
-            }
-            new, _ = race_step(params, race, controls, race_config)
-            # Position swaps, counted for the car that moved ahead (i), within its own race.
-            swaps = jnp.sum((race.s[:, None] < race.s[None, :]) & (new.s[:, None] > new.s[None, :])
-                            & race.active[:, None] & race.active[None, :]
-                            & (params.group[:, None] == params.group[None, :]), axis=1)
-            return (new, ds), (out, swaps)
-
-        (_, ds), (rec, swaps) = jax.lax.scan(body, (state, dstate), jnp.arange(config.episode_steps))
-        return rec, jnp.sum(swaps, axis=0), ds.personality
+    def step(params: RaceParams, race, ds, key, i):
+        controls, ds = drv.act(ds, params, race, jr.fold_in(key, i + 1))
+        # The forward controller on the same state, tracking the lane the
+        # expert follows (the race line shifted by its tactical offset).
+        fwd = forward(params, race, ds.offset)
+        cars = race.cars
+        out = {
+            "x": cars.x, "y": cars.y, "yaw": cars.yaw, "vx": cars.vx, "vy": cars.vy, "r": cars.r,
+            "steer": cars.steer, "ax": cars.ax, "steer_cmd": controls.steer, "accel_cmd": controls.accel,
+            "fwd_steer": fwd[0], "fwd_accel": fwd[1], "s": race.s, "ey": race.ey, "epsi": race.epsi,
+            "laps": race.laps.astype(jnp.int16),
+            "contact": jnp.where(race.contact.in_contact, race.contact.partner, -1).astype(jnp.int8),
+            "contact_speed": race.contact.rel_speed, "wall": race.wall_contact.astype(jnp.uint8),
+            "tactic": ds.tactic.astype(jnp.int8), "active": race.active.astype(jnp.uint8),
+        }
+        new, _ = race_step(params, race, controls, race_config)
+        # Position swaps, counted for the car that moved ahead (i), within its own race.
+        swaps = jnp.sum((race.s[:, None] < race.s[None, :]) & (new.s[:, None] > new.s[None, :])
+                        & race.active[:, None] & race.active[None, :]
+                        & (params.group[:, None] == params.group[None, :]), axis=1)
+        return new, ds, out, swaps
 
     @jax.jit
     def chunk(params, states, keys):
-        return jax.vmap(one_race, in_axes=(params_axes(params), 0, 0))(params, states, keys)
+        axes = params_axes(params)
+        dstates = jax.vmap(lambda p, s, k: drv.init(jr.fold_in(k, 0), p, s), in_axes=(axes, 0, 0))(
+            params, states, keys)
+        batched_step = jax.vmap(step, in_axes=(axes, 0, 0, 0, None))
+
+        def body(carry, i):
+            races, ds = carry
+            races, ds, out, swaps = batched_step(params, races, ds, keys, i)
+            out = {k: _car_major(v) if k in CAR_MAJOR_FIELDS else v for k, v in out.items()}
+            return (races, ds), (out, swaps)
+
+        (_, ds), (rec, swaps) = jax.lax.scan(body, (states, dstates), jnp.arange(config.episode_steps))
+        return rec, jnp.sum(swaps, axis=0), ds.personality
 
     return chunk
 
@@ -373,24 +397,31 @@ _FILL = {"contact": -1}
 
 
 @jax.jit
-def _unpack_records(rec, index, present):
+def _unpack_records(rec, world, slot):
     """The chunk's world records -> per-race records in the files' layout and dtypes, on the device.
 
-    ``rec`` leaves are (W, T, C, ...) (the scan inside vmap puts the world
-    axis first); ``index`` (R, C) is world * C + slot of each race's car
-    slot and ``present`` (R, C) whether the race has a car there. Returns
-    ((R, T, C, ...) arrays, each float16 field in float16, the rounding the
-    same as NumPy's; {field: bool} where a finite value overflowed float16).
-    Done here, not with NumPy on the host: the strided (C, T) transposes and
-    the float16 casts took about 1.6 s of the 3.8 s write of a 512-race shard.
+    ``rec``: :func:`make_chunk_fn`'s records ((T, W, C, ...), or (T, C, W,
+    ...) for :data:`CAR_MAJOR_FIELDS`; W may include padding worlds);
+    ``world``, ``slot`` (R, C): where each race's car slots are
+    (:class:`Packing`, world -1 beyond the race's field). Returns ((R, T, C,
+    ...) arrays, each float16 field in float16, the rounding the same as
+    NumPy's; {field: bool} where a finite value overflowed float16). Done
+    here, not with NumPy on the host: the strided (C, T) transposes and the
+    float16 casts took about 1.6 s of the 3.8 s write of a 512-race shard.
     """
+    present = world >= 0
+    world = jnp.maximum(world, 0)
     out, overflow = {}, {}
     for name, x in rec.items():
-        w, t, c = x.shape[:3]
-        y = jnp.swapaxes(x, 1, 2).reshape((w * c, t) + x.shape[3:])[index]  # (R, C, T, ...)
-        y = jnp.where(present.reshape(present.shape + (1,) * (y.ndim - 2)), y,
+        t = x.shape[0]
+        if name in CAR_MAJOR_FIELDS:
+            index = slot * x.shape[2] + world
+        else:
+            index = world * x.shape[2] + slot
+        y = x.reshape((t, x.shape[1] * x.shape[2]) + x.shape[3:])[:, index]  # (T, R, C, ...)
+        y = jnp.swapaxes(y, 0, 1)
+        y = jnp.where(present.reshape(present.shape[:1] + (1,) + present.shape[1:] + (1,) * (y.ndim - 3)), y,
                       jnp.asarray(_FILL.get(name, 0), y.dtype))
-        y = jnp.swapaxes(y, 1, 2)
         dtype = CAR_FIELDS[name].np_dtype
         if dtype == np.float16 and y.dtype != jnp.float16:
             y16 = y.astype(jnp.float16)
@@ -402,9 +433,7 @@ def _unpack_records(rec, index, present):
 
 def _to_host(rec, packing: Packing):
     """Per-race host records of a chunk (:func:`_unpack_records`); float16 overflow is an error."""
-    c = packing.world.shape[1]
-    index = jnp.asarray(np.maximum(packing.world, 0) * c + packing.slot, jnp.int32)
-    out, overflow = _unpack_records(rec, index, jnp.asarray(packing.world >= 0))
+    out, overflow = _unpack_records(rec, jnp.asarray(packing.world, jnp.int32), jnp.asarray(packing.slot, jnp.int32))
     bad = sorted(name for name, flag in overflow.items() if bool(flag))
     if bad:
         raise JaxraceError(f"record fields {bad}: values beyond the range of float16 "
