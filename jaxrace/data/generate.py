@@ -233,14 +233,13 @@ class Packing:
         return np.moveaxis(out, 1, car_axis)
 
 
-def _shard_races(config: GenerateConfig, track, key, arrays=None):
+def _shard_races(config: GenerateConfig, track, key, arrays):
     """Race params, initial states and field sizes of one shard (pure in the key), packed into worlds.
 
-    ``arrays``: :func:`_shard_arrays` of ``config``, built once per run (made here if None).
+    ``arrays``: :func:`_shard_arrays` of ``config``, built once per run (a new one compiles again).
     Returns (world params, world states, field sizes (R,), world driver keys, race params, Packing).
     """
     r, c = config.races_per_shard, config.max_cars
-    arrays = _shard_arrays(config) if arrays is None else arrays
     n, veh, mu, states, k_drv = arrays(key, track)
     params = RaceParams(track=track, vehicle=veh, mu_scale=mu)
     packing = Packing(np.asarray(n), c)
@@ -420,8 +419,8 @@ def _unpack_records(rec, world, slot):
             index = world * x.shape[2] + slot
         y = x.reshape((t, x.shape[1] * x.shape[2]) + x.shape[3:])[:, index]  # (T, R, C, ...)
         y = jnp.swapaxes(y, 0, 1)
-        y = jnp.where(present.reshape(present.shape[:1] + (1,) + present.shape[1:] + (1,) * (y.ndim - 3)), y,
-                      jnp.asarray(_FILL.get(name, 0), y.dtype))
+        mask = jnp.expand_dims(present, (1,) + tuple(range(3, y.ndim)))  # (R, 1, C, 1...)
+        y = jnp.where(mask, y, jnp.asarray(_FILL.get(name, 0), y.dtype))
         dtype = CAR_FIELDS[name].np_dtype
         if dtype == np.float16 and y.dtype != jnp.float16:
             y16 = y.astype(jnp.float16)
@@ -434,7 +433,7 @@ def _unpack_records(rec, world, slot):
 def _to_host(rec, packing: Packing):
     """Per-race host records of a chunk (:func:`_unpack_records`); float16 overflow is an error."""
     out, overflow = _unpack_records(rec, jnp.asarray(packing.world, jnp.int32), jnp.asarray(packing.slot, jnp.int32))
-    bad = sorted(name for name, flag in overflow.items() if bool(flag))
+    bad = sorted(name for name, flag in jax.device_get(overflow).items() if flag)  # one transfer
     if bad:
         raise JaxraceError(f"record fields {bad}: values beyond the range of float16 "
                            f"(max {np.finfo(np.float16).max})")
