@@ -108,18 +108,31 @@ def test_same_seed_gives_the_same_bytes_and_another_seed_does_not(reference, tmp
 def test_a_killed_run_resumes_to_the_same_dataset(reference, tmp_path):
     out, _ = reference
     target = tmp_path / "killed"
+    # Shard 1's temporary file is a FIFO: its writer blocks opening it, so the
+    # kill lands while the run is mid-way, with shard 0 complete, every time.
+    target.mkdir()
+    fifo = target / "shard-00001.mcap.tmp"
+    os.mkfifo(fifo)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     cmd = [sys.executable, "-m", "jaxrace.cli", "generate", "--out", str(target)] + SMALL_ARGS
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
-    while time.time() < deadline and not list(target.glob("shard-00000.mcap*")):
+    while time.time() < deadline and proc.poll() is None and not (target / "shard-00000.mcap").exists():
         time.sleep(0.05)
+    time.sleep(0.2)  # (the writer thread reaches the FIFO)
+    assert proc.poll() is None, "the run ended before it was killed"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert not (target / "manifest.json").exists()
+    assert not (target / "shard-00001.mcap").exists()
+    fifo.unlink()
+    fifo.write_bytes(b"\x89MCAP0\r\n half a shard")  # a stale temporary file, as a kill mid-write leaves
     rc = main(["generate", "--out", str(target)] + SMALL_ARGS)
     assert rc == 0
     assert _digests(target) == _digests(out)
+    # The manifest lists the shard found on disk and the one written now as an uninterrupted run does.
+    resumed = json.loads((target / "manifest.json").read_text())
+    assert resumed["shards"] == reference[1]["shards"] and resumed["totals"] == reference[1]["totals"]
 
 
 def test_a_corrupt_shard_is_rewritten_on_rerun(reference, tmp_path):
