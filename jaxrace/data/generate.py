@@ -543,8 +543,7 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
             print(f"\rgenerating shard {j + 1}/{len(todo)}  {samples_done / 1e6:6.2f} M samples  "
                   f"{samples_done / SAMPLES_PER_CAR_HOUR:6.2f} car-h  {rate / 1e3:7.1f} k samples/s  "
                   f"ETA {left:5.0f} s", end="", file=sys.stderr, flush=True)
-    for f in pending:
-        f.result()
+    written = {k: f.result() for k, f in zip(todo, pending)}
     pool.shutdown()
     if progress and todo:
         print(file=sys.stderr)
@@ -552,7 +551,10 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
         _wait_for_all_processes("jaxrace-generate-shards")
     manifest = None
     if pid == 0:
-        infos = [store.shard_info(store.shard_path(out, k)) for k in range(num_shards)]
+        # This run's shards as their writer hashed them (reading 1.2 GB back
+        # took about 1.6 s); the others' (a resumed run, other processes) read.
+        infos = [written[k] if k in written else store.shard_info(store.shard_path(out, k))
+                 for k in range(num_shards)]
         store.write_manifest(out, _config_dict(config), infos, extra={
             "seeds": {"base": config.seed, "shard_key": "fold_in(PRNGKey(seed), shard)"},
             "target_samples": int(target), "processes": nproc,
