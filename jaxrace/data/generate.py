@@ -430,14 +430,19 @@ def _unpack_records(rec, world, slot):
     return out, overflow
 
 
-def _to_host(rec, packing: Packing):
-    """Per-race host records of a chunk (:func:`_unpack_records`); float16 overflow is an error."""
-    out, overflow = _unpack_records(rec, jnp.asarray(packing.world, jnp.int32), jnp.asarray(packing.slot, jnp.int32))
+def _to_host(rec, packing: Packing, unpack=_unpack_records):
+    """Per-race host records of a chunk (``unpack``: :func:`_unpack_records` or its compiled form);
+    float16 overflow is an error."""
+    out, overflow = unpack(rec, *_race_slots(packing))
     bad = sorted(name for name, flag in jax.device_get(overflow).items() if flag)  # one transfer
     if bad:
         raise JaxraceError(f"record fields {bad}: values beyond the range of float16 "
                            f"(max {np.finfo(np.float16).max})")
     return {name: np.asarray(x) for name, x in out.items()}
+
+
+def _race_slots(packing: Packing):
+    return jnp.asarray(packing.world, jnp.int32), jnp.asarray(packing.slot, jnp.int32)
 
 
 def _shared_meta(track):
@@ -512,7 +517,6 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     done = store.complete_shards(out)
     todo = [k for k in mine if k not in done]
     t0 = time.perf_counter()
-    chunk = make_chunk_fn(config, track)
     arrays = _shard_arrays(config)
     base_key = jr.PRNGKey(config.seed)
     samples_done = 0
@@ -523,12 +527,32 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     def write(k, rec, metas):
         return store.write_shard(store.shard_path(out, k), rec, metas, _shared_meta(track))
 
+    def shard(k):
+        return _shard_races(config, track, jr.fold_in(base_key, k), arrays)
+
+    # Set-up work that compiles runs in the writer's thread beside the chunk's
+    # tracing (one core of Python): the first shard's races while the drivers
+    # are built, the record unpacking while the chunk compiles (about 3 s at 60 h).
+    first = pool.submit(shard, todo[0]) if todo else None
+    chunk = make_chunk_fn(config, track)
+    compiled = {}  # (world count) -> (compiled chunk, future of the compiled unpacking)
+
     for j, k in enumerate(todo):
-        world_params, states, n, keys, params, packing = _shard_races(config, track, jr.fold_in(base_key, k), arrays)
+        world_params, states, n, keys, params, packing = first.result() if j == 0 else shard(k)
         w = packing.num_worlds
         params_s, states_s, keys_s = _mesh_put((world_params.replace(track=None), states, keys), w)
-        rec, swaps, pers = chunk(params_s.replace(track=track), states_s, keys_s)
-        rec = _to_host(rec, packing)  # (the padding worlds of _mesh_put are never read)
+        args = (params_s.replace(track=track), states_s, keys_s)
+        if w not in compiled:  # (every shard of a run packs into as many worlds: one compile)
+            lowered = chunk.lower(*args)
+            unpack = concurrent.futures.Future()
+            unpack.set_result(_unpack_records)  # over several devices: compiled on its first call
+            if len(jax.local_devices()) == 1:  # (out_info carries no shardings to compile for)
+                rec_info = lowered.out_info[0]
+                unpack = pool.submit(lambda: _unpack_records.lower(rec_info, *_race_slots(packing)).compile())
+            compiled[w] = (lowered.compile(), unpack)
+        run, unpack = compiled[w]
+        rec, swaps, pers = run(*args)
+        rec = _to_host(rec, packing, unpack.result())  # (the padding worlds of _mesh_put are never read)
         swaps, pers = jax.tree_util.tree_map(lambda x: x[:w], (swaps, pers))
         swaps = packing.unpack(swaps).sum(axis=1)
         pers = jax.tree_util.tree_map(packing.unpack, pers)
