@@ -47,6 +47,7 @@ def main():
 
     print(json.dumps({
         "benchmark": "generate", "hours_requested": args.hours, "seconds": round(seconds, 2),
+        "glibc_tunables": env.get("GLIBC_TUNABLES", ""),  # (huge pages: jaxrace._runtime)
         "bytes": size, "samples": totals["samples"], "car_hours": round(totals["car_hours"], 3),
         "car_hours_per_s": round(totals["car_hours"] / seconds, 4), "races": totals["races"],
         "shards": totals["shards"], "races_per_shard": args.races_per_shard, "episode_steps": args.episode_steps,
@@ -57,4 +58,7 @@ def main():
 
 
 if __name__ == "__main__":
+    from jaxrace._runtime import use_huge_pages
+
+    use_huge_pages()  # (starts the program again once; jaxrace._runtime)
     main()

@@ -97,4 +97,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    from jaxrace._runtime import use_huge_pages
+
+    use_huge_pages()  # (starts the program again once; jaxrace._runtime)
     main()

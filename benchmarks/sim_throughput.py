@@ -107,6 +107,7 @@ def measure(track, num_races: int, num_cars: int, num_steps: int, repeats: int, 
         "ns_per_car_step": 1e9 * best / car_steps,
         "cpu_ns_per_car_step": 1e9 * min(cpu_times) / car_steps,
         "loadavg_1min": load,
+        "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),  # (huge pages: jaxrace._runtime)
         "compile_s": compile_s,
         "repeats": repeats,
         "contact_frac": float(jnp.mean(final.contact.in_contact)),
@@ -164,4 +165,7 @@ def main():
 
 
 if __name__ == "__main__":
+    from jaxrace._runtime import use_huge_pages
+
+    use_huge_pages()  # (starts the program again once; jaxrace._runtime)
     main()

@@ -27,8 +27,12 @@ Models (the ``model`` field):
 
 Each JSON line has ``model``, ``batch``, ``params``, ``samples_per_s``,
 ``compile_s``, and ``median_samples_per_s``, ``steps``, ``device``,
-``cpu_count``, ``loadavg_1min`` (when the timing started). Absolute numbers
-on a shared CPU drift with the load; compare models within one run.
+``cpu_count``, ``loadavg_1min`` (when the timing started), the CPU time
+(``cpu_s_per_step``, of it in the kernel ``sys_s_per_step``) and minor page
+faults (``minflt_per_step``) per timed step, and ``glibc_tunables`` (the
+huge-page start-up of :mod:`jaxrace._runtime`; ``JAXRACE_HUGE_PAGES=0`` runs
+without). Absolute numbers on a shared CPU drift with the load; compare
+models within one run.
 
 flowjax is a benchmark-only dependency: ``pip install -e ".[bench]"``.
 
@@ -43,6 +47,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import sys
 import time
@@ -106,6 +111,7 @@ def time_step(step: Callable, state: tuple, args: tuple, steps: int, repeats: in
     jax.block_until_ready(out)
     state = out[:-1]
     times = []
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
     for _ in range(repeats):
         t0 = time.perf_counter()
         for _ in range(steps):
@@ -113,10 +119,14 @@ def time_step(step: Callable, state: tuple, args: tuple, steps: int, repeats: in
             state = out[:-1]
         jax.block_until_ready(out)
         times.append(time.perf_counter() - t0)
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
     loss = float(out[-1])
     if not np.isfinite(loss):
         raise JaxraceError(f"non-finite loss {loss} during the benchmark")
-    return {"compile_s": compile_s, "best_s": min(times), "median_s": statistics.median(times), "loss": loss}
+    n = steps * repeats
+    return {"compile_s": compile_s, "best_s": min(times), "median_s": statistics.median(times), "loss": loss,
+            "cpu_s_per_step": (r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime) / n,
+            "sys_s_per_step": (r1.ru_stime - r0.ru_stime) / n, "minflt_per_step": (r1.ru_minflt - r0.ru_minflt) / n}
 
 
 def _record(model: str, batch: int, params: int, timing: dict, steps: int, **extra) -> dict:
@@ -124,6 +134,9 @@ def _record(model: str, batch: int, params: int, timing: dict, steps: int, **ext
             "samples_per_s": batch * steps / timing["best_s"],
             "median_samples_per_s": batch * steps / timing["median_s"],
             "compile_s": timing["compile_s"], "steps": steps, "final_loss": timing["loss"],
+            "cpu_s_per_step": timing.get("cpu_s_per_step"), "sys_s_per_step": timing.get("sys_s_per_step"),
+            "minflt_per_step": timing.get("minflt_per_step"),
+            "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
             "device": jax.devices()[0].device_kind, "cpu_count": os.cpu_count(),
             "loadavg_1min": os.getloadavg()[0], **extra}
 
@@ -314,4 +327,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    from jaxrace._runtime import use_huge_pages
+
+    use_huge_pages()  # (starts the program again once; jaxrace._runtime)
     sys.exit(main())

@@ -417,6 +417,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    if argv is None:  # the program itself, not a call from Python: huge pages for XLA's buffers
+        from jaxrace._runtime import use_huge_pages
+
+        use_huge_pages()  # (starts the program again once where it helps)
     parser = build_parser()
     args = parser.parse_args(argv)
     from jaxrace._cache import enable_compilation_cache

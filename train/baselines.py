@@ -56,4 +56,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    from jaxrace._runtime import use_huge_pages
+
+    use_huge_pages()  # (starts the program again once; jaxrace._runtime)
     sys.exit(main())

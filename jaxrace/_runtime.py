@@ -1,0 +1,85 @@
+"""Process set-up for long jaxrace jobs: transparent huge pages for XLA's buffers.
+
+XLA:CPU allocates an executable's temporary buffer with ``malloc`` each time
+it runs and frees it afterwards. glibc serves blocks that large with
+``mmap`` and returns them with ``munmap``, so every call faults its pages in
+again, 4 KiB at a time. For the paper-size TPP train step at batch 512 the
+buffer is 854 MB: 209,000 minor page faults and 0.35-0.40 CPU-seconds of
+kernel time per step, about a quarter of the step's CPU time (measured on
+the 2-core development CPU, 20 December 2026,
+``python benchmarks/train_throughput.py --models tpp``, fields
+``minflt_per_step`` and ``sys_s_per_step``).
+
+glibc 2.35 and later take the tunable ``glibc.malloc.hugetlb=1``: ``malloc``
+then marks its ``mmap`` blocks for transparent huge pages, where the kernel
+offers them on request (``/sys/kernel/mm/transparent_hugepage/enabled`` is
+``madvise``), and the same step faults in about 1,000 pages of 2 MiB: 0.14
+CPU-seconds of kernel time, and 988-995 instead of 717-809 training samples
+per second in alternating runs of the benchmark. Tunables are read when a
+process starts, so :func:`use_huge_pages` starts the program again, once,
+with the tunable added to ``GLIBC_TUNABLES``; the ``jaxrace`` command, the
+training scripts and the training benchmark call it first thing.
+
+``JAXRACE_HUGE_PAGES=0`` turns this off. Nothing happens where it would not
+help: not on Linux, glibc older than 2.35 or none (musl), the kernel's mode
+``always`` (huge pages already) or ``never``, or the tunable already set.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+TUNABLE = "glibc.malloc.hugetlb"
+THP_MODE_FILE = "/sys/kernel/mm/transparent_hugepage/enabled"
+OPT_OUT = "JAXRACE_HUGE_PAGES"
+
+
+def thp_mode(path: str = THP_MODE_FILE) -> str | None:
+    """The kernel's transparent huge page mode (``always``, ``madvise``, ``never``), None if unknown."""
+    try:
+        with open(path) as f:
+            text = f.read()
+    except OSError:
+        return None
+    start, end = text.find("["), text.find("]")
+    return text[start + 1:end] if 0 <= start < end else None
+
+
+def glibc_version() -> tuple[int, int] | None:
+    """(major, minor) of the C library if it is glibc, else None."""
+    try:
+        name, version = os.confstr("CS_GNU_LIBC_VERSION").split()
+        major, minor = version.split(".")[:2]
+        return (int(major), int(minor)) if name == "glibc" else None
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def huge_page_tunables(environ, *, platform: str, glibc: tuple[int, int] | None, mode: str | None) -> str | None:
+    """The ``GLIBC_TUNABLES`` value to start again with, or None to go on as is (module docstring)."""
+    current = environ.get("GLIBC_TUNABLES", "")
+    if (environ.get(OPT_OUT, "1").lower() in ("0", "off", "no", "false") or not platform.startswith("linux")
+            or glibc is None or glibc < (2, 35) or mode != "madvise"
+            or any(item.split("=")[0] == TUNABLE for item in current.split(":"))):
+        return None
+    return f"{current}:{TUNABLE}=1" if current else f"{TUNABLE}=1"
+
+
+def use_huge_pages() -> None:
+    """Start this program again with glibc's huge page tunable where that helps (module docstring).
+
+    Call it first thing in a program's entry point, never from a library
+    function: on success it does not return (``os.execve`` keeps the process
+    id, its open files and arguments).
+    """
+    tunables = huge_page_tunables(os.environ, platform=sys.platform, glibc=glibc_version(), mode=thp_mode())
+    if tunables is None:
+        return
+    env = dict(os.environ, GLIBC_TUNABLES=tunables)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    try:
+        os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)
+    except OSError:  # (no executable to start again: go on without)
+        return

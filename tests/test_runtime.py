@@ -1,0 +1,62 @@
+"""The huge-page start-up of long jobs (jaxrace._runtime)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from jaxrace import _runtime
+from jaxrace._runtime import TUNABLE, huge_page_tunables, thp_mode
+
+LINUX = dict(platform="linux", glibc=(2, 36), mode="madvise")
+
+
+def test_the_tunable_is_added_where_the_kernel_gives_huge_pages_on_request():
+    assert huge_page_tunables({}, **LINUX) == f"{TUNABLE}=1"
+    assert huge_page_tunables({"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"}, **LINUX) == \
+        f"glibc.malloc.arena_max=2:{TUNABLE}=1"  # (what the user set is kept)
+
+
+@pytest.mark.parametrize("environ, conditions", [
+    ({"GLIBC_TUNABLES": f"{TUNABLE}=0"}, {}),  # set already (by the user, or by the first start)
+    ({"GLIBC_TUNABLES": f"glibc.malloc.arena_max=2:{TUNABLE}=1"}, {}),
+    ({"JAXRACE_HUGE_PAGES": "0"}, {}),
+    ({"JAXRACE_HUGE_PAGES": "off"}, {}),
+    ({}, {"platform": "darwin"}),
+    ({}, {"glibc": None}),  # musl
+    ({}, {"glibc": (2, 34)}),  # no hugetlb tunable
+    ({}, {"mode": "always"}),  # huge pages without asking
+    ({}, {"mode": "never"}),
+    ({}, {"mode": None}),
+])
+def test_nothing_happens_where_it_would_not_help(environ, conditions):
+    assert huge_page_tunables(environ, **{**LINUX, **conditions}) is None
+
+
+def test_the_kernel_mode_is_the_bracketed_word(tmp_path):
+    f = tmp_path / "enabled"
+    f.write_text("always [madvise] never\n")
+    assert thp_mode(str(f)) == "madvise"
+    f.write_text("[always] madvise never\n")
+    assert thp_mode(str(f)) == "always"
+    assert thp_mode(str(tmp_path / "missing")) is None
+
+
+PROBE = ("from jaxrace._runtime import use_huge_pages; use_huge_pages(); "
+         "import os; print(repr(os.environ.get('GLIBC_TUNABLES', '')))")
+
+
+@pytest.mark.parametrize("opt_out", [False, True])
+def test_a_program_starts_again_once_with_the_tunable(opt_out):
+    env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "JAXRACE_HUGE_PAGES")}
+    if opt_out:
+        env["JAXRACE_HUGE_PAGES"] = "0"
+    out = subprocess.run([sys.executable, "-c", PROBE], env=env, capture_output=True, text=True, check=True).stdout
+    expected = huge_page_tunables(env, platform=sys.platform, glibc=_runtime.glibc_version(), mode=thp_mode())
+    # One line: the restarted program sees the tunable and does not start a third time.
+    assert out.splitlines() == [repr(expected or "")]
+    if opt_out:
+        assert expected is None
