@@ -6,7 +6,7 @@ it runs and frees it afterwards. glibc serves blocks that large with
 again, 4 KiB at a time. For the paper-size TPP train step at batch 512 the
 buffer is 854 MB: 209,000 minor page faults and 0.35-0.40 CPU-seconds of
 kernel time per step, about a quarter of the step's CPU time (measured on
-the 2-core development CPU, 20 December 2026,
+the 2-core development CPU, an AVX2 AMD EPYC, 20 December 2026,
 ``python benchmarks/train_throughput.py --models tpp``, fields
 ``minflt_per_step`` and ``sys_s_per_step``).
 
