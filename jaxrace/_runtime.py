@@ -73,6 +73,8 @@ def use_huge_pages() -> None:
     function: on success it does not return (``os.execve`` keeps the process
     id, its open files and arguments).
     """
+    if not sys.argv or sys.argv[0] in ("", "-"):  # (interactive, or a program read from stdin: nothing to restart)
+        return
     tunables = huge_page_tunables(os.environ, platform=sys.platform, glibc=glibc_version(), mode=thp_mode())
     if tunables is None:
         return

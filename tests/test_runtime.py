@@ -60,3 +60,10 @@ def test_a_program_starts_again_once_with_the_tunable(opt_out):
     assert out.splitlines() == [repr(expected or "")]
     if opt_out:
         assert expected is None
+
+
+def test_a_program_read_from_stdin_goes_on_without_starting_again():
+    env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "JAXRACE_HUGE_PAGES")}
+    out = subprocess.run([sys.executable, "-"], input=PROBE.replace("; ", "\n"), env=env, capture_output=True,
+                         text=True, check=True).stdout
+    assert out.splitlines() == [repr("")]
