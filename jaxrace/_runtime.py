@@ -15,10 +15,13 @@ then marks its ``mmap`` blocks for transparent huge pages, where the kernel
 offers them on request (``/sys/kernel/mm/transparent_hugepage/enabled`` is
 ``madvise``), and the same step faults in about 1,000 pages of 2 MiB: 0.14
 CPU-seconds of kernel time, and 988-995 instead of 717-809 training samples
-per second in alternating runs of the benchmark. Tunables are read when a
-process starts, so :func:`use_huge_pages` starts the program again, once,
-with the tunable added to ``GLIBC_TUNABLES``; the ``jaxrace`` command, the
-training scripts and the training benchmark call it first thing.
+per second in alternating runs of the benchmark. The simulator gains too
+(its kernel time was small, so probably by fewer TLB misses): 3.66-4.12 instead of
+2.75-3.07 M car-steps/s at 4096 races x 11 cars; generation does not move.
+Tunables are read when a process starts, so :func:`use_huge_pages` starts
+the program again, once, with the tunable added to ``GLIBC_TUNABLES``; the
+``jaxrace`` command, the ``train/`` scripts and the benchmarks call it
+first thing.
 
 ``JAXRACE_HUGE_PAGES=0`` turns this off. Nothing happens where it would not
 help: not on Linux, glibc older than 2.35 or none (musl), the kernel's mode
