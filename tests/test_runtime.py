@@ -45,15 +45,18 @@ def test_the_kernel_mode_is_the_bracketed_word(tmp_path):
     assert thp_mode(str(tmp_path / "missing")) is None
 
 
+def _clean_env(**extra):
+    env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "JAXRACE_HUGE_PAGES")}
+    return {**env, **extra}
+
+
 PROBE = ("from jaxrace._runtime import use_huge_pages; use_huge_pages(); "
          "import os; print(repr(os.environ.get('GLIBC_TUNABLES', '')))")
 
 
 @pytest.mark.parametrize("opt_out", [False, True])
 def test_a_program_starts_again_once_with_the_tunable(opt_out):
-    env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "JAXRACE_HUGE_PAGES")}
-    if opt_out:
-        env["JAXRACE_HUGE_PAGES"] = "0"
+    env = _clean_env(JAXRACE_HUGE_PAGES="0") if opt_out else _clean_env()
     out = subprocess.run([sys.executable, "-c", PROBE], env=env, capture_output=True, text=True, check=True).stdout
     expected = huge_page_tunables(env, platform=sys.platform, glibc=_runtime.glibc_version(), mode=thp_mode())
     # One line: the restarted program sees the tunable and does not start a third time.
@@ -63,7 +66,7 @@ def test_a_program_starts_again_once_with_the_tunable(opt_out):
 
 
 def test_a_program_read_from_stdin_goes_on_without_starting_again():
-    env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "JAXRACE_HUGE_PAGES")}
+    env = _clean_env()
     out = subprocess.run([sys.executable, "-"], input=PROBE.replace("; ", "\n"), env=env, capture_output=True,
                          text=True, check=True).stdout
     assert out.splitlines() == [repr("")]

@@ -445,6 +445,11 @@ def _race_slots(packing: Packing):
     return jnp.asarray(packing.world, jnp.int32), jnp.asarray(packing.slot, jnp.int32)
 
 
+def _compile_unpack(rec_info, packing: Packing):
+    """:func:`_unpack_records` compiled ahead of time for a chunk's record shapes (``rec_info``)."""
+    return _unpack_records.lower(rec_info, *_race_slots(packing)).compile()
+
+
 def _shared_meta(track):
     return {"name": track.name, "length_m": float(track.length),
             "xy": np.asarray(track.xy), "w_left": np.asarray(track.w_left),
@@ -544,15 +549,14 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
         args = (params_s.replace(track=track), states_s, keys_s)
         if w not in compiled:  # (every shard of a run packs into as many worlds: one compile)
             lowered = chunk.lower(*args)
-            unpack = concurrent.futures.Future()
-            unpack.set_result(_unpack_records)  # over several devices: compiled on its first call
-            if len(jax.local_devices()) == 1:  # (out_info carries no shardings to compile for)
-                rec_info = lowered.out_info[0]
-                unpack = pool.submit(lambda: _unpack_records.lower(rec_info, *_race_slots(packing)).compile())
+            # Over several devices out_info carries no shardings to compile for:
+            # the jitted unpacking compiles on its first call instead.
+            unpack = (pool.submit(_compile_unpack, lowered.out_info[0], packing)
+                      if len(jax.local_devices()) == 1 else None)
             compiled[w] = (lowered.compile(), unpack)
         run, unpack = compiled[w]
         rec, swaps, pers = run(*args)
-        rec = _to_host(rec, packing, unpack.result())  # (the padding worlds of _mesh_put are never read)
+        rec = _to_host(rec, packing, unpack.result() if unpack else _unpack_records)  # (padding worlds unread)
         swaps, pers = jax.tree_util.tree_map(lambda x: x[:w], (swaps, pers))
         swaps = packing.unpack(swaps).sum(axis=1)
         pers = jax.tree_util.tree_map(packing.unpack, pers)
