@@ -68,7 +68,6 @@ from jaxrace.control.forward import (
 from jaxrace.data import store
 from jaxrace.data.format import CAR_FIELDS, SAMPLES_PER_CAR_HOUR
 from jaxrace.drivers.expert import (
-    TABLE_COLUMNS,
     expert_driver,
     lookup,
     race_minor,
@@ -290,34 +289,34 @@ def lane_forward_commands(track, vehicle=None, config: ForwardConfig = ForwardCo
     Returns ``f(params, state, offset) -> (steer (C, len(lookaheads)), accel (C,))``:
     :func:`jaxrace.control.forward.forward_commands` of every car (to float32
     rounding), batched race-minor under vmap (:func:`jaxrace.drivers.expert.race_minor`)
-    with one table row per track lookup.
+    with one table row per track lookup, of only the columns it needs.
     """
     vehicle = av21() if vehicle is None else vehicle
     ref = raceline_reference(track)
     ctrl = make_forward_controller(vehicle, config)
     table = track_table(track, ref, ref.v, ref.ax)
-    col = {name: k for k, name in enumerate(TABLE_COLUMNS)}
 
     def commands(veh, cars, s, ey, epsi, offset):
         vx = cars.vx
-        pts = lookup(table, jnp.stack([s, s + vx * config.preview_s] + [s + d for d in lookaheads]))
-        here = pts[0]
-        kappa_ref = here[..., col["kappa"]]
+        here = lookup(table, s, ("kappa", "slope", "kc", "ax", "bank"))
+        v_ahead = lookup(table, s + vx * config.preview_s, ("v",))["v"]
+        rl_ahead = lookup(table, jnp.stack([s + d for d in lookaheads]), ("rl",))["rl"]
+        kappa_ref = here["kappa"]
         cos_e, sin_e = sincos(epsi)
-        e_psi = epsi - here[..., col["slope"]]
+        e_psi = epsi - here["slope"]
         cos_p, sin_p = sincos(e_psi)
         de_y = vx * sin_p + cars.vy * cos_p
         de_psi = cars.r - vx * kappa_ref
-        kc = here[..., col["kc"]]
+        kc = here["kc"]
         steer = [steer_at(ctrl, vx, cars.steer,
-                          [ey + d * sin_e - 0.5 * kc * d * d - pts[2 + k][..., col["rl"]] - offset,
+                          [ey + d * sin_e - 0.5 * kc * d * d - rl_ahead[k] - offset,
                            de_y, e_psi, de_psi], kappa_ref, kappa_ref)
                  for k, d in enumerate(lookaheads)]
         scale = config.speed_scale
-        v_target = pts[1][..., col["v"]] * scale
-        ax_ff = here[..., col["ax"]] * scale * scale
+        v_target = v_ahead * scale
+        ax_ff = here["ax"] * scale * scale
         accel = ax_ff + config.speed_gain * (v_target - vx) + resistance_accel(veh, vx)
-        cos_b, sin_b = sincos(here[..., col["bank"]])
+        cos_b, sin_b = sincos(here["bank"])
         brake, drive = grip_budget_banked(veh, vx, vx * cars.r, cos_b, sin_b)
         return jnp.stack(steer, axis=-1), jnp.clip(accel, -brake, drive)
 

@@ -54,8 +54,8 @@ under ``jax.vmap`` over races its step runs once on the whole batch laid out
 car-major, race-minor: per-car arrays (C, R) and pair arrays (C, C, R), so
 that XLA:CPU vectorises along the race axis instead of the 11-car axis (see
 :func:`race_minor`). Every track lookup reads one row of a table holding all
-the per-point columns the driver needs (:class:`TrackTable`), and the
-nearest-car selections are max-reductions of selects over the pair axis, not
+the per-point columns the driver needs (:class:`TrackTable`), only the columns
+it uses, and the nearest-car selections are max-reductions of selects over the pair axis, not
 gathers (a sum of one-hot products becomes a slow library reduction on
 XLA:CPU). The steering noise is drawn from a per-car xorshift state carried
 in the driver state: a threefry normal draw per car and step cost as much as
@@ -198,14 +198,18 @@ class ExpertState:
 
 TABLE_COLUMNS = ("rl", "slope", "kappa", "v", "ax", "kc", "w_left", "w_right", "bank", "grip_v", "grip_ax")
 _COL = {name: k for k, name in enumerate(TABLE_COLUMNS)}
+# The columns read at a car's own progress (tactical layer and skilled control).
+HERE_COLUMNS = ("rl", "w_left", "w_right", "kappa", "kc", "bank", "grip_ax")
 
 
 class TrackTable(NamedTuple):
     """Every per-point column a driver reads, in one table.
 
-    rows: (N, 2 F) float32; row i holds the F columns of :data:`TABLE_COLUMNS`
-      at point i followed by those at point i + 1 (mod N), so one lookup is
-      one contiguous row.
+    rows: (N + 2, 2 F) float32; row r holds the F columns of
+      :data:`TABLE_COLUMNS` at point (r - 1) mod N followed by those at point
+      r mod N, so one lookup is one contiguous row and needs no ``mod`` of
+      the point index (progress that rounds to just below 0 or to exactly
+      the lap length reads the first or the last row).
     length: () lap length, m.
     ds: () point spacing, m.
     """
@@ -220,24 +224,33 @@ def track_table(track: Track, ref, grip_v, grip_ax) -> TrackTable:
     cols = [ref.ey, ref.slope, ref.kappa, ref.v, ref.ax, track.curvature, track.w_left, track.w_right,
             track.bank, grip_v, grip_ax]
     pts = jnp.stack([jnp.asarray(c, jnp.float32) for c in cols], axis=-1)
-    rows = jnp.concatenate([pts, jnp.roll(pts, -1, axis=0)], axis=-1)
+    pts = jnp.concatenate([pts[-1:], pts, pts[:1]], axis=0)  # points -1 .. N
+    rows = jnp.concatenate([pts[:-1], pts[1:]], axis=-1)
     return TrackTable(rows=rows, length=jnp.asarray(track.length, jnp.float32),
                       ds=jnp.asarray(track.ds, jnp.float32))
 
 
-def lookup(table: TrackTable, s):
-    """All table columns linearly interpolated at progress ``s`` (any shape, any lap): (*s.shape, F).
+def lookup(table: TrackTable, s, columns=TABLE_COLUMNS) -> dict:
+    """The named table columns linearly interpolated at progress ``s`` (any shape, any lap).
 
-    The same values as :func:`jaxrace.track.frenet.interp_periodic` to float32 rounding.
+    Returns {column: array of s's shape}, the same values as
+    :func:`jaxrace.track.frenet.interp_periodic` to float32 rounding. Only
+    the named columns are read: XLA:CPU's gather costs about the same per
+    element it copies, so a lookup of 2 of the 11 columns costs about a
+    fifth of one of all of them.
     """
-    n = table.rows.shape[0]
-    f = table.rows.shape[1] // 2
+    f = len(TABLE_COLUMNS)
+    cols = [_COL[name] for name in columns]
+    rows = table.rows
+    if cols != list(range(f)):
+        rows = rows[:, np.asarray(cols + [f + k for k in cols])]
     u = (s - jnp.floor(s / table.length) * table.length) / table.ds
     fl = jnp.floor(u)
-    i = fl.astype(jnp.int32) % n
     t = (u - fl)[..., None]
-    row = jnp.take(table.rows, i, axis=0, mode="clip")
-    return row[..., :f] * (1.0 - t) + row[..., f:] * t
+    row = jnp.take(rows, fl.astype(jnp.int32) + 1, axis=0, mode="clip")
+    k = len(cols)
+    values = row[..., :k] * (1.0 - t) + row[..., k:] * t
+    return {name: values[..., m] for m, name in enumerate(columns)}
 
 
 def race_minor(fn):
@@ -421,7 +434,7 @@ def expert_step(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleParam
                 ds_: ExpertState, group=None):
     """Tactics, then skilled control; returns (steer (C,), accel (C,), new ExpertState)."""
     s, ey, epsi = frenet
-    here = lookup(table, s)
+    here = lookup(table, s, HERE_COLUMNS)
     (offset_ahead, v_cap), new_ds = tactical_layer(config, table, veh, s, ey, epsi, cars.vx, active, here, ds_,
                                                    group)
     steer, accel = skilled_control(config, table, ctrl, veh, cars, s, ey, epsi, here, offset_ahead, v_cap,
@@ -442,7 +455,7 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
       veh: VehicleParams with a leading car axis.
       s, ey, epsi, v, active: per-car progress, lateral offset, heading error, speed and
         mask (C, ...).
-      here: :func:`lookup` at s, (C, ..., F).
+      here: :func:`lookup` at s of at least ``rl``, ``w_left`` and ``w_right``.
       ds_: ExpertState.
       group: None, or (C, ...) int32: a car sees only the cars of its own
         group (:attr:`jaxrace.race.state.RaceParams.group`).
@@ -452,7 +465,6 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
     """
     pers = ds_.personality
     c = s.shape[0]
-    col = lambda a, name: a[..., _COL[name]]  # noqa: E731
     length = table.length
     idx = jnp.arange(c).reshape((c,) + (1,) * (s.ndim - 1))
     pi = lambda x: x[:, None]  # noqa: E731  the perceiving car i
@@ -468,7 +480,7 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
     width = veh.width
     car_len = veh.length
     sep = width + 1.0 + pers.courtesy  # room left to a car alongside
-    rl_here, w_left, w_right = col(here, "rl"), col(here, "w_left"), col(here, "w_right")
+    rl_here, w_left, w_right = here["rl"], here["w_left"], here["w_right"]
     off = ey - rl_here  # every car's offset from the race line
     lapping = valid & (raw > 0.5 * length)  # j is a lap or more ahead of i
     lapped = valid & (raw < -0.5 * length)  # i is a lap or more ahead of j
@@ -504,10 +516,10 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
     # its offset from the race line, so a passing car runs parallel to the
     # passed car's path; the room to pass is the least of now and 1.5 s on.
     s_fut = s + gap_l + 1.5 * (v + dv_l)
-    fut = lookup(table, s_fut)
-    ey_l_fut = col(fut, "rl") + off_l
-    el_fut = col(fut, "w_left") - 0.5 * width - config.edge_margin_m
-    er_fut = col(fut, "w_right") - 0.5 * width - config.edge_margin_m
+    fut = lookup(table, s_fut, ("rl", "w_left", "w_right"))
+    ey_l_fut = fut["rl"] + off_l
+    el_fut = fut["w_left"] - 0.5 * width - config.edge_margin_m
+    er_fut = fut["w_right"] - 0.5 * width - config.edge_margin_m
     room_l = jnp.minimum(room(1.0, ey_l, el_l, er_l), room(1.0, ey_l_fut, el_fut, er_fut))
     room_r = jnp.minimum(room(-1.0, ey_l, el_l, er_l), room(-1.0, ey_l_fut, el_fut, er_fut))
     pass_side = jnp.where(room_l >= room_r, 1.0, -1.0)
@@ -668,15 +680,16 @@ def skilled_control(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleP
     and the grip profile capped at ``v_cap`` (m/s) and scaled by ``1 +
     margin``.
     """
-    col = lambda a, name: a[..., _COL[name]]  # noqa: E731
     vx = cars.vx
     d = config.lookahead_m
     half = 0.5 * veh.width + config.edge_margin_m
     s_pre = s + vx * (veh.steer_tau + 0.02)  # one steering lag ahead
-    la, pre, prof = (lookup(table, x) for x in (s + d, s_pre, s + vx * 0.1))
+    la = lookup(table, s + d, ("rl", "w_left", "w_right"))
+    pre = lookup(table, s_pre, ("kappa", "bank"))
+    prof = lookup(table, s + vx * 0.1, ("grip_v",))
 
     def path_ey(at):  # the followed path: race line + offset, kept inside the track
-        return jnp.clip(col(at, "rl") + offset, -(col(at, "w_right") - half), col(at, "w_left") - half)
+        return jnp.clip(at["rl"] + offset, -(at["w_right"] - half), at["w_left"] - half)
 
     ey_la, ey_here = path_ey(la), path_ey(here)
     # Heading of the followed path (the chord to the look-ahead point):
@@ -685,25 +698,25 @@ def skilled_control(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleP
     cos_e, sin_e = sincos(epsi)
     e_psi = epsi - slope
     cos_p, sin_p = sincos(e_psi)
-    kappa_ref = col(here, "kappa")
-    x = [ey + d * sin_e - 0.5 * col(here, "kc") * d * d - ey_la,
+    kappa_ref = here["kappa"]
+    x = [ey + d * sin_e - 0.5 * here["kc"] * d * d - ey_la,
          vx * sin_p + cars.vy * cos_p,
          e_psi,
          cars.r - vx * kappa_ref]
-    kappa_pre = col(pre, "kappa")
-    cos_b, sin_b = sincos(col(pre, "bank"))
+    kappa_pre = pre["kappa"]
+    cos_b, sin_b = sincos(pre["bank"])
     # Tyre demand corrected for the bank: a_t = v^2 kappa - g sin(bank).
     kappa_tyre = kappa_pre - GRAVITY * sin_b / jnp.maximum(vx * vx, 1.0)
     steer = steer_at(ctrl, vx, cars.steer, x, kappa_pre, kappa_tyre, config.max_correction_accel)
     scale = 1.0 + margin
-    v_prof = col(prof, "grip_v") * scale
+    v_prof = prof["grip_v"] * scale
     v_t = jnp.minimum(v_prof, v_cap)
     # Feed-forward of the profile's acceleration while on the profile.
     # (braking only: the grip profile ignores the engine, so its
     # acceleration phases are not ones the car can follow).
-    ax_ff = jnp.where(v_prof <= v_cap, jnp.minimum(col(here, "grip_ax"), 0.0) * scale * scale, 0.0)
+    ax_ff = jnp.where(v_prof <= v_cap, jnp.minimum(here["grip_ax"], 0.0) * scale * scale, 0.0)
     accel = ax_ff + config.speed_gain * (v_t - vx) + resistance_accel(veh, vx)
-    cos_h, sin_h = sincos(col(here, "bank"))
+    cos_h, sin_h = sincos(here["bank"])
     brake, drive = grip_budget_banked(veh, vx, vx * cars.r, cos_h, sin_h, config.grip_usage)
     # Flat out means what the engine can give, not more.
     drive = jnp.minimum(drive, drive_force_limit(veh, vx) / veh.mass)
