@@ -55,9 +55,11 @@ car-major, race-minor: per-car arrays (C, R) and pair arrays (C, C, R), so
 that XLA:CPU vectorises along the race axis instead of the 11-car axis (see
 :func:`race_minor`). Every track lookup reads one row of a table holding all
 the per-point columns the driver needs (:class:`TrackTable`), only the columns
-it uses, and the nearest-car selections are max-reductions of selects over the pair axis, not
-gathers (a sum of one-hot products becomes a slow library reduction on
-XLA:CPU). The steering noise is drawn from a per-car xorshift state carried
+it uses. A nearest-car selection is two min-reductions over the pair axis
+(the least key, then the lowest j that has it) and one gather per selected
+value (a sum of one-hot products becomes a slow library reduction on
+XLA:CPU, and a max-reduction of selects per value repeats the pair maths
+for every value). The steering noise is drawn from a per-car xorshift state carried
 in the driver state: a threefry normal draw per car and step cost as much as
 the whole tactical layer.
 """
@@ -292,21 +294,23 @@ def _pair_j(shape):
     return jnp.arange(shape[1]).reshape((1, shape[1]) + (1,) * (len(shape) - 2))
 
 
-def _reduce_pick(onehot, values):
-    """Per car i, the values of the j marked by ``onehot`` (C, C, ...), 0 where none.
+def _pick(index, found, values):
+    """Per car i, each value at j = ``index[i]`` where ``found[i]``, else 0 (False).
 
-    A max over j of a select, not a sum of products: XLA:CPU turns the
-    latter into a slow library reduction over the middle axis.
+    ``values``: pair arrays (C, C, ...) (value of the pair (i, j)) or per-car
+    arrays (C, ...) (a property of j). A gather of one element per car: the
+    pair expression fused into it is evaluated only there. (A max over j of
+    a select per value, as before, was one more reduction over all C x C
+    pairs per value, each repeating the pair mask's maths.)
     """
-    found = jnp.any(onehot, axis=1)
+    index = jnp.where(found, index, 0)
     out = []
     for v in values:
-        v = v if v.shape == onehot.shape else v[None, :]
-        if v.dtype == jnp.bool_:
-            out.append(jnp.any(onehot & v, axis=1))
+        if v.ndim == index.ndim + 1:  # a pair array
+            x = jnp.take_along_axis(v, index[:, None], axis=1, mode="clip")[:, 0]
         else:
-            low = jnp.iinfo(v.dtype).min if jnp.issubdtype(v.dtype, jnp.integer) else -jnp.inf
-            out.append(jnp.where(found, jnp.max(jnp.where(onehot, v, low), axis=1), 0).astype(v.dtype))
+            x = jnp.take_along_axis(v, index, axis=0, mode="clip")
+        out.append(jnp.where(found, x, jnp.zeros((), x.dtype)))
     return out
 
 
@@ -326,15 +330,13 @@ def _nearest(mask, key, *values):
     hit = mask & (k <= jnp.min(k, axis=1, keepdims=True))
     first = jnp.min(jnp.where(hit, j, c), axis=1)
     found = first < c
-    onehot = hit & (j == first[:, None])
-    return (found, jnp.where(found, first, -1).astype(jnp.int32), *_reduce_pick(onehot, values))
+    return (found, jnp.where(found, first, -1).astype(jnp.int32), *_pick(first, found, values))
 
 
 def _select(index, *values):
     """Per car i, the per-car ``values`` (C, ...) of car ``index[i]`` (0 where index is out of range)."""
     c = values[0].shape[0]
-    onehot = _pair_j((c, c) + index.shape[1:]) == index[:, None]
-    return _reduce_pick(onehot, values)
+    return _pick(index, (index >= 0) & (index < c), values)
 
 
 def _any_j(pair):
