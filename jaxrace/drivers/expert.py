@@ -594,14 +594,21 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
     tactic = jnp.where(has_obs & (gap_o < 3.0 * v + 20.0), AVOID, tactic)
     overtaking = (tactic == OVERTAKE_LEFT) | (tactic == OVERTAKE_RIGHT)
 
-    target_car = jnp.select(
-        [tactic == AVOID, tactic == YIELD, overtaking, tactic == DEFEND, tactic == DRAFT],
-        [obs, lapper_idx, jnp.where(keep_pass, passed, lead), attacker, lead], -1).astype(jnp.int32)
+    # (per tactic, as nested selects: jnp.select is a variadic reduction over
+    # the stacked conditions, which XLA:CPU ran as scalar code with the whole
+    # tactic chain fused into it, the largest kernel of the expert step)
+    def by_tactic(avoid, yield_, overtake, defend, draft, follow):
+        out = jnp.where(tactic == DRAFT, draft, follow)
+        out = jnp.where(tactic == DEFEND, defend, out)
+        out = jnp.where(overtaking, overtake, out)
+        out = jnp.where(tactic == YIELD, yield_, out)
+        return jnp.where(tactic == AVOID, avoid, out)
+
+    target_car = by_tactic(obs, lapper_idx, jnp.where(keep_pass, passed, lead), attacker, lead,
+                           -1).astype(jnp.int32)
     keep_side_off = jnp.where(keep_pass, off_p + side_now * (width + config.pass_clearance_m), pass_off)
     defend_hold = jnp.where(ds_.tactic == DEFEND, ds_.offset, defend_off)
-    target_off = jnp.select(
-        [tactic == AVOID, tactic == YIELD, overtaking, tactic == DEFEND, tactic == DRAFT],
-        [avoid_off, yield_off, keep_side_off, defend_hold, off_l], jnp.zeros_like(s))
+    target_off = by_tactic(avoid_off, yield_off, keep_side_off, defend_hold, off_l, jnp.zeros_like(s))
     defended = defended | (tactic == DEFEND)
 
     # --- room for cars alongside: push the target away from any overlapping car ---
