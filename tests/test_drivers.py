@@ -150,3 +150,45 @@ def test_personality_sampling_is_deterministic_and_in_range():
         np.testing.assert_array_equal(va, vb)
         assert va.min() >= lo and va.max() <= hi
     assert isinstance(a, Personality)
+
+
+def test_track_lookups_match_periodic_interpolation_at_the_lap_seam_and_any_lap():
+    from jaxrace.control.forward import raceline_reference
+    from jaxrace.drivers.expert import track_table, lookup
+
+    track = _track()
+    ref = raceline_reference(track)
+    table = track_table(track, ref, ref.v, ref.ax)
+    length, ds = float(track.length), float(track.ds)
+    eps = np.float32(1e-3)
+    s = jnp.asarray([0.0, -eps, eps, length - eps, length, length + eps, 0.5 * ds, 3 * length + 7.3 * ds,
+                     -2 * length + 0.25 * ds, 1234.5], jnp.float32)
+    got = lookup(table, s, ("w_left", "rl", "kappa"))  # any subset, any order
+    assert sorted(got) == ["kappa", "rl", "w_left"]
+    for name, values in (("rl", ref.ey), ("kappa", ref.kappa), ("w_left", track.w_left)):
+        want = interp_periodic(track, jnp.asarray(values, jnp.float32), s)
+        np.testing.assert_allclose(got[name], want, rtol=1e-5, atol=1e-5 * float(jnp.max(jnp.abs(values))))
+    # all columns by default, the same values as the subset
+    every = lookup(table, s)
+    np.testing.assert_array_equal(every["rl"], got["rl"])
+
+
+def test_nearest_car_selection_takes_the_least_key_the_lowest_index_on_ties_and_zero_when_none():
+    from jaxrace.drivers.expert import _nearest, _select
+
+    # 4 cars; car i sees j where mask[i, j]; keys with a tie for car 0 (j = 1 and 3)
+    mask = jnp.asarray([[0, 1, 1, 1], [0, 0, 0, 0], [1, 0, 0, 1], [1, 1, 0, 0]], bool)
+    key = jnp.asarray([[0, 5, 7, 5], [1, 2, 3, 4], [9, 0, 0, 2], [4, 1, 0, 0]], jnp.float32)
+    pair = key * 10.0 + jnp.arange(4.0)[None, :]  # a pair value of (i, j)
+    prop = jnp.asarray([10, 11, 12, 13], jnp.int32)  # a property of j
+    flag = jnp.asarray([True, False, True, True])
+    found, index, p, q, f = _nearest(mask, key, pair, prop, flag)
+    np.testing.assert_array_equal(found, [True, False, True, True])
+    np.testing.assert_array_equal(index, [1, -1, 3, 1])
+    np.testing.assert_array_equal(p, [51.0, 0.0, 23.0, 11.0])
+    np.testing.assert_array_equal(q, [11, 0, 13, 11])
+    np.testing.assert_array_equal(f, [False, False, True, False])
+    # by index, out of range (or -1) gives 0
+    v, g = _select(jnp.asarray([2, -1, 4, 0]), prop, flag)
+    np.testing.assert_array_equal(v, [12, 0, 0, 10])
+    np.testing.assert_array_equal(g, [True, False, False, True])
