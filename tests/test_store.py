@@ -179,6 +179,41 @@ def test_deterministic_bytes(tmp_path):
     assert m1 == m2
 
 
+def test_chunks_are_zstd_at_the_store_level_and_the_writer_is_left_as_it_was(tmp_path):
+    import mcap.writer
+    import zstandard
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    path = tmp_path / "z.mcap"
+    S.write_shard(path, make_records(2, 400, 3), make_meta(2), make_shared())
+    assert mcap.writer.zstandard is zstandard  # restored after the write
+    with open(path, "rb") as fh:
+        chunks = [r for r in StreamReader(fh, emit_chunks=True).records if isinstance(r, Chunk)]
+    assert chunks and all(c.compression == "zstd" for c in chunks)
+    for c in chunks:
+        raw = zstandard.ZstdDecompressor().decompress(c.data, max_output_size=c.uncompressed_size)
+        assert len(raw) == c.uncompressed_size
+        assert c.data == zstandard.compress(raw, level=S.ZSTD_LEVEL)
+    if S.ZSTD_LEVEL != 3:  # (the writer's own level gives other bytes on these records)
+        assert any(c.data != zstandard.compress(zstandard.ZstdDecompressor().decompress(
+            c.data, max_output_size=c.uncompressed_size)) for c in chunks)
+    # a plain mcap Writer outside write_shard keeps its own level
+    plain = tmp_path / "plain.mcap"
+    with open(plain, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        ch = w.register_channel("/t", "json", sid)
+        data = bytes(range(256)) * 200 + b"x" * 5000
+        w.add_message(ch, log_time=0, data=data, publish_time=0)
+        w.finish()
+    with open(plain, "rb") as fh:
+        (chunk,) = [r for r in StreamReader(fh, emit_chunks=True).records if isinstance(r, Chunk)]
+    raw = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    assert chunk.data == zstandard.compress(raw)
+
+
 def test_any_mcap_reader_and_google_protobuf_decode(tmp_path):
     rec, meta, shared = make_records(2, 30, 3), make_meta(2), make_shared()
     path = tmp_path / "s.mcap"

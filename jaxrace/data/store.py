@@ -29,12 +29,16 @@ any number of cars; and there is one schema to read. Field-major arrays
 inside the message keep each field's bytes together for the compressor
 (per-field, (C, T) order compressed no better in measurements).
 
-Compression: zstd level 3, the level mcap-python's writer uses for chunks
-(``zstandard.compress`` default), so no writer internals are patched. On
-racing trajectories level 1 compresses about 1.4x faster (730 vs 520 MB/s on
-one core) but writes 2.7 % more bytes; compression is about 40 % of the write
-time, so level 1 would save about a tenth of it. Float records leave little
-for any level: the low mantissa bytes are noise (ratio about 1.27).
+Compression: zstd level 1. mcap-python's writer compresses each chunk with
+``zstandard.compress(data)`` (level 3) and takes no level, so for the
+duration of a write the name ``zstandard`` in its module refers to a
+stand-in whose ``compress`` uses :data:`ZSTD_LEVEL` (:func:`_chunk_level`;
+readers need nothing). On a shard of the 60 h run (370 MB of records, one
+core of the 2-core host of 20 December, AVX2): level 3 147 MB/s, ratio
+2.52; level 1 330 MB/s, ratio 2.45 (2.9 % more bytes); level -1 584 MB/s,
+2.26; LZ4 861 MB/s, 2.02. Level 3's compression was 2.5 s of a 4.0 s write
+there. Float records leave little for any level: the low mantissa bytes are
+noise.
 zstandard releases the GIL while compressing, as do hashlib, zlib.crc32,
 NumPy casts and file writes (about 80 % of the write time), so
 :func:`write_shard` in a background thread overlaps with JAX work.
@@ -48,7 +52,9 @@ clock anywhere, sorted JSON, fixed chunk size and level).
 from __future__ import annotations
 
 import collections
+import contextlib
 import copy
+import functools
 import hashlib
 import io
 import json
@@ -57,6 +63,7 @@ import os
 import pathlib
 import re
 import struct
+import threading
 import zlib
 from typing import Any, Iterator, NamedTuple, Sequence
 
@@ -65,6 +72,7 @@ import numpy as np
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
+import mcap.writer
 from mcap.writer import CompressionType, Writer
 
 import jaxrace
@@ -77,7 +85,7 @@ TOPIC_CARS = "/jaxrace/car_steps"
 METADATA_NAME = "jaxrace"
 CHUNK_SIZE = 1 << 20  # bytes of uncompressed records per MCAP chunk (a chunk closes past this)
 MESSAGE_BYTES = 1 << 20  # target raw size of one CarSteps message
-ZSTD_LEVEL = 3  # mcap-python compresses chunks with zstandard.compress(data), level 3
+ZSTD_LEVEL = 1  # chunk compression (mcap-python's writer alone would use level 3)
 MANIFEST_NAME = "manifest.json"
 DATASET_FORMAT = "jaxrace-dataset"
 _SHARD_RE = re.compile(r"shard-(\d{5,})\.mcap")
@@ -226,6 +234,37 @@ def _fsync_dir(folder: pathlib.Path) -> None:
         os.close(fd)
 
 
+_LEVEL_LOCK = threading.Lock()
+
+
+class _ZstdAt:
+    """Stands in for the ``zstandard`` module in mcap-python's writer: ``compress`` at a set level."""
+
+    def __init__(self, module, level: int):
+        self.compress = functools.partial(module.compress, level=level)
+
+
+@contextlib.contextmanager
+def _chunk_level(level: int):
+    """Within the block, mcap-python's :class:`Writer` compresses zstd chunks at ``level``.
+
+    The writer calls ``zstandard.compress(data)`` from its own module's
+    globals; the block points that name at :class:`_ZstdAt` and restores it
+    (writes in several threads take turns). Without zstandard the writer
+    raises its own error.
+    """
+    module = getattr(mcap.writer, "zstandard", None)
+    if module is None:
+        yield
+        return
+    with _LEVEL_LOCK:
+        mcap.writer.zstandard = _ZstdAt(module, level)
+        try:
+            yield
+        finally:
+            mcap.writer.zstandard = module
+
+
 def write_shard(path, records: dict, race_meta: Sequence[dict], shared_meta: dict, *,
                 dt: float = 1.0 / F.SAMPLE_RATE_HZ) -> ShardInfo:
     """Writes one shard atomically (``path + ".tmp"``, fsync, rename).
@@ -283,7 +322,7 @@ def write_shard(path, records: dict, race_meta: Sequence[dict], shared_meta: dic
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     try:
-        with open(tmp, "wb") as fh:
+        with open(tmp, "wb") as fh, _chunk_level(ZSTD_LEVEL):
             out = _HashingStream(fh)
             w = Writer(out, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD, enable_data_crcs=True)
             w.start(profile="", library=f"jaxrace {jaxrace.__version__}; mcap-python {mcap.__version__}")
