@@ -29,8 +29,8 @@ usual range. The expert's and the forward controller's commands are float32:
 the learning target is their difference, a small number from two close ones.
 
 Sizes (measured by ``benchmarks/store_throughput.py`` on synthetic racing
-trajectories): 70 bytes per sample raw, about 55 bytes with zstd level 3, so
-60 car-hours (21.6 M samples) take about 1.19 GB. The budget is 1.5 GB: with
+trajectories): 70 bytes per sample raw, about 56.8 bytes with zstd level 1
+(55.4 at level 3), so 60 car-hours (21.6 M samples) take about 1.23 GB. The budget is 1.5 GB: with
 every float field float32 the same data take 1.40 GB, too close to it for
 trajectories that compress worse than the synthetic ones.
 """
