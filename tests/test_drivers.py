@@ -158,18 +158,25 @@ def test_track_lookups_match_periodic_interpolation_at_the_lap_seam_and_any_lap(
 
     track = _track()
     ref = raceline_reference(track)
-    table = track_table(track, ref, ref.v, ref.ax)
+    n = track.xy.shape[0]
+    index = jnp.arange(n, dtype=jnp.float32)  # a column that names its point: a wrong row is off by >= 1
+    table = track_table(track, ref, index, ref.ax)
     length, ds = float(track.length), float(track.ds)
     eps = np.float32(1e-3)
-    s = jnp.asarray([0.0, -eps, eps, length - eps, length, length + eps, 0.5 * ds, 3 * length + 7.3 * ds,
-                     -2 * length + 0.25 * ds, 1234.5], jnp.float32)
-    got = lookup(table, s, ("w_left", "rl", "kappa"))  # any subset, any order
+    # whole laps in float32 (2 and 8 laps): under jit the remainder there comes out as the lap length
+    laps = [float(np.float32(k) * np.float32(length)) for k in (1, 2, 8)]
+    s = jnp.asarray([0.0, -eps, eps, length - eps, length + eps, 0.5 * ds, 3 * length + 7.3 * ds,
+                     -2 * length + 0.25 * ds, 1234.5] + laps, jnp.float32)
+    got = jax.jit(lookup, static_argnums=2)(table, s, ("w_left", "rl", "kappa"))  # any subset, any order
     assert sorted(got) == ["kappa", "rl", "w_left"]
     for name, values in (("rl", ref.ey), ("kappa", ref.kappa), ("w_left", track.w_left)):
         want = interp_periodic(track, jnp.asarray(values, jnp.float32), s)
         np.testing.assert_allclose(got[name], want, rtol=1e-5, atol=1e-5 * float(jnp.max(jnp.abs(values))))
+    # the point-index column: within a few units (t near 1 at the seam scales rounding by N), never a row off
+    at = jax.jit(lookup, static_argnums=2)(table, s, ("grip_v",))["grip_v"]
+    np.testing.assert_allclose(at, interp_periodic(track, index, s), atol=5.0)
     # all columns by default, the same values as the subset
-    every = lookup(table, s)
+    every = jax.jit(lookup)(table, s)
     np.testing.assert_array_equal(every["rl"], got["rl"])
 
 

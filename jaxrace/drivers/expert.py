@@ -210,7 +210,7 @@ class TrackTable(NamedTuple):
     rows: (N + 2, 2 F) float32; row r holds the F columns of
       :data:`TABLE_COLUMNS` at point (r - 1) mod N followed by those at point
       r mod N, so one lookup is one contiguous row and needs no ``mod`` of
-      the point index (progress that rounds to just below 0 or to exactly
+      the point index (progress whose remainder rounds to just below 0 or to
       the lap length reads the first or the last row).
     length: () lap length, m.
     ds: () point spacing, m.
@@ -226,7 +226,7 @@ def track_table(track: Track, ref, grip_v, grip_ax) -> TrackTable:
     cols = [ref.ey, ref.slope, ref.kappa, ref.v, ref.ax, track.curvature, track.w_left, track.w_right,
             track.bank, grip_v, grip_ax]
     pts = jnp.stack([jnp.asarray(c, jnp.float32) for c in cols], axis=-1)
-    pts = jnp.concatenate([pts[-1:], pts, pts[:1]], axis=0)  # points -1 .. N
+    pts = jnp.concatenate([pts[-1:], pts, pts[:2]], axis=0)  # points -1 .. N + 1
     rows = jnp.concatenate([pts[:-1], pts[1:]], axis=-1)
     return TrackTable(rows=rows, length=jnp.asarray(track.length, jnp.float32),
                       ds=jnp.asarray(track.ds, jnp.float32))
