@@ -316,6 +316,46 @@ def test_dataset_access_and_summary(tmp_path):
         ds.race(5)
 
 
+def test_metadata_reads_seek_past_the_records(tmp_path, monkeypatch):
+    """summary / race_meta / track read the footer, summary and metadata chunks, checked by their CRCs."""
+    rec, meta = make_records(2, 3000, 11), make_meta(2)
+    path = S.shard_path(tmp_path, 0)
+    info = S.write_shard(path, rec, meta, make_shared())
+    S.write_manifest(tmp_path, {"seed": 0}, [info], {})
+    with open(path, "rb") as fh:
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    assert len(chunks) > 2
+    good = path.read_bytes()
+    want = S.Dataset(tmp_path).summary()
+    assert want["races"] == 2 and want["samples"] == int(rec["active"].sum())
+
+    def flip(offset):
+        bad = bytearray(good)
+        bad[offset] ^= 0xFF
+        path.write_bytes(bytes(bad))
+
+    # A byte of the last chunk (car records only) changed: the metadata reads without
+    # touching the records, the records do not read.
+    flip(chunks[-1].chunk_start_offset + chunks[-1].chunk_length // 2)
+    with monkeypatch.context() as m:
+        m.setattr(S, "_read_bytes", lambda *a, **k: pytest.fail("a metadata read read the whole shard"))
+        ds = S.Dataset(tmp_path)
+        assert ds.summary() == want
+        assert ds.race_meta(1) == meta[1] and ds.track()["xy"].shape == (40, 2)
+    with pytest.raises(JaxraceError, match=f"{path}.*sha256"):
+        S.Dataset(tmp_path).race(0)
+    # The first chunk (shared and race metadata) or the summary section changed: named.
+    flip(chunks[0].chunk_start_offset + chunks[0].chunk_length // 2)
+    with pytest.raises(JaxraceError, match=f"{path}.*(CRC|corrupt)"):
+        S.Dataset(tmp_path).summary()
+    flip(len(good) - 8 - 29 - 3)  # the summary section's last bytes, before the footer
+    with pytest.raises(JaxraceError, match=f"{path}.*summary CRC"):
+        S.Dataset(tmp_path).summary()
+    path.write_bytes(good[:8] + b"\0" * (len(good) - 8))  # same size, no footer
+    with pytest.raises(JaxraceError, match=f"{path}.*truncated"):
+        S.Dataset(tmp_path).summary()
+
+
 def test_split_by_race():
     train, val = S.split(100, val_fraction=0.2, seed=0)
     assert len(val) == 20 and len(train) == 80

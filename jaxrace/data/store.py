@@ -358,27 +358,59 @@ def write_shard(path, records: dict, race_meta: Sequence[dict], shared_meta: dic
 # Reading.
 
 
-def _check_structure(path, data: bytes) -> None:
-    """Magic at both ends, footer, summary CRC and data-section CRC."""
-    if len(data) < 8 or data[:8] != _MCAP_MAGIC:
+def _check_ends(path, size: int, head: bytes, tail: bytes) -> int:
+    """Magic at both ends and the footer; ``tail`` ends the file. Returns the summary's start."""
+    if size < 8 or head[:8] != _MCAP_MAGIC:
         raise JaxraceError(f"{path}: not an MCAP file (no MCAP magic at the start)")
-    if len(data) < 2 * 8 + _FOOTER_BYTES or data[-8:] != _MCAP_MAGIC:
+    if size < 2 * 8 + _FOOTER_BYTES or tail[-8:] != _MCAP_MAGIC:
         raise JaxraceError(f"{path}: truncated MCAP file (no MCAP magic at the end)")
-    view = memoryview(data)
-    foot = len(data) - 8 - _FOOTER_BYTES
-    opcode, length, summary_start, _, summary_crc = struct.unpack_from("<BQQQI", data, foot)
+    opcode, length, summary_start, _, _ = struct.unpack_from("<BQQQI", tail, len(tail) - 8 - _FOOTER_BYTES)
     if opcode != Opcode.FOOTER or length != _FOOTER_BYTES - 9:
         raise JaxraceError(f"{path}: corrupt MCAP file (bad footer)")
-    if not 8 + _DATA_END_BYTES <= summary_start <= foot:
+    if not 8 + _DATA_END_BYTES <= summary_start <= size - 8 - _FOOTER_BYTES:
         raise JaxraceError(f"{path}: not a jaxrace shard (MCAP file without a summary section)")
-    if summary_crc and zlib.crc32(view[summary_start:len(data) - 8 - 4]) != summary_crc:
+    return summary_start
+
+
+def _check_summary(path, tail) -> int:
+    """Summary CRC and the data-end record; ``tail`` runs from the data-end record to the file's end.
+
+    Returns the data-section CRC the file records (0: none).
+    """
+    summary_crc = struct.unpack_from("<I", tail, len(tail) - 8 - 4)[0]
+    if summary_crc and zlib.crc32(memoryview(tail)[_DATA_END_BYTES:len(tail) - 8 - 4]) != summary_crc:
         raise JaxraceError(f"{path}: corrupt MCAP file (summary CRC mismatch)")
-    end = summary_start - _DATA_END_BYTES
-    opcode, length, data_crc = struct.unpack_from("<BQI", data, end)
+    opcode, length, data_crc = struct.unpack_from("<BQI", tail, 0)
     if opcode != Opcode.DATA_END or length != 4:
         raise JaxraceError(f"{path}: corrupt MCAP file (no data-end record before the summary)")
+    return data_crc
+
+
+def _check_structure(path, data: bytes) -> None:
+    """Magic at both ends, footer, summary CRC and data-section CRC."""
+    summary_start = _check_ends(path, len(data), data[:8], data[-(8 + _FOOTER_BYTES):])
+    view = memoryview(data)
+    end = summary_start - _DATA_END_BYTES
+    data_crc = _check_summary(path, view[end:])
     if data_crc and zlib.crc32(view[:end]) != data_crc:
         raise JaxraceError(f"{path}: corrupt MCAP file (data section CRC mismatch)")
+
+
+def _open_for_metadata(path, fh) -> io.BufferedReader:
+    """``fh`` checked as :func:`_check_structure` does, but for the data-section CRC.
+
+    That CRC covers the whole file; what :func:`_decode_meta` reads from it
+    (the metadata record, the summary and the chunks of the shared and race
+    channels) is checked by its own CRCs instead.
+    """
+    size = os.fstat(fh.fileno()).st_size
+    head = fh.read(8)
+    fh.seek(max(size - 8 - _FOOTER_BYTES, 0))
+    summary_start = _check_ends(path, size, head, fh.read())
+    fh.seek(summary_start - _DATA_END_BYTES)
+    _check_summary(path, fh.read())
+    fh.seek(0)
+    return fh
 
 
 def _read_bytes(path, sha256: str | None = None, size: int | None = None) -> bytes:
@@ -407,8 +439,10 @@ class _Opened(NamedTuple):
     num_cars: int
 
 
-def _open(path, data: bytes) -> _Opened:
-    reader = SeekingReader(io.BytesIO(data), validate_crcs=True)
+def _open(path, data) -> _Opened:
+    """``data``: the shard's bytes or an open file (read by seeking)."""
+    stream = io.BytesIO(data) if isinstance(data, (bytes, bytearray, memoryview)) else data
+    reader = SeekingReader(stream, validate_crcs=True)
     summary = reader.get_summary()
     header = None
     for m in reader.iter_metadata():
@@ -451,7 +485,8 @@ def _wrap_errors(path, fn, *args):
         raise JaxraceError(f"{path}: corrupt jaxrace shard ({type(e).__name__}: {e})") from e
 
 
-def _decode_meta(path, data: bytes) -> tuple[dict[str, str], list[dict], list[dict], dict[str, Any]]:
+def _decode_meta(path, data) -> tuple[dict[str, str], list[dict], list[dict], dict[str, Any]]:
+    """(header, race metadata, race stats, shared metadata) from a shard's bytes or open file."""
     def run():
         op = _open(path, data)
         race_meta: list[Any] = [None] * op.num_races
@@ -658,8 +693,11 @@ class Dataset:
     """A dataset folder opened for reading.
 
     Opening reads and checks the manifest and that every listed shard exists
-    with the listed size; a shard's sha256 is checked when it is first read
-    (or all at once with ``verify=True``). Races are numbered 0..len-1 across
+    with the listed size; a shard's sha256 is checked when its records are
+    first read (or all at once with ``verify=True``). Metadata alone
+    (:meth:`summary`, :meth:`race_meta`, :meth:`track`) is read by seeking:
+    the footer, the summary section and the chunks of the shared and race
+    channels, each checked by its MCAP CRC (about 1 % of the file). Races are numbered 0..len-1 across
     shards in manifest order. At most one decoded shard is cached; the small
     per-race and shared metadata of every shard read is kept.
     """
@@ -720,12 +758,31 @@ class Dataset:
     def _shard_meta(self, i: int, data: bytes | None = None):
         if i not in self._meta:
             path = self.shard_file(i)
-            header, race_meta, race_stats, shared = _decode_meta(path, data or self._data(i))
+            if data is None:  # only the metadata: its chunks, not the whole file (nor its sha256)
+                header, race_meta, race_stats, shared = self._read_meta(i)
+            else:
+                header, race_meta, race_stats, shared = _decode_meta(path, data)
             if int(header["races"]) != self._entries[i]["races"]:
                 raise JaxraceError(f"{path}: holds {header['races']} races, the manifest lists "
                                    f"{self._entries[i]['races']}")
             self._meta[i] = (header, race_meta, race_stats, shared)
         return self._meta[i]
+
+    def _read_meta(self, i: int):
+        path = self.shard_file(i)
+        try:
+            fh = open(path, "rb")
+        except FileNotFoundError:
+            raise JaxraceError(f"{path}: shard file is missing") from None
+        except OSError as e:
+            raise JaxraceError(f"{path}: cannot read shard: {e}") from e
+        with fh:
+            size = os.fstat(fh.fileno()).st_size
+            if size != self._entries[i]["bytes"]:
+                raise JaxraceError(f"{path}: shard has {size} bytes, the manifest lists "
+                                   f"{self._entries[i]['bytes']} "
+                                   f"({'truncated' if size < self._entries[i]['bytes'] else 'changed'})")
+            return _decode_meta(path, _wrap_errors(path, _open_for_metadata, path, fh))
 
     def shard(self, i: int) -> Shard:
         """Decoded shard ``i`` (cached: the arrays are shared, do not modify them)."""
@@ -764,7 +821,7 @@ class Dataset:
         return {k: (v.copy() if isinstance(v, np.ndarray) else copy.deepcopy(v)) for k, v in shared.items()}
 
     def summary(self) -> dict[str, Any]:
-        """Totals over the dataset (reads every shard's metadata, not its records).
+        """Totals over the dataset (reads every shard's metadata, not its records nor its sha256).
 
         Returns:
           dict: car_hours, samples, races, shards, bytes (on disk, shards),
