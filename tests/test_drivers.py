@@ -140,6 +140,27 @@ def test_a_car_alongside_is_given_room():
     assert (rec.contact < 0).all()
 
 
+def test_a_car_alongside_on_the_inside_keeps_its_room_where_the_race_line_runs_to_the_edge():
+    track = _track()
+    params = race_params(track, av21(), 2)
+    rl, w_left = np.asarray(track.raceline_ey), np.asarray(track.w_left)
+    apex = int(np.argmin(w_left - rl))  # the race line's closest approach to the left edge (1.9 m on lvms)
+    s0 = (apex * float(track.ds) - 200.0) % float(track.length)
+    k = int(s0 / float(track.ds))
+    # car 0 on the race line, car 1 alongside on its left, 2.7 s before that point, equal cars
+    state = init_state(params, jnp.array([s0, s0]), jnp.array([rl[k], rl[k] + 3.6]), jnp.array([75.0, 75.0]),
+                       jnp.ones(2, bool))
+    driver = expert_driver(track, personality=_two_car_personality(0.0))
+    _, rec = _run(track, driver, state, params, 400)
+    alongside = np.abs(rec.s[:, 0] - rec.s[:, 1]) < 5.0
+    gap = np.abs(rec.ey[:, 0] - rec.ey[:, 1]) - float(av21().width)
+    # The outer car leaves the room (1 m + courtesy 0.5 m) instead of following its
+    # line into the inner car, which stays alongside (squeezed, it had 0.49 m and fell back).
+    assert alongside.mean() > 0.9
+    assert gap[alongside].min() > 1.0
+    assert not rec.wall.any() and (rec.contact < 0).all()
+
+
 def test_personality_sampling_is_deterministic_and_in_range():
     from jaxrace.drivers.expert import PERSONALITY_RANGES, sample_personality
 

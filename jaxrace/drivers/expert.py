@@ -26,8 +26,10 @@ Priorities: AVOID > YIELD > OVERTAKE (continuing) > DEFEND > DRAFT >
 FOLLOW, and a tactic is held for at least ``hold_s`` unless AVOID or YIELD
 take over (hysteresis, so decisions don't chatter). Two constraints apply to
 every tactic: room for a car alongside (a lateral separation of a car width
-plus ``0.5 + courtesy`` m is kept from any car overlapping longitudinally, or
-about to: a car up to ``blind_spot_s`` of closing behind counts), and a
+plus ``1 + courtesy`` m is kept from any car overlapping longitudinally, or
+about to: a car up to ``blind_spot_s`` of closing behind counts; as a
+bound on the offset from the race line it also leaves that car its width to
+the track edge, now and ``room_horizon_s`` on), and a
 following-distance speed cap behind the nearest car in the intended or the
 current lane, v <= v_lead + k (gap - g_min), with g_min = 4 m + 0.15 s * v *
 (1 - aggression / 2) and k = 0.6 /s in traffic, and g_min = ``draft_gap_m`` +
@@ -156,6 +158,7 @@ class ExpertConfig:
     defend_m: float = 30.0
     rearm_s: float = 3.0
     blind_spot_s: float = 1.0  # s of closing speed behind that counts as alongside
+    room_horizon_s: float = 1.0  # the room left to a car alongside reaches the track edge now and this far on
     lateral_speed: float = 2.5  # m/s, most lateral speed of the target
     max_correction_accel: float | None = 15.0  # m/s^2, bound on the steering feedback
     lookahead_m: float = 6.0
@@ -625,6 +628,23 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
     lo, hi = -edge_r, edge_l
     target_ey = jnp.clip(target_ey, lo, hi)
     target_off = target_ey - rl_here
+    # The same room as bounds on the offset from the race line, and up to
+    # the track edge now and room_horizon_s on: the race line sweeps across
+    # the track faster than the offset's rate limit, so a car that keeps
+    # the room only from where the other car is drifts with the line into
+    # it, or squeezes it against the edge at the line's apex.
+    fut_r = lookup(table, s + v * config.room_horizon_s, ("rl", "w_left", "w_right"))
+    half = 0.5 * width + config.edge_margin_m
+    el_off = jnp.minimum(edge_l - rl_here, fut_r["w_left"] - half - fut_r["rl"])  # most offset of a car, left ...
+    er_off = jnp.minimum(edge_r + rl_here, fut_r["w_right"] - half + fut_r["rl"])  # ... and right
+    on_left = pj(ey) > pi(ey)
+    hi_off = jnp.min(jnp.where(alongside & on_left, jnp.minimum(pj(ey) - pi(rl_here), pi(el_off)) - pi(sep), inf),
+                     axis=1)
+    lo_off = jnp.max(jnp.where(alongside & ~on_left, jnp.maximum(pj(ey) - pi(rl_here), -pi(er_off)) + pi(sep),
+                               -inf), axis=1)
+    target_off = jnp.clip(target_off, lo_off, jnp.maximum(hi_off, lo_off))
+    off_now = ey - rl_here  # (a car already inside a bound keeps its place: no jump)
+    hi_now, lo_now = jnp.maximum(hi_off, off_now), jnp.minimum(lo_off, off_now)
 
     # --- filter and rate-limit the offset ---
     alpha = config.dt / (pers.reaction_s + config.dt)
@@ -635,6 +655,8 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
     # (the rate limit over the look-ahead time): previews lane changes.
     reach = config.lateral_speed * config.lookahead_m / jnp.maximum(v, 5.0)
     offset_ahead = offset + jnp.clip(target_off - offset, -reach, reach)
+    offset = jnp.clip(offset, lo_now, hi_now)
+    offset_ahead = jnp.clip(offset_ahead, lo_now, hi_now)
 
     # --- speed: following distance behind the nearest car in my lane ---
     lane = ((jnp.abs(pj(ey) - pi(target_ey)) < pi(width) + 0.8) | (jnp.abs(dey) < pi(width) + 0.8))
