@@ -396,14 +396,13 @@ def _check_structure(path, data: bytes) -> None:
         raise JaxraceError(f"{path}: corrupt MCAP file (data section CRC mismatch)")
 
 
-def _open_for_metadata(path, fh) -> io.BufferedReader:
-    """``fh`` checked as :func:`_check_structure` does, but for the data-section CRC.
+def _open_for_metadata(path, fh, size: int) -> io.BufferedReader:
+    """``fh`` (``size`` bytes) checked as :func:`_check_structure` does, but for the data-section CRC.
 
     That CRC covers the whole file; what :func:`_decode_meta` reads from it
     (the metadata record, the summary and the chunks of the shared and race
     channels) is checked by its own CRCs instead.
     """
-    size = os.fstat(fh.fileno()).st_size
     head = fh.read(8)
     fh.seek(max(size - 8 - _FOOTER_BYTES, 0))
     summary_start = _check_ends(path, size, head, fh.read())
@@ -413,16 +412,30 @@ def _open_for_metadata(path, fh) -> io.BufferedReader:
     return fh
 
 
-def _read_bytes(path, sha256: str | None = None, size: int | None = None) -> bytes:
+def _open_shard(path):
+    """The shard file opened for reading; a missing or unreadable file is a JaxraceError naming it."""
     try:
-        data = pathlib.Path(path).read_bytes()
+        return open(path, "rb")
     except FileNotFoundError:
         raise JaxraceError(f"{path}: shard file is missing") from None
     except OSError as e:
         raise JaxraceError(f"{path}: cannot read shard: {e}") from e
-    if size is not None and len(data) != size:
-        raise JaxraceError(f"{path}: shard has {len(data)} bytes, the manifest lists {size} "
-                           f"({'truncated' if len(data) < size else 'changed'})")
+
+
+def _check_size(path, size: int, listed: int) -> None:
+    if size != listed:
+        raise JaxraceError(f"{path}: shard has {size} bytes, the manifest lists {listed} "
+                           f"({'truncated' if size < listed else 'changed'})")
+
+
+def _read_bytes(path, sha256: str | None = None, size: int | None = None) -> bytes:
+    with _open_shard(path) as fh:
+        try:
+            data = fh.read()
+        except OSError as e:
+            raise JaxraceError(f"{path}: cannot read shard: {e}") from e
+    if size is not None:
+        _check_size(path, len(data), size)
     if sha256 is not None:
         actual = hashlib.sha256(data).hexdigest()
         if actual != sha256:
@@ -710,10 +723,7 @@ class Dataset:
             p = self.folder / e["file"]
             if not p.is_file():
                 raise JaxraceError(f"{p}: shard listed in {self.folder / MANIFEST_NAME} is missing")
-            size = p.stat().st_size
-            if size != e["bytes"]:
-                raise JaxraceError(f"{p}: shard has {size} bytes, the manifest lists {e['bytes']} "
-                                   f"({'truncated' if size < e['bytes'] else 'changed'})")
+            _check_size(p, p.stat().st_size, e["bytes"])
         self._first_race = np.concatenate([[0], np.cumsum([e["races"] for e in self._entries])]).astype(np.int64)
         self._verified: set[int] = set()
         self._meta: dict[int, tuple[dict, list, list, dict]] = {}
@@ -770,19 +780,10 @@ class Dataset:
 
     def _read_meta(self, i: int):
         path = self.shard_file(i)
-        try:
-            fh = open(path, "rb")
-        except FileNotFoundError:
-            raise JaxraceError(f"{path}: shard file is missing") from None
-        except OSError as e:
-            raise JaxraceError(f"{path}: cannot read shard: {e}") from e
-        with fh:
+        with _open_shard(path) as fh:
             size = os.fstat(fh.fileno()).st_size
-            if size != self._entries[i]["bytes"]:
-                raise JaxraceError(f"{path}: shard has {size} bytes, the manifest lists "
-                                   f"{self._entries[i]['bytes']} "
-                                   f"({'truncated' if size < self._entries[i]['bytes'] else 'changed'})")
-            return _decode_meta(path, _wrap_errors(path, _open_for_metadata, path, fh))
+            _check_size(path, size, self._entries[i]["bytes"])
+            return _decode_meta(path, _wrap_errors(path, _open_for_metadata, path, fh, size))
 
     def shard(self, i: int) -> Shard:
         """Decoded shard ``i`` (cached: the arrays are shared, do not modify them)."""

@@ -643,8 +643,7 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
     lo_off = jnp.max(jnp.where(alongside & ~on_left, jnp.maximum(pj(ey) - pi(rl_here), -pi(er_off)) + pi(sep),
                                -inf), axis=1)
     target_off = jnp.clip(target_off, lo_off, jnp.maximum(hi_off, lo_off))
-    off_now = ey - rl_here  # (a car already inside a bound keeps its place: no jump)
-    hi_now, lo_now = jnp.maximum(hi_off, off_now), jnp.minimum(lo_off, off_now)
+    hi_now, lo_now = jnp.maximum(hi_off, off), jnp.minimum(lo_off, off)  # (a car inside a bound keeps its place)
 
     # --- filter and rate-limit the offset ---
     alpha = config.dt / (pers.reaction_s + config.dt)
