@@ -24,6 +24,8 @@ from jaxrace.drivers.learned import (
 )
 from jaxrace.drivers.registry import make_driver
 from jaxrace.errors import JaxraceError
+from jaxrace.models.baselines import BCConfig
+from jaxrace.models.mobilenet import MobileNetConfig
 from jaxrace.models.planner import ConstantVelocity
 from jaxrace.models.registry import make_planner, save_planner
 from jaxrace.race.grid import init_state, race_batch, race_params, rolling_grid
@@ -194,7 +196,10 @@ def test_registry_planners_drive(track, name):
 
 def test_checkpoint_round_trip_and_registry(track, tmp_path):
     fc = FeatureConfig(past_s=0.1, past_interval_s=0.02, ahead_m=20.0, ahead_step_m=2.0, horizons_s=(0.3,))
-    model = make_planner("bc", fc, seed=3)
+    # a small non-default config, so that the round trip must restore it to load the weights
+    config = BCConfig(encoder=MobileNetConfig(width=0.25, num_blocks=1, head_channels=16, out_features=16),
+                      hidden=(32,))
+    model = make_planner("bc", fc, config, seed=3)
     save_planner(str(tmp_path / "bc"), "bc", model)
     name, loaded = load_planner_checkpoint(str(tmp_path / "bc"))
     assert name == "bc"
