@@ -416,11 +416,11 @@ def test_walls_keep_every_car_on_the_track():
 
 def slipstream_scene():
     """A leader at 70 m/s and a follower at bumper gaps 10 / 20 / 30 m behind,
-    alongside, 100 m behind, or 5 m to the side."""
+    alongside, 100 m behind, or 3 m behind and 5 m to the side (the wake ends 4.4 m to the side there)."""
     s0, v = S_STRAIGHT + 100.0, 70.0
     behind = lambda gap, ey=0.0: race((s0, 0.0, v), (s0 - CAR_L - gap, ey, v))  # noqa: E731
     return batch(behind(10.0), behind(20.0), behind(30.0), race((s0, -2.0, v), (s0, 2.0, v)),
-                 behind(100.0), behind(15.0, 5.0), race((s0 - CAR_L - 10.0, 0.0, v)), behind(10.0, 1.0))
+                 behind(100.0), behind(3.0, 5.0), race((s0 - CAR_L - 10.0, 0.0, v)), behind(10.0, 1.0))
 
 
 def test_slipstream_in_the_race_step():

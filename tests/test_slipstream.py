@@ -67,9 +67,10 @@ def _reference(config, pos, yaw, vel, length, active):
             if along <= 0:
                 continue
             gap = along - 0.5 * (length[i] + length[j])
+            x = max(gap - config.gap_offset_m, 0.0)
+            lat = lat / (1 + config.lateral_spread * x / config.lateral_width_m)  # the wake spreads
             if gap >= config.range_m or abs(lat) >= config.lateral_cutoff_m:
                 continue
-            x = max(gap - config.gap_offset_m, 0.0)
             g = max((math.exp(-x / config.decay_m) - g_floor) / (1 - g_floor), 0.0)
             q = max((math.exp(-((lat / config.lateral_width_m) ** 2)) - q_floor) / (1 - q_floor), 0.0)
             a = min(max(1 + gap / (0.5 * (length[i] + length[j])), 0.0), 1.0)
@@ -128,12 +129,37 @@ def test_exactly_nothing_beyond_range(gap):
     np.testing.assert_array_equal(down, 1.0)
 
 
-@pytest.mark.parametrize("lateral", [4.0, 5.0, 12.0])
-def test_exactly_nothing_far_to_the_side(lateral):
+def cutoff_at(gap, config=CFG):
+    """The wake's lateral cut-off at a bumper gap (it spreads behind the car)."""
+    x = max(gap - config.gap_offset_m, 0.0)
+    return config.lateral_cutoff_m * (1 + config.lateral_spread * x / config.lateral_width_m)
+
+
+@pytest.mark.parametrize("beyond", [0.0, 1.0, 8.0])
+def test_exactly_nothing_far_to_the_side(beyond):
     for gap in (-LENGTH, -2.0, 5.0, 30.0):  # alongside, overlapping, behind
-        drag, down = drag_down(*pair_at(gap, lateral))
+        drag, down = drag_down(*pair_at(gap, cutoff_at(gap) + 1e-3 + beyond))
         np.testing.assert_array_equal(drag, 1.0)
         np.testing.assert_array_equal(down, 1.0)
+        inside, _ = drag_down(*pair_at(gap, 0.9 * cutoff_at(gap)))
+        assert gap < 0 or inside[0] < 1.0  # (alongside there is no wake anywhere)
+
+
+def test_the_wake_spreads_behind_the_car():
+    """Off the leader's line the tow lasts further back; with no spread the profile keeps its width."""
+    def share(gap, config):  # the wake 2 m to the side as a share of the wake on the line
+        off, on = (1.0 - drag_down(*pair_at(gap, lat), config=config)[0][0] for lat in (2.0, 0.0))
+        return off / on
+
+    assert share(5.0, CFG) < share(15.0, CFG) < share(30.0, CFG)
+    assert share(30.0, CFG) > 0.5 and share(5.0, CFG) < 0.35
+    narrow = SlipstreamConfig(lateral_spread=0.0)
+    np.testing.assert_allclose(share(5.0, narrow), share(30.0, narrow), rtol=1e-3)
+    assert cutoff_at(30.0, narrow) == narrow.lateral_cutoff_m
+    # On the leader's line the spread changes nothing (the calibration table holds).
+    for gap in (5.0, 20.0):
+        np.testing.assert_allclose(drag_down(*pair_at(gap))[0][0], drag_down(*pair_at(gap), config=narrow)[0][0],
+                                   atol=1e-6)
 
 
 def test_side_by_side_is_no_draft():
@@ -163,7 +189,7 @@ def test_monotone_in_gap_and_offset():
     inside = (gaps > CFG.gap_offset_m + 1) & (gaps < CFG.range_m - 1)
     assert np.all(np.diff(drag[:, 0])[inside[:-1]] > 0)
     np.testing.assert_allclose(drag[gaps <= CFG.gap_offset_m, 0], 1 - CFG.max_reduction, atol=1e-6)
-    offsets = np.linspace(0.0, 5.0, 51)
+    offsets = np.linspace(0.0, cutoff_at(10.0) + 0.5, 51)
     lat = [drag_down(*pair_at(10.0, o))[0][0] for o in offsets]
     assert np.all(np.diff(lat) >= -1e-6) and lat[-1] == 1.0
 

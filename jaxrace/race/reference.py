@@ -197,10 +197,11 @@ def slipstream_factors(config: SlipstreamConfig, x, y, yaw, speed, length, activ
             lateral = -dx * my + dy * mx
             half_len = 0.5 * (length[:, i] + length[:, j])
             gap = along - half_len
+            dist = np.maximum(gap - config.gap_offset_m, 0.0)
+            lateral = lateral / (1.0 + config.lateral_spread * dist / config.lateral_width_m)  # wider behind
             valid = (ok[:, i] & ok[:, j] & (along > 0)
                      & (np.cos(yaw[:, i] - yaw[:, j]) >= math.cos(config.max_heading_diff))
                      & (gap < config.range_m) & (np.abs(lateral) < config.lateral_cutoff_m))
-            dist = np.maximum(gap - config.gap_offset_m, 0.0)
             g = np.maximum((np.exp(-dist / config.decay_m) - g_floor) / (1.0 - g_floor), 0.0)
             q = np.maximum((np.exp(-((lateral / config.lateral_width_m) ** 2)) - q_floor) / (1.0 - q_floor), 0.0)
             a = np.clip(1.0 + gap / half_len, 0.0, 1.0)

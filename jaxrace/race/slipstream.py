@@ -15,14 +15,19 @@ gap^2 / (2 R) to the side, 2.7 m at 40 m on a 300 m turn, and lose the draft).
 
 Wake weight of the car ahead on the car behind (0 outside the wake):
 
-    W = G(max(g - g0, 0); L, R - g0) * Q(dy) * A(g)
+    W = G(x; L, R - g0) * Q(dy / (1 + k x / w)) * A(g),  x = max(g - g0, 0)
     G(x; L, X) = (exp(-x/L) - exp(-X/L)) / (1 - exp(-X/L)) for x < X, else 0
     Q(dy)      = (exp(-(dy/w)^2) - exp(-(c/w)^2)) / (1 - exp(-(c/w)^2)) for |dy| < c, else 0
     A(g)       = clip(1 + 2 g / (length_i + length_j), 0, 1)
 
 G is the exponential decay over L, shifted down so that it reaches exactly 0
 at the range R (no jump there); Q the Gaussian lateral profile of width w with
-the same treatment at the cut-off c; A fades the wake out as the follower's
+the same treatment at the cut-off c. The wake spreads as it trails the car:
+at gap g its width is w + k x and its cut-off c (1 + k x / w) (k =
+lateral_spread, 0.12 by default: 2.3 m wide at a 10 m gap, 3.5 m at 20 m,
+where TORCS's cone of about 10 degrees reaches 3.5 m to either side), so a
+follower that pulls out of line to pass keeps part of the tow for longer
+the further back it starts. A fades the wake out as the follower's
 nose moves alongside the leader (g < 0), because cars side by side do not
 draft. A pair counts only when both cars are active and faster than
 min_speed and their headings differ by less than max_heading_diff. A
@@ -89,6 +94,9 @@ class SlipstreamConfig:
         min_speed: both cars must be faster than this, m/s.
         max_heading_diff: largest yaw difference that still drafts, rad
             (< pi / 2).
+        lateral_spread: k, growth of the wake's width (and cut-off) per metre
+            of gap beyond g0: at gap g the lateral profile has width
+            w (1 + k max(g - g0, 0) / w) and cut-off c (1 + k max(g - g0, 0) / w).
     """
 
     enabled: bool = True
@@ -103,6 +111,7 @@ class SlipstreamConfig:
     follower_downforce_loss: float = 0.15
     min_speed: float = 10.0
     max_heading_diff: float = 0.35
+    lateral_spread: float = 0.12
 
     def __post_init__(self):
         for name in ("max_reduction", "leader_gain", "follower_downforce_loss"):
@@ -118,6 +127,8 @@ class SlipstreamConfig:
                 f"need 0 <= gap_offset_m < range_m, got gap_offset_m={self.gap_offset_m!r}, "
                 f"range_m={self.range_m!r}"
             )
+        if self.lateral_spread < 0.0:
+            raise ValueError(f"lateral_spread must be >= 0, got {self.lateral_spread!r}")
         if self.min_speed < 0.0:
             raise ValueError(f"min_speed must be >= 0, got {self.min_speed!r}")
         if not 0.0 < self.max_heading_diff < math.pi / 2:
@@ -222,6 +233,9 @@ def _slipstream(config: SlipstreamConfig, pos, yaw, vel, length, active, group=N
         lateral = (dy * hx - dx * hy) * inv_h
         half_len = 0.5 * (len_a + len_b)
         gap = jnp.abs(along) - half_len
+        x = jnp.maximum(gap - config.gap_offset_m, 0.0)
+        if config.lateral_spread > 0.0:  # the wake widens behind the car
+            lateral = lateral / (1.0 + (config.lateral_spread / config.lateral_width_m) * x)
         valid = (
             jnp.asarray(keep[k - 1])
             & (ok_a + ok_b > 1.5)
@@ -231,7 +245,6 @@ def _slipstream(config: SlipstreamConfig, pos, yaw, vel, length, active, group=N
         )
         if group_t is not None:  # cars of different groups are in different races
             valid = valid & (group_t[k:k + num_cars] == group_t[:num_cars])
-        x = jnp.maximum(gap - config.gap_offset_m, 0.0)
         lat_w = jnp.maximum((jnp.exp(-(lateral**2) / w2) - lat_floor) / (1.0 - lat_floor), 0.0)
         # The floor only keeps a padded zero-length pair finite (value and gradient).
         alongside = jnp.clip(1.0 + gap / jnp.maximum(half_len, 1e-3), 0.0, 1.0)
