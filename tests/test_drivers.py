@@ -220,3 +220,22 @@ def test_nearest_car_selection_takes_the_least_key_the_lowest_index_on_ties_and_
     v, g = _select(jnp.asarray([2, -1, 4, 0]), prop, flag)
     np.testing.assert_array_equal(v, [12, 0, 0, 10])
     np.testing.assert_array_equal(g, [True, False, False, True])
+
+
+def test_a_slower_car_where_the_race_line_leads_is_in_my_lane():
+    """A car ahead that the race line sweeps toward counts for the following distance before my ey nears it."""
+    track = _track()
+    params = race_params(track, av21(), 2)
+    rl = np.asarray(track.raceline_ey)
+    n = len(rl)
+    ahead = 40  # points (1 m) between the cars' centres
+    k0 = int(np.argmax(np.abs(rl[(np.arange(n) + ahead) % n] - rl)))  # where the line sweeps most
+    s = jnp.asarray([k0, k0 + ahead], jnp.float32) * track.ds
+    state = _raceline_state(track, params, s, [75.0, 50.0])  # both on the race line, car 1 25 m/s slower
+    ey = np.asarray(state.ey)
+    assert abs(ey[1] - ey[0]) > float(av21().width) + 1.2  # not near my present lane
+    driver = expert_driver(track, personality=_two_car_personality(0.0))
+    dstate = driver.init(jr.PRNGKey(0), params, state)
+    controls, _ = jax.jit(driver.act)(dstate, params, state, jr.PRNGKey(1))
+    assert float(controls.accel[0]) < -5.0  # car 0 brakes now, 35 m behind
+    assert float(controls.accel[1]) > 0.0

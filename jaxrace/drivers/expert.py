@@ -31,7 +31,8 @@ about to: a car up to ``blind_spot_s`` of closing behind counts; as a
 bound on the offset from the race line it also leaves that car its width to
 the track edge, now and ``room_horizon_s`` on), and a
 following-distance speed cap behind the nearest car in the intended or the
-current lane, v <= v_lead + k (gap - g_min), with g_min = 4 m + 0.15 s * v *
+current lane, or in the lane the car's offset from the race line gives at
+that car's place, v <= v_lead + k (gap - g_min), with g_min = 4 m + 0.15 s * v *
 (1 - aggression / 2) and k = 0.6 /s in traffic, and g_min = ``draft_gap_m`` +
 ``draft_gap_s`` * v * (1 - aggression / 2) behind the car being drafted or
 passed (a racing driver runs close in the slipstream). A pass starts only when the passing
@@ -658,7 +659,12 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
     offset_ahead = jnp.clip(offset_ahead, lo_now, hi_now)
 
     # --- speed: following distance behind the nearest car in my lane ---
-    lane = ((jnp.abs(pj(ey) - pi(target_ey)) < pi(width) + 0.8) | (jnp.abs(dey) < pi(width) + 0.8))
+    # In my lane: near where I am going, where I am, or where my offset from
+    # the race line puts me when I reach the other car (the line sweeps
+    # across the track at turn entries: a car slowed at the wall ahead is in
+    # my way long before it is near my present ey).
+    lane = ((jnp.abs(pj(ey) - pi(target_ey)) < pi(width) + 0.8) | (jnp.abs(dey) < pi(width) + 0.8)
+            | (jnp.abs(pj(ey) - pj(rl_here) - pi(offset)) < pi(width) + 0.8))
     block = valid & (gap > 0) & (gap < config.perception_m) & lane
     has_block, blocker, b_gap, b_dv = _nearest(block, gap, gap, dv)
     b_gap = b_gap - car_len
