@@ -664,7 +664,7 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
     # across the track at turn entries: a car slowed at the wall ahead is in
     # my way long before it is near my present ey).
     lane = ((jnp.abs(pj(ey) - pi(target_ey)) < pi(width) + 0.8) | (jnp.abs(dey) < pi(width) + 0.8)
-            | (jnp.abs(pj(ey) - pj(rl_here) - pi(offset)) < pi(width) + 0.8))
+            | (jnp.abs(pj(off) - pi(offset)) < pi(width) + 0.8))
     block = valid & (gap > 0) & (gap < config.perception_m) & lane
     has_block, blocker, b_gap, b_dv = _nearest(block, gap, gap, dv)
     b_gap = b_gap - car_len
