@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from jaxrace.drivers import builtin_ai_personality, expert_driver, make_driver, names
-from jaxrace.drivers.expert import Personality
+from jaxrace.drivers.expert import ExpertConfig, Personality
 from jaxrace.errors import JaxraceError
 from jaxrace.race.grid import init_state, race_params
 from jaxrace.race.rollout import rollout
@@ -239,3 +239,25 @@ def test_a_slower_car_where_the_race_line_leads_is_in_my_lane():
     controls, _ = jax.jit(driver.act)(dstate, params, state, jr.PRNGKey(1))
     assert float(controls.accel[0]) < -5.0  # car 0 brakes now, 35 m behind
     assert float(controls.accel[1]) > 0.0
+
+
+def test_a_car_drifting_toward_the_edge_with_the_race_line_stops_short_of_it():
+    """Where the race line sweeps to the left edge, a car held left of it arrives there without overshooting."""
+    track = _track()
+    params = race_params(track, av21(), 2)
+    rl, w_left = np.asarray(track.raceline_ey), np.asarray(track.w_left)
+    n, sweep = len(rl), 150  # points (1 m)
+    k0 = int(np.argmax(rl[(np.arange(n) + sweep) % n] - rl))  # the line's fastest 150 m sweep to the left
+    k = (k0 - 60) % n
+    s0 = k * float(track.ds)
+    # car 0 5.5 m left of the line with car 1 alongside on it, which keeps car 0 left: it is
+    # carried toward the left edge at the line's lateral speed (about 5 m/s at 83 m/s)
+    state = init_state(params, jnp.array([s0, s0]), jnp.array([rl[k] + 5.5, rl[k]]), jnp.array([83.0, 83.0]),
+                       jnp.ones(2, bool))
+    driver = expert_driver(track, personality=_two_car_personality(0.0))
+    _, rec = _run(track, driver, state, params, 400)
+    edge = w_left[k0] - 0.5 * float(av21().width) - ExpertConfig().edge_margin_m  # the path's edge (5.4 m)
+    # Clipping the path at the edge alone left the lateral speed to stop in the margin:
+    # 0.99 m past the edge, 0.2 m from the wall; planning the stop at 6 m/s^2 keeps 0.29 m.
+    assert rec.ey[:, 0].max() - edge < 0.5
+    assert not rec.wall.any() and (rec.contact < 0).all()

@@ -46,7 +46,13 @@ one steering lag ahead (delay preview) and with the tyre demand corrected
 for banking (a_t = v^2 kappa - g sin(bank)), and a speed loop on the
 race line's grip-limited speed (cornering and braking limits only: on the
 oval that is above top speed, so the experts run flat out, as the game AI
-of the original experiments did), clipped to the friction ellipse.
+of the original experiments did), clipped to the friction ellipse. The
+followed path is clipped inside the track edges, and an edge that the car
+approaches at lateral speed v_lat moves in by v_lat^2 / (2 a) (a =
+``edge_approach_accel``): the car plans to stop its drift at a before it
+reaches the edge instead of at the clip, where the race line sweeping to the
+edge at 5-7 m/s would leave the steering's lag and feedback bound to stop it
+in the edge margin (it hit the wall and bounced off into the car alongside).
 
 Personality (per car, traced arrays): aggression, courtesy, precision,
 reaction_s, speed_margin, noise (steer noise std, rad; an AR(1) process with
@@ -162,6 +168,7 @@ class ExpertConfig:
     room_horizon_s: float = 1.0  # the room left to a car alongside reaches the track edge now and this far on
     lateral_speed: float = 2.5  # m/s, most lateral speed of the target
     max_correction_accel: float | None = 15.0  # m/s^2, bound on the steering feedback
+    edge_approach_accel: float | None = 6.0  # m/s^2, planned deceleration of a drift toward an edge (None: off)
     lookahead_m: float = 6.0
     q: tuple[float, float, float, float] = (2.0, 0.0, 6.0, 0.0)
     r: float = 12.0
@@ -724,14 +731,22 @@ def skilled_control(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleP
     pre = lookup(table, s_pre, ("kappa", "bank"))
     prof = lookup(table, s + vx * 0.1, ("grip_v",))
 
+    cos_e, sin_e = sincos(epsi)
+    if config.edge_approach_accel is None:
+        m_l = m_r = 0.0
+    else:
+        ey_dot = vx * sin_e + cars.vy * cos_e
+        m_l = jnp.square(jnp.maximum(ey_dot, 0.0)) * (0.5 / config.edge_approach_accel)
+        m_r = jnp.square(jnp.minimum(ey_dot, 0.0)) * (0.5 / config.edge_approach_accel)
+
     def path_ey(at):  # the followed path: race line + offset, kept inside the track
-        return jnp.clip(at["rl"] + offset, -(at["w_right"] - half), at["w_left"] - half)
+        hi = at["w_left"] - half - m_l
+        return jnp.clip(at["rl"] + offset, jnp.minimum(-(at["w_right"] - half) + m_r, hi), hi)
 
     ey_la, ey_here = path_ey(la), path_ey(here)
     # Heading of the followed path (the chord to the look-ahead point):
     # where the offset or the edge clip bends it, it is not the race line's.
     slope = jnp.arctan((ey_la - ey_here) / d)
-    cos_e, sin_e = sincos(epsi)
     e_psi = epsi - slope
     cos_p, sin_p = sincos(e_psi)
     kappa_ref = here["kappa"]
