@@ -9,9 +9,13 @@ the race line and a target speed:
 FOLLOW          race line (and rejoin it smoothly after any manoeuvre)
 DRAFT           leader within ``draft_m`` ahead: sit in its wake (its offset)
                 and close up to a short draft gap, flat out
-OVERTAKE_LEFT/  the slingshot: drafting close behind with closing speed (or
-OVERTAKE_RIGHT  stuck at the draft gap, for aggressive drivers), pull out to
-                the side with more room, one car width plus clearance beside
+OVERTAKE_LEFT/  the slingshot: drafting with the passing lane clear, close in
+OVERTAKE_RIGHT  to ``attack_gap_m`` + ``attack_gap_s`` * v and, closing at
+                ``pass_closing_mps`` * (1 - aggression / 2) or more within
+                ``overtake_gap_m`` + ``overtake_gap_aggression_m`` *
+                aggression, pull out to the side with more room (the run
+                builds the speed that carries the pass once out of the
+                wake), one car width plus clearance beside
                 the leader's line, and hold that side until 10 m clear of it;
                 a pass that stops gaining while still behind is abandoned
 DEFEND          an attacker closing in the wake: one move toward the side it
@@ -33,11 +37,17 @@ the track edge, now and ``room_horizon_s`` on), and a
 following-distance speed cap behind the nearest car in the intended or the
 current lane, or in the lane the car's offset from the race line gives at
 that car's place, v <= v_lead + k (gap - g_min), with g_min = 4 m + 0.15 s * v *
-(1 - aggression / 2) and k = 0.6 /s in traffic, and g_min = ``draft_gap_m`` +
-``draft_gap_s`` * v * (1 - aggression / 2) behind the car being drafted or
-passed (a racing driver runs close in the slipstream). A pass starts only when the passing
-lane is clear. The target offset is low-pass filtered with the driver's
-reaction time and rate-limited to ``lateral_speed`` m/s.
+(1 - aggression / 2) and k = 0.6 /s in traffic, g_min = ``draft_gap_m`` +
+``draft_gap_s`` * v * (1 - aggression / 2) behind the car being drafted (a
+racing driver runs close in the slipstream), and the attack gap above
+behind it while a pass is open and behind the car being passed. A pass
+starts only when the passing lane is clear. The target offset is low-pass
+filtered with the driver's reaction time and rate-limited to
+``lateral_speed`` m/s. The room bounds hold places across the track: at
+the look-ahead point they bound the offset from the race line there, and
+the followed path runs from the offset here to the previewed one there, so
+that a car beside one pinned at the edge holds its place instead of
+drifting with its sweeping race line into it.
 
 The skilled low-level controller tracks the race line shifted by the target
 offset with LQR feedback on a tighter gain schedule than the forward
@@ -154,11 +164,13 @@ class ExpertConfig:
 
     perception_m: float = 120.0
     draft_m: float = 70.0
-    overtake_gap_m: float = 14.0  # bumper gap below which a pass may start, plus ...
-    overtake_gap_aggression_m: float = 12.0  # ... this times aggression
-    pass_closing_mps: float = 0.8  # closing speed a pass needs, times (1 - aggression)
+    overtake_gap_m: float = 10.0  # bumper gap below which a pass may start, plus ...
+    overtake_gap_aggression_m: float = 4.0  # ... this times aggression
+    pass_closing_mps: float = 1.75  # closing speed a pass needs, times (1 - aggression / 2)
+    attack_gap_m: float = 5.0  # least bumper gap while attacking (drafting with a pass open, or passing), plus ...
+    attack_gap_s: float = 0.05  # ... this many seconds of speed
     pass_clearance_m: float = 1.5  # lateral gap to the passed car
-    draft_gap_m: float = 4.0  # least bumper gap behind the car drafted or passed, plus ...
+    draft_gap_m: float = 4.0  # least bumper gap behind the car drafted (no pass open), plus ...
     draft_gap_s: float = 0.15  # ... this many seconds of speed times (1 - aggression / 2)
     edge_margin_m: float = 1.2  # kept from the track edge by the target
     hold_s: float = 0.6
@@ -448,10 +460,11 @@ def expert_step(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleParam
     """Tactics, then skilled control; returns (steer (C,), accel (C,), new ExpertState)."""
     s, ey, epsi = frenet
     here = lookup(table, s, HERE_COLUMNS)
+    la = lookup(table, s + config.lookahead_m, ("rl", "w_left", "w_right"))
     (offset_ahead, v_cap), new_ds = tactical_layer(config, table, veh, s, ey, epsi, cars.vx, active, here, ds_,
-                                                   group)
+                                                   group, rl_ahead=la["rl"])
     steer, accel = skilled_control(config, table, ctrl, veh, cars, s, ey, epsi, here, offset_ahead, v_cap,
-                                   new_ds.personality.speed_margin)
+                                   new_ds.personality.speed_margin, la=la, offset_here=new_ds.offset)
     pers = new_ds.personality
     rng, white = _white_noise(ds_.rng)
     a = float(np.exp(-config.dt / 0.3))
@@ -460,7 +473,7 @@ def expert_step(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleParam
 
 
 def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, s, ey, epsi, v, active, here,
-                   ds_: ExpertState, group=None):
+                   ds_: ExpertState, group=None, rl_ahead=None):
     """Chooses each car's tactic, target offset from the race line (m) and target speed cap (m/s).
 
     Args:
@@ -472,9 +485,12 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
       ds_: ExpertState.
       group: None, or (C, ...) int32: a car sees only the cars of its own
         group (:attr:`jaxrace.race.state.RaceParams.group`).
+      rl_ahead: the race line's ey at the look-ahead point (C, ...), where
+        the controller applies the previewed offset; None: as here.
 
     Returns:
-      ((offset previewed at the look-ahead point, speed cap), new ExpertState).
+      ((offset previewed at the look-ahead point, speed cap), new ExpertState);
+      the state's ``offset`` is the offset here.
     """
     pers = ds_.personality
     c = s.shape[0]
@@ -510,7 +526,11 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
 
     # --- stopped or much slower car in my lane ahead (any lap) ---
     slow = valid & (gap > 0) & (gap < config.perception_m) & ((pj(v) < 0.6 * pi(v)) | (pj(v) < 15.0))
-    obstacle = slow & (jnp.abs(dey) < pi(width) + 1.0)
+    # (in my lane, or, while avoiding, as far as the avoiding offset puts it: a
+    # car that goes round an obstacle keeps avoiding it until past, instead of
+    # drafting it once out of its lane)
+    lane_o = jnp.where(ds_.tactic == AVOID, 2.5, 1.0)
+    obstacle = slow & (jnp.abs(dey) < pi(width) + pi(lane_o))
     has_obs, obs, gap_o, ey_o, el_o, er_o = _nearest(obstacle, gap, gap, ey, edge_l, edge_r)
 
     # --- being lapped: a car a lap ahead close behind ---
@@ -564,13 +584,11 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
     lane_clear = ~_any_j(in_pass_lane)
     trigger = config.overtake_gap_m + config.overtake_gap_aggression_m * pers.aggression
     g_draft = config.draft_gap_m + config.draft_gap_s * v * (1.0 - 0.5 * pers.aggression)
-    # The slingshot: close behind in the wake and closing, or (aggressive
-    # drivers) stuck at the draft gap.
-    fast_enough = (closing > config.pass_closing_mps * (1.0 - pers.aggression)) | (
-        (pers.aggression > 0.6) & (bg_lead < g_draft + 1.5) & (ds_.tactic == DRAFT) & (ds_.timer > 2.0))
-    want_pass = (has_lead & (bg_lead < trigger) & (bg_lead > 0.0) & fast_enough & (v > 30.0)
-                 & (pass_room > 0) & lane_clear)
-    want_draft = has_lead & (bg_lead < config.draft_m)
+    # The slingshot: close behind in the wake and closing (the run, below).
+    fast_enough = closing > config.pass_closing_mps * (1.0 - 0.5 * pers.aggression)
+    pass_open = has_lead & (v > 30.0) & (pass_room > 0) & lane_clear
+    want_pass = pass_open & (bg_lead < trigger) & (bg_lead > 0.0) & fast_enough
+    want_draft = has_lead & (bg_lead < config.draft_m) & (bg_lead > 0.0)  # (not a car overlapping)
     passing_now = (ds_.tactic == OVERTAKE_LEFT) | (ds_.tactic == OVERTAKE_RIGHT)
     passed = ds_.target_car
     s_p, v_p, ey_p, off_p, el_p, er_p, passed_active = _select(passed, s, v, ey, off, edge_l, edge_r, active)
@@ -663,7 +681,12 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
     reach = config.lateral_speed * config.lookahead_m / jnp.maximum(v, 5.0)
     offset_ahead = offset + jnp.clip(target_off - offset, -reach, reach)
     offset = jnp.clip(offset, lo_now, hi_now)
-    offset_ahead = jnp.clip(offset_ahead, lo_now, hi_now)
+    # The room bounds hold places across the track (a car's ey beside the
+    # other's), so at the look-ahead point they are offsets from the race
+    # line there: bounded by the offset here, a car beside one pinned at the
+    # edge drifted with its sweeping line into it.
+    shift = 0.0 if rl_ahead is None else rl_ahead - rl_here
+    offset_ahead = jnp.clip(offset_ahead, lo_now - shift, hi_now - shift)
 
     # --- speed: following distance behind the nearest car in my lane ---
     # In my lane: near where I am going, where I am, or where my offset from
@@ -677,7 +700,13 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
     b_gap = b_gap - car_len
     # Nose to tail behind the car being drafted or passed; traffic distance otherwise.
     racing = ((tactic == DRAFT) | overtaking) & (blocker == target_car)
-    g_min = jnp.where(racing, g_draft, 4.0 + 0.15 * v * (1.0 - 0.5 * pers.aggression))
+    # The run: drafting with the pass open (or passing), close in to the
+    # attack gap, so that the pass starts with speed in hand; a pass from
+    # the draft gap with the tow's speed only is lost once out of the wake
+    # (the car passed usually drafts a car ahead itself).
+    attacking = overtaking | ((tactic == DRAFT) & pass_open)
+    g_race = jnp.where(attacking, config.attack_gap_m + config.attack_gap_s * v, g_draft)
+    g_min = jnp.where(racing, g_race, 4.0 + 0.15 * v * (1.0 - 0.5 * pers.aggression))
     v_cap = jnp.where(has_block, v + b_dv + 0.6 * (b_gap - g_min), inf)
     v_cap = jnp.where(tactic == YIELD, jnp.minimum(v_cap, 0.98 * v), v_cap)
     # A spun car (slow and turned across the track) stops where it is
@@ -716,10 +745,13 @@ def steer_at(ctrl, vx, steer, x, kappa, kappa_tyre, max_correction_accel=None):
 
 
 def skilled_control(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleParams, cars, s, ey, epsi, here,
-                    offset, v_cap, margin):
+                    offset, v_cap, margin, la=None, offset_here=None):
     """The experts' low-level controller; returns (steer, accel) for every car (C, ...).
 
-    Tracks the race line shifted by ``offset`` (m, kept inside the track)
+    Tracks the race line shifted by ``offset`` (m, kept inside the track;
+    the path runs from ``offset_here`` at the car, default ``offset``, to
+    ``offset`` at the look-ahead point ``la``, a :func:`lookup` of rl,
+    w_left and w_right there, computed when None)
     and the grip profile capped at ``v_cap`` (m/s) and scaled by ``1 +
     margin``.
     """
@@ -727,7 +759,7 @@ def skilled_control(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleP
     d = config.lookahead_m
     half = 0.5 * veh.width + config.edge_margin_m
     s_pre = s + vx * (veh.steer_tau + 0.02)  # one steering lag ahead
-    la = lookup(table, s + d, ("rl", "w_left", "w_right"))
+    la = lookup(table, s + d, ("rl", "w_left", "w_right")) if la is None else la
     pre = lookup(table, s_pre, ("kappa", "bank"))
     prof = lookup(table, s + vx * 0.1, ("grip_v",))
 
@@ -739,11 +771,11 @@ def skilled_control(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleP
         m_l = jnp.square(jnp.maximum(ey_dot, 0.0)) * (0.5 / config.edge_approach_accel)
         m_r = jnp.square(jnp.minimum(ey_dot, 0.0)) * (0.5 / config.edge_approach_accel)
 
-    def path_ey(at):  # the followed path: race line + offset, kept inside the track
+    def path_ey(at, off):  # the followed path: race line + offset, kept inside the track
         hi = at["w_left"] - half - m_l
-        return jnp.clip(at["rl"] + offset, jnp.minimum(-(at["w_right"] - half) + m_r, hi), hi)
+        return jnp.clip(at["rl"] + off, jnp.minimum(-(at["w_right"] - half) + m_r, hi), hi)
 
-    ey_la, ey_here = path_ey(la), path_ey(here)
+    ey_la, ey_here = path_ey(la, offset), path_ey(here, offset if offset_here is None else offset_here)
     # Heading of the followed path (the chord to the look-ahead point):
     # where the offset or the edge clip bends it, it is not the race line's.
     slope = jnp.arctan((ey_la - ey_here) / d)
