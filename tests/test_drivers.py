@@ -258,6 +258,6 @@ def test_a_car_drifting_toward_the_edge_with_the_race_line_stops_short_of_it():
     _, rec = _run(track, driver, state, params, 400)
     edge = w_left[k0] - 0.5 * float(av21().width) - ExpertConfig().edge_margin_m  # the path's edge (5.4 m)
     # Clipping the path at the edge alone left the lateral speed to stop in the margin:
-    # 0.99 m past the edge, 0.2 m from the wall; planning the stop at 6 m/s^2 keeps 0.29 m.
+    # 0.99 m past the edge, 0.2 m from the wall; planning the stop at 6 m/s^2, 0.28 m past.
     assert rec.ey[:, 0].max() - edge < 0.5
     assert not rec.wall.any() and (rec.contact < 0).all()

@@ -462,9 +462,9 @@ def expert_step(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleParam
     here = lookup(table, s, HERE_COLUMNS)
     la = lookup(table, s + config.lookahead_m, ("rl", "w_left", "w_right"))
     (offset_ahead, v_cap), new_ds = tactical_layer(config, table, veh, s, ey, epsi, cars.vx, active, here, ds_,
-                                                   group, rl_ahead=la["rl"])
+                                                   group, la["rl"])
     steer, accel = skilled_control(config, table, ctrl, veh, cars, s, ey, epsi, here, offset_ahead, v_cap,
-                                   new_ds.personality.speed_margin, la=la, offset_here=new_ds.offset)
+                                   new_ds.personality.speed_margin, la, new_ds.offset)
     pers = new_ds.personality
     rng, white = _white_noise(ds_.rng)
     a = float(np.exp(-config.dt / 0.3))
@@ -473,7 +473,7 @@ def expert_step(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleParam
 
 
 def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, s, ey, epsi, v, active, here,
-                   ds_: ExpertState, group=None, rl_ahead=None):
+                   ds_: ExpertState, group, rl_ahead):
     """Chooses each car's tactic, target offset from the race line (m) and target speed cap (m/s).
 
     Args:
@@ -486,7 +486,7 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
       group: None, or (C, ...) int32: a car sees only the cars of its own
         group (:attr:`jaxrace.race.state.RaceParams.group`).
       rl_ahead: the race line's ey at the look-ahead point (C, ...), where
-        the controller applies the previewed offset; None: as here.
+        the controller applies the previewed offset.
 
     Returns:
       ((offset previewed at the look-ahead point, speed cap), new ExpertState);
@@ -685,7 +685,7 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
     # other's), so at the look-ahead point they are offsets from the race
     # line there: bounded by the offset here, a car beside one pinned at the
     # edge drifted with its sweeping line into it.
-    shift = 0.0 if rl_ahead is None else rl_ahead - rl_here
+    shift = rl_ahead - rl_here
     offset_ahead = jnp.clip(offset_ahead, lo_now - shift, hi_now - shift)
 
     # --- speed: following distance behind the nearest car in my lane ---
@@ -745,13 +745,13 @@ def steer_at(ctrl, vx, steer, x, kappa, kappa_tyre, max_correction_accel=None):
 
 
 def skilled_control(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleParams, cars, s, ey, epsi, here,
-                    offset, v_cap, margin, la=None, offset_here=None):
+                    offset, v_cap, margin, la, offset_here):
     """The experts' low-level controller; returns (steer, accel) for every car (C, ...).
 
     Tracks the race line shifted by ``offset`` (m, kept inside the track;
-    the path runs from ``offset_here`` at the car, default ``offset``, to
-    ``offset`` at the look-ahead point ``la``, a :func:`lookup` of rl,
-    w_left and w_right there, computed when None)
+    the path runs from ``offset_here`` at the car to ``offset`` at the
+    look-ahead point, where ``la`` is the :func:`lookup` of rl, w_left and
+    w_right)
     and the grip profile capped at ``v_cap`` (m/s) and scaled by ``1 +
     margin``.
     """
@@ -759,7 +759,6 @@ def skilled_control(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleP
     d = config.lookahead_m
     half = 0.5 * veh.width + config.edge_margin_m
     s_pre = s + vx * (veh.steer_tau + 0.02)  # one steering lag ahead
-    la = lookup(table, s + d, ("rl", "w_left", "w_right")) if la is None else la
     pre = lookup(table, s_pre, ("kappa", "bank"))
     prof = lookup(table, s + vx * 0.1, ("grip_v",))
 
@@ -775,7 +774,7 @@ def skilled_control(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleP
         hi = at["w_left"] - half - m_l
         return jnp.clip(at["rl"] + off, jnp.minimum(-(at["w_right"] - half) + m_r, hi), hi)
 
-    ey_la, ey_here = path_ey(la, offset), path_ey(here, offset if offset_here is None else offset_here)
+    ey_la, ey_here = path_ey(la, offset), path_ey(here, offset_here)
     # Heading of the followed path (the chord to the look-ahead point):
     # where the offset or the edge clip bends it, it is not the race line's.
     slope = jnp.arctan((ey_la - ey_here) / d)
