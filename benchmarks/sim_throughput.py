@@ -10,20 +10,26 @@ throttle, so that cars draft, touch each other and scrape the walls. It then
 * compiles one jitted ``lax.scan`` of ``--steps`` vmapped race steps with the
   race state donated (``compile_s``, timed apart), the races split over the
   CPU's cores, one device each (:mod:`jaxrace.race.devices`; ``devices``,
-  ``--devices 1`` for one device),
+  ``--devices 1`` for one device), and each device's races run in blocks
+  that keep the pair kernels' arrays in its core's cache
+  (:func:`jaxrace.race.devices.block_races`; ``block``, races per block or
+  null; ``--block N`` or ``--block none``),
 * runs it ``--repeats`` times from the same start after ``block_until_ready``
   and keeps the best time (``car_steps_per_s``; the median is reported too),
 * with ``--one-device``, also compiles the same races on one device and times
   it after each of those runs (``one_device_car_steps_per_s``, its median, and
   ``devices_speedup_median``, the ratio of the medians): the host's speed
-  drifts between processes, so the split is judged within one,
+  drifts between processes, so the split is judged within one; with
+  ``--unblocked`` likewise the same split without blocks
+  (``unblocked_car_steps_per_s``, ``unblocked_median_car_steps_per_s``,
+  ``blocks_speedup_median``),
 * runs the same start through the NumPy reference
   (:func:`jaxrace.race.reference.reference_race_step`, float64) for a few steps
   (``numpy_car_steps_per_s``) and reports ``ratio`` = JAX / NumPy.
 
 Prints one JSON line per configuration with at least ``races``, ``cars``,
 ``steps``, ``car_steps_per_s``, ``compile_s``, ``numpy_car_steps_per_s``,
-``ratio``, ``device``, ``devices``, ``dt``, ``substeps``; also ``ns_per_car_step``,
+``ratio``, ``device``, ``devices``, ``block``, ``dt``, ``substeps``; also ``ns_per_car_step``,
 ``median_car_steps_per_s``, ``cpu_ns_per_car_step`` (process CPU time, all
 threads, of the best run), ``contact_frac`` / ``wall_frac`` (share of car
 slots in a car-car / wall contact in the last step), ``numpy_steps``, the
@@ -51,7 +57,7 @@ import jax.random as jr
 
 from jaxrace.race import grid
 from jaxrace.race import reference as ref
-from jaxrace.race.devices import over_devices, put_races
+from jaxrace.race.devices import block_races, in_blocks, over_devices, put_races
 from jaxrace.race.rollout import params_axes
 from jaxrace.race.state import RaceConfig
 from jaxrace.race.step import race_step
@@ -74,8 +80,9 @@ def workload(track, num_races: int, num_cars: int, seed: int = 0):
     return params, state, controls
 
 
-def make_run(params, num_steps: int, config: RaceConfig, devices=None):
-    """The jitted scan of ``num_steps`` race steps, its races split over ``devices`` (default all local)."""
+def make_run(params, num_steps: int, config: RaceConfig, devices=None, block=None):
+    """The jitted scan of ``num_steps`` race steps, its races split over ``devices`` (default all local)
+    and run in blocks of ``block`` races on each (None: one block)."""
     axes = params_axes(params)
     step = jax.vmap(race_step, in_axes=(axes, 0, 0, None))
 
@@ -83,10 +90,15 @@ def make_run(params, num_steps: int, config: RaceConfig, devices=None):
         def body(state, _):
             state, _ = step(params, state, controls, config)
             return state, None
-
         return jax.lax.scan(body, state, None, length=num_steps)[0]
 
+    run = in_blocks(run, (axes, 0, 0), 0, block)
     return jax.jit(over_devices(run, (axes, 0, 0), 0, devices), donate_argnums=(1,))
+
+
+def default_block(num_races: int, num_cars: int, devices) -> int | None:
+    """Races per block on each device: :func:`jaxrace.race.devices.block_races`."""
+    return block_races(num_races // len(devices), num_cars, len(devices), devices[0].platform)
 
 
 def pick_devices(num_races: int, count: int | None = None):
@@ -98,11 +110,11 @@ def pick_devices(num_races: int, count: int | None = None):
     return devices[:count]
 
 
-def _compiled(params, state0, controls, num_steps, config, devices):
+def _compiled(params, state0, controls, num_steps, config, devices, block):
     """(compiled run, params, start state, controls) with the races on ``devices``; compile seconds."""
     axes = params_axes(params)
     params, state0, controls = put_races((params, state0, controls), (axes, 0, 0), devices)
-    run = make_run(params, num_steps, config, devices)
+    run = make_run(params, num_steps, config, devices, block)
     t0 = time.perf_counter()
     compiled = run.lower(params, state0, controls).compile()
     return (compiled, params, state0, controls), time.perf_counter() - t0
@@ -118,23 +130,36 @@ def _timed(setup):
 
 
 def measure(track, num_races: int, num_cars: int, num_steps: int, repeats: int, numpy_steps: int,
-            config: RaceConfig = RaceConfig(), num_devices: int | None = None, one_device: bool = False) -> dict:
+            config: RaceConfig = RaceConfig(), num_devices: int | None = None, one_device: bool = False,
+            block: int | str | None = "auto", unblocked: bool = False) -> dict:
     params, state0, controls = workload(track, num_races, num_cars)
     devices = pick_devices(num_races, num_devices)
-    split, compile_s = _compiled(params, state0, controls, num_steps, config, devices)
+    if block == "auto":
+        block = default_block(num_races, num_cars, devices)
+    if block is not None and (num_races // len(devices)) % block:
+        raise ValueError(f"--block {block} does not divide the {num_races // len(devices)} races per device "
+                         f"({num_races} races over {len(devices)} devices)")
+    split, compile_s = _compiled(params, state0, controls, num_steps, config, devices, block)
     final = _timed(split)[2]  # warm-up
-    # With one_device, the same races on one device, timed alternately in this process.
-    single = _compiled(params, state0, controls, num_steps, config, devices[:1])[0] if one_device else None
-    if single is not None:
-        _timed(single)
-    times, cpu_times, single_times = [], [], []
+    # References timed alternately with the main runs in this process: the
+    # same races on one device, and the same split without blocks.
+    refs = {}
+    if one_device:
+        refs["one_device"] = _compiled(params, state0, controls, num_steps, config, devices[:1],
+                                       default_block(num_races, num_cars, devices[:1]))[0]
+    if unblocked and block is not None:
+        refs["unblocked"] = _compiled(params, state0, controls, num_steps, config, devices, None)[0]
+    for setup in refs.values():
+        _timed(setup)
+    times, cpu_times = [], []
+    ref_times = {name: [] for name in refs}
     load = os.getloadavg()[0]
     for _ in range(repeats):
         seconds, cpu, final = _timed(split)
         times.append(seconds)
         cpu_times.append(cpu)
-        if single is not None:
-            single_times.append(_timed(single)[0])
+        for name, setup in refs.items():
+            ref_times[name].append(_timed(setup)[0])
     car_steps = num_races * num_cars * num_steps
     best, median = min(times), statistics.median(times)
 
@@ -151,10 +176,11 @@ def measure(track, num_races: int, num_cars: int, num_steps: int, repeats: int, 
         "contact_frac": float(jnp.mean(final.contact.in_contact)),
         "wall_frac": float(jnp.mean(final.wall_contact)),
     }
-    if single is not None:
-        rec["one_device_car_steps_per_s"] = car_steps / min(single_times)
-        rec["one_device_median_car_steps_per_s"] = car_steps / statistics.median(single_times)
-        rec["devices_speedup_median"] = statistics.median(single_times) / median
+    for name, speedup in (("one_device", "devices_speedup_median"), ("unblocked", "blocks_speedup_median")):
+        if name in ref_times:
+            rec[f"{name}_car_steps_per_s"] = car_steps / min(ref_times[name])
+            rec[f"{name}_median_car_steps_per_s"] = car_steps / statistics.median(ref_times[name])
+            rec[speedup] = statistics.median(ref_times[name]) / median
     if numpy_steps > 0:
         state = ref.to_numpy(state0)
         ref.reference_race_step(params, state, controls, config)  # first call (imports, caches)
@@ -167,7 +193,7 @@ def measure(track, num_races: int, num_cars: int, num_steps: int, repeats: int, 
     else:
         rec["numpy_car_steps_per_s"] = None
         rec["ratio"] = None
-    rec.update(numpy_steps=numpy_steps, device=jax.devices()[0].device_kind, devices=len(devices),
+    rec.update(numpy_steps=numpy_steps, device=jax.devices()[0].device_kind, devices=len(devices), block=block,
                platform=jax.default_backend(),
                cpu_count=os.cpu_count(), dt=config.dt, substeps=config.substeps, track=track.name,
                jax=jax.__version__)
@@ -186,6 +212,11 @@ def main():
     ap.add_argument("--track", default="lvms")
     ap.add_argument("--devices", type=int, default=None,
                     help="devices to split the races over (default: all local devices, one per CPU core)")
+    ap.add_argument("--block", default="auto",
+                    help="races per block on each device: auto (jaxrace.race.devices.block_races), "
+                         "none, or a count that divides the races per device")
+    ap.add_argument("--unblocked", action="store_true",
+                    help="also time the same split without blocks, alternating with the main runs")
     ap.add_argument("--one-device", action="store_true",
                     help="also time the same races on one device, alternating with the split runs")
     args = ap.parse_args()
@@ -193,6 +224,11 @@ def main():
         ap.error("--races and --cars go together")
     if args.devices is not None and args.devices < 1:
         ap.error(f"--devices must be >= 1, got {args.devices}")
+    block = {"auto": "auto", "none": None}.get(args.block, args.block)
+    if isinstance(block, str) and block != "auto":
+        if not block.isdigit() or int(block) < 1:
+            ap.error(f"--block must be auto, none or a positive count of races, got {args.block!r}")
+        block = int(block)
     for name in ("steps", "repeats"):
         if getattr(args, name) < 1:
             ap.error(f"--{name} must be >= 1, got {getattr(args, name)}")
@@ -209,8 +245,12 @@ def main():
         numpy_steps = args.numpy_steps
         if numpy_steps is None:
             numpy_steps = 3 if num_races * num_cars <= 20000 else 1
-        rec = measure(track, num_races, num_cars, args.steps, args.repeats, numpy_steps, num_devices=args.devices,
-                      one_device=args.one_device)
+        try:
+            rec = measure(track, num_races, num_cars, args.steps, args.repeats, numpy_steps,
+                          num_devices=args.devices, one_device=args.one_device, block=block,
+                          unblocked=args.unblocked)
+        except ValueError as e:
+            ap.error(str(e))
         print(json.dumps(rec), flush=True)
 
 

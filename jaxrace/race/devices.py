@@ -27,6 +27,7 @@ from __future__ import annotations
 from typing import Any, Callable, Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -38,8 +39,18 @@ def _spec(axis):
     return PartitionSpec() if axis is None else PartitionSpec(*([None] * axis), AXIS)
 
 
+def _is_axis(a):
+    return a is None or isinstance(a, int)
+
+
 def _specs(axes):
-    return jax.tree_util.tree_map(_spec, axes, is_leaf=lambda a: a is None or isinstance(a, int))
+    return jax.tree_util.tree_map(_spec, axes, is_leaf=_is_axis)
+
+
+def _over_leaves(f, axes, tree):
+    """``f(axis, leaf)`` on every leaf of ``tree``, ``axes`` a pytree prefix of it."""
+    return jax.tree_util.tree_map(lambda a, sub: jax.tree_util.tree_map(lambda x: f(a, x), sub),
+                                  axes, tree, is_leaf=_is_axis)
 
 
 def race_mesh(devices: Sequence[Any] | None = None) -> Mesh:
@@ -87,3 +98,108 @@ def check_divisible(num_races: int, devices: Sequence[Any] | None = None) -> int
         raise ValueError(f"{num_races} races do not split evenly over {n} devices; "
                          f"use a multiple of {n} (or fewer devices)")
     return n
+
+
+# Pair slots (races x cars x cars // 2, the pair kernels' working set) per
+# block of races on a CPU core: 256 races of 11 cars. Chosen by measurement,
+# see :func:`block_races`.
+PAIR_SLOTS_PER_BLOCK = 256 * 11 * 5
+
+
+def block_races(num_races: int, num_cars: int, num_devices: int, platform: str | None = None) -> int | None:
+    """Races per block for :func:`in_blocks` on each of ``num_devices`` devices, or None for no blocks.
+
+    A race step's pair kernels (slipstream, collisions, ranks) hold about
+    C * (C // 2) numbers per race and field; over a device's whole share of
+    the races these arrays outgrow a core's cache, and every stage of the
+    step streams them from memory. Run in blocks of
+    :data:`PAIR_SLOTS_PER_BLOCK` pair slots (256 races of 11 cars), a
+    block's arrays stay in the core's cache through each stage. Measured on
+    the 2-core development CPU (21 December 2026, 4,096 races x 11 cars x
+    100 steps, medians of 4-6 alternating runs in one process): split over
+    the two cores, 6.30 and 6.37 M car-steps/s in blocks of 256 races
+    against 5.15 and 5.23 M unblocked (blocks of 64, 128, 512 and 1,024:
+    5.59, 6.09, 6.01 and 5.29 M), the same results to the bit; on one
+    device, whose every loop XLA splits between both cores' threads, blocks
+    were no faster (3.51 against 3.60 M); with 4 cars (8 pair slots per
+    race) blocks of 512 and 1,024 races were no faster than a device's
+    2,048, and with 1 car there are no pairs. So blocks are used only on
+    CPUs split one device per core (``num_devices`` > 1), with at least two
+    blocks of at least the target size per device. On a GPU (``platform``
+    not ``"cpu"``) blocks would only serialise the work.
+
+    Args:
+      num_races: races on one device.
+      num_cars: car slots per race.
+      num_devices: the devices the races are split over.
+      platform: their platform (default: JAX's default backend).
+    Returns the block size (it divides ``num_races``) or None.
+    """
+    platform = jax.default_backend() if platform is None else platform
+    if platform != "cpu" or num_devices < 2 or num_cars < 2:
+        return None
+    target = max(1, PAIR_SLOTS_PER_BLOCK // (num_cars * (num_cars // 2)))
+    blocks = num_races // target
+    while blocks >= 2 and num_races % blocks:
+        blocks -= 1
+    return num_races // blocks if blocks >= 2 else None
+
+
+def in_blocks(fn: Callable, in_axes, out_axes=0, block: int | Callable[[int], int | None] | None = None) -> Callable:
+    """``fn`` run on consecutive blocks of ``block`` races, one after the other (``lax.map``).
+
+    Args:
+      fn: a function of batched races that treats races independently (as
+        for :func:`over_devices`).
+      in_axes, out_axes: the race axis of every leaf (None: shared by all
+        races), pytree prefixes of the arguments and outputs.
+      block: races per block, or a function of the race count that gives
+        it (called when the function is traced, e.g. :func:`block_races`
+        with the car and device counts bound); None (or a function giving
+        None) runs ``fn`` as it is.
+
+    Returns a function of the same arguments with the same results (each
+    block runs the same program; races do not see each other). The race
+    count must be a multiple of ``block``. Outputs whose race axis is not
+    the leading one are moved into place after the loop (one copy); shared
+    outputs (out axis None) are not supported.
+    """
+    if block is None:
+        return fn
+    if not callable(block) and block < 1:
+        raise ValueError(f"block must be >= 1 race, got {block}")
+
+    def blocked(*args):
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        axes = []
+        _over_leaves(lambda a, x: axes.append(a), tuple(in_axes), args)  # per leaf, in leaf order
+        sizes = sorted({x.shape[a] for a, x in zip(axes, leaves) if a is not None})
+        if len(sizes) != 1:
+            raise ValueError(f"in_blocks: the arguments disagree on the number of races: {sizes}")
+        num_races = sizes[0]
+        size = block(num_races) if callable(block) else block
+        if size is None:
+            return fn(*args)
+        if size < 1 or num_races % size:
+            raise ValueError(f"{num_races} races do not split into blocks of {size}")
+        n = num_races // size
+        # race axis a -> leading block axis: (n, ..., block at a, ...)
+        xs = [jnp.moveaxis(x.reshape(x.shape[:a] + (n, size) + x.shape[a + 1:]), a, 0)
+              for a, x in zip(axes, leaves) if a is not None]
+
+        def one(xs_block):
+            it = iter(xs_block)
+            return fn(*jax.tree_util.tree_unflatten(treedef, [x if a is None else next(it)
+                                                              for a, x in zip(axes, leaves)]))
+
+        out = jax.lax.map(one, xs)
+
+        def merge(a, y):  # (n, ..., block at a + 1, ...) -> race axis a of n * block races
+            if a is None:
+                raise ValueError("in_blocks: outputs shared by all races (out axis None) are not supported")
+            y = jnp.moveaxis(y, 0, a)
+            return y.reshape(y.shape[:a] + (num_races,) + y.shape[a + 2:])
+
+        return _over_leaves(merge, out_axes, out)
+
+    return blocked
