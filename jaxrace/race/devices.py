@@ -20,6 +20,12 @@ each core runs a program of its own: in one process, alternating runs,
 4,096 races x 11 cars x 50 steps ran at 4.68 against 3.10 M car-steps/s
 (medians of six runs each, two devices against one, 21 December 2026, the
 2-core development CPU).
+
+Within a device, :func:`in_blocks` runs its races in consecutive blocks
+(``lax.map``), each block through the whole function (all its steps), so
+that the pair kernels' arrays of a block stay in the core's cache;
+:func:`block_races` picks the block size (CPU devices split one per core
+only).
 """
 
 from __future__ import annotations
