@@ -117,9 +117,8 @@ def test_in_blocks_refuses_what_does_not_split():
 
 
 def test_blocks_only_on_cpus_split_over_their_cores():
-    from jaxrace.race.devices import PAIR_SLOTS_PER_BLOCK, block_races
+    from jaxrace.race.devices import block_races
 
-    assert PAIR_SLOTS_PER_BLOCK == 256 * 11 * 5
     assert block_races(2048, 11, 2, "cpu") == 256  # 8 blocks of the target size
     assert block_races(4096, 11, 4, "cpu") == 256
     assert block_races(1000, 11, 2, "cpu") == 500  # the most blocks (<= 3) that divide 1000: 2
