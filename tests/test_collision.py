@@ -387,7 +387,7 @@ def _random_races(num_races, seed, spread):
 
 
 # Few shared slots: 6 races x 0.5 gives 3, raised to K = 4, so a batch with
-# more contacts takes the K-slots-per-race fallback.
+# more contacts runs them page by page.
 SPARSE_SLOTS = CollisionConfig(max_contacts=4, batch_slots_per_race=0.5)
 vmapped = {SPARSE_SLOTS: jax.jit(jax.vmap(lambda *a: resolve_collisions(SPARSE_SLOTS, *a)))}
 
@@ -405,7 +405,7 @@ def _eager_reference(spread):
     ("jit", 10.0),
     ("vmap", 3000.0),  # no contacts: the solver is skipped
     ("vmap", 40.0),  # a few contacts: shared slots
-    ("vmap", 10.0),  # more contacts than shared slots: K slots per race
+    ("vmap", 10.0),  # more contacts than shared slots: several pages
 ])
 def test_jit_and_vmap_match_eager(mode, spread):
     races, want = _eager_reference(spread)

@@ -110,8 +110,8 @@ class CollisionConfig:
             pairs. Further pairs, in pair order, wait for the next step.
         batch_slots_per_race: contact slots per race shared by a vmapped
             batch (e.g. 0.25 gives 1024 slots for 4096 races). A step with
-            more contacts than that runs on K slots per race instead: same
-            result, slower.
+            more contacts than that runs the slots again on the races that
+            did not fit (as many pages as it needs): same result, slower.
     """
 
     enabled: bool = True
@@ -470,10 +470,12 @@ def _collide(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, length, wi
              batched=False):
     """Collision kernel for R races: per-car arrays (R, C), pos and vel (R, C, 2).
 
-    ``batched``: the vmapped (forward-only) call. It skips the solver on a
-    step without contacts and runs only as many Gauss-Seidel passes as the
-    busiest race needs (data-dependent loops, which reverse mode cannot
-    differentiate; gradients use the one-race call with fixed loops).
+    ``batched``: the vmapped (forward-only) call. It runs the solver on
+    shared slots, page by page (:func:`_paged`; none on a step without
+    contacts), with only as many Gauss-Seidel passes as the page's busiest
+    race needs (data-dependent loops, which reverse mode cannot
+    differentiate; gradients use the one-race call, K slots per race and
+    fixed loops).
     """
     num_races, num_cars = yaw.shape
     dtype = pos.dtype
@@ -509,9 +511,7 @@ def _collide(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, length, wi
         width=flat(width), inv_m=flat(inv_m), inv_i=flat(inv_i), active=flat(active),
         vx=flat(finite(vel[..., 0])), vy=flat(finite(vel[..., 1])), omega=flat(finite(omega)),
     )
-    ranks_used = jnp.max(count) if batched else None
-    solve = functools.partial(
-        _solve_slots, config, num_cars, num_races, k_max, ranks_used, cars, ia, ib)
+    solve = functools.partial(_solve_slots, config, num_cars, num_races, k_max, cars, ia, ib)
 
     def per_race_slots():
         # Slot m = k * R + race holds the race's (k+1)-th candidate.
@@ -520,34 +520,13 @@ def _collide(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, length, wi
         pair = jnp.stack([_kth_pair(cum, kk) for kk in range(k_max)])  # (K, R)
         race = jnp.broadcast_to(jnp.arange(num_races), (k_max, num_races))
         rank = jnp.broadcast_to(k, (k_max, num_races))
-        return solve(flat(race), flat(pair), flat(rank), flat(k < count[None, :]))
+        return solve(None, flat(race), flat(pair), flat(rank), flat(k < count[None, :]))
 
-    def shared_slots():
-        # Slot m holds the j-th candidate of the race whose range of slot
-        # numbers [end_r - count_r, end_r) contains m.
-        end = jnp.cumsum(count)
-        m = jnp.arange(num_shared)
-        race = jnp.minimum(jnp.searchsorted(end, m, side="right"), num_races - 1)
-        j = m - (end[race] - count[race])
-        cum = tri @ cand_f[:, race]  # (P, S) inclusive counts of the slots' races
-        return solve(race, _kth_pair(cum, j[None, :]), j, m < end[-1])
-
-    def no_contacts():
-        zero = jnp.zeros(num_races * num_cars, dtype)
-        none = jnp.full(num_races * num_cars, -1, jnp.int32)
-        return zero, zero, cars["vx"], cars["vy"], cars["omega"], none, zero, zero, none >= 0
-
-    num_shared = min(k_max * num_races, max(k_max, math.ceil(config.batch_slots_per_race * num_races)))
     if not batched:
         out = per_race_slots()
     else:
-        total = jnp.sum(count)
-        branches = [no_contacts, per_race_slots]
-        which = jnp.where(total > 0, 1, 0)
-        if num_shared < k_max * num_races:
-            branches.append(shared_slots)
-            which = jnp.where((total > 0) & (total <= num_shared), 2, which)
-        out = jax.lax.switch(which, branches)
+        out = _paged(solve, tri, cand_f, count, cars["vx"], cars["vy"], cars["omega"], num_cars, min(
+            k_max * num_races, max(k_max, math.ceil(config.batch_slots_per_race * num_races))))
 
     shift_x, shift_y, vx, vy, om, partner, rel_speed, impulse, in_contact = out
     unflat = lambda x: x.reshape(num_races, num_cars)
@@ -565,7 +544,52 @@ def _collide(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, length, wi
     return new_pos, new_vel, keep(unflat(om), omega), record
 
 
-def _solve_slots(config, num_cars, num_races, num_ranks, ranks_used, cars, ia, ib, race, pair,
+def _paged(solve, tri, cand_f, count, vx, vy, omega, num_cars, num_shared):
+    """The batched solve: every race's contacts on S = ``num_shared`` shared slots, page by page.
+
+    A page is the longest run of races from ``start`` whose contacts fit in
+    the S slots (slot m holds the j-th candidate of the race whose range of
+    slot numbers [end_r - count_r, end_r) contains m); a race never needs
+    more than K <= S. Races do not interact and keep the order of their own
+    contacts on any page, so a page's results for its races are those of one
+    solve over the whole batch. Steps without contacts run no page; a step
+    with more contacts than S (a pile-up in many races at once) runs as many
+    pages as it needs. One solver in the program, not one per slot layout
+    (a second layout of K slots per race for such steps had the compiled
+    race step hold two copies of the solver, its largest part).
+    """
+    num_races = count.shape[0]
+    races = jnp.arange(num_races)
+    m = jnp.arange(num_shared)
+    flat_size = num_races * num_cars
+    zero = jnp.zeros(flat_size, cand_f.dtype)
+    none = jnp.full(flat_size, -1, jnp.int32)
+
+    def remaining(start):
+        return jnp.where(races >= start, count, 0)
+
+    def page(carry):
+        start, out = carry
+        later = remaining(start)
+        in_page = (races >= start) & (jnp.cumsum(later) <= num_shared)
+        page_count = jnp.where(in_page, count, 0)
+        end = jnp.cumsum(page_count)
+        race = jnp.minimum(jnp.searchsorted(end, m, side="right"), num_races - 1)
+        j = m - (end[race] - page_count[race])
+        cum = tri @ cand_f[:, race]  # (P, S) inclusive counts of the slots' races
+        new = solve(jnp.max(page_count), race, _kth_pair(cum, j[None, :]), j, m < end[-1])
+        mine = jnp.repeat(in_page, num_cars)  # flat, race-major
+        out = tuple(jnp.where(mine, a, b) for a, b in zip(new, out))
+        return start + jnp.sum(in_page, dtype=start.dtype), out
+
+    def more(carry):
+        return jnp.sum(remaining(carry[0])) > 0
+
+    no_contacts = (zero, zero, vx, vy, omega, none, zero, zero, none >= 0)
+    return jax.lax.while_loop(more, page, (jnp.int32(0), no_contacts))[1]
+
+
+def _solve_slots(config, num_cars, num_races, num_ranks, cars, ia, ib, ranks_used, race, pair,
                  rank, filled):
     """Narrow phase, impulses and projection on S slots.
 
