@@ -153,9 +153,11 @@ def sample_personality(key, num_cars: int, ranges=None) -> Personality:
     """Personalities drawn uniformly from ``ranges`` (default :data:`PERSONALITY_RANGES`)."""
     ranges = dict(PERSONALITY_RANGES, **(ranges or {}))
     keys = jr.split(key, len(ranges))
-    values = {name: jr.uniform(k, (num_cars,), jnp.float32, lo, hi)
-              for k, (name, (lo, hi)) in zip(keys, ranges.items())}
-    return Personality(**values)
+    lo, hi = (jnp.asarray([r[i] for r in ranges.values()], jnp.float32) for i in (0, 1))
+    # One draw vmapped over the fields' keys and bounds: the same values as a
+    # draw per field, in one compiled random-bits kernel instead of six.
+    values = jax.vmap(lambda k, a, b: jr.uniform(k, (num_cars,), jnp.float32, a, b))(keys, lo, hi)
+    return Personality(**dict(zip(ranges, values)))
 
 
 @dataclasses.dataclass(frozen=True)
