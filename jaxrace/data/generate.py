@@ -557,7 +557,8 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
         if w not in compiled:  # (every shard of a run packs into as many worlds: one compile)
             lowered = chunk.lower(*args)
             rec_info = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), lowered.out_info[0])
-            compiled[w] = (lowered.compile(), pool.submit(_compile_unpack, rec_info, packing))
+            unpacking = pool.submit(_compile_unpack, rec_info, packing)  # (beside the compile below)
+            compiled[w] = (lowered.compile(), unpacking)
         run, unpack = compiled[w]
         rec, swaps, pers = run(*args)
         if len(jax.local_devices()) > 1:
