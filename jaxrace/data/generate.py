@@ -70,6 +70,7 @@ from jaxrace.control.forward import (
 from jaxrace.data import store
 from jaxrace.data.format import CAR_FIELDS, SAMPLES_PER_CAR_HOUR
 from jaxrace.drivers.expert import (
+    expert_controller,
     expert_driver,
     lookup,
     race_minor,
@@ -522,6 +523,11 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
             raise JaxraceError(f"{out}: holds a dataset made with another configuration; "
                                "choose another --out or delete it")
     out.mkdir(parents=True, exist_ok=True)
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+    # The gain schedule's program compiles in the writer's thread while this
+    # one builds the track and its race line; the drivers built below (in
+    # make_chunk_fn) then find it compiled (about 1.4 s at 60 h).
+    pool.submit(expert_controller)
     track = get_track(config.track)
     num_shards = config.num_shards()
     pid, nproc = jax.process_index(), jax.process_count()
@@ -533,7 +539,6 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     base_key = jr.PRNGKey(config.seed)
     samples_done = 0
     target = config.hours * SAMPLES_PER_CAR_HOUR
-    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
     pending = []
 
     def write(k, rec, metas):

@@ -388,6 +388,13 @@ def _grip_profile(track: Track, vehicle: VehicleParams, grip_fraction: float):
     return jnp.asarray(profile.v, jnp.float32), jnp.asarray(profile.ax, jnp.float32)
 
 
+def expert_controller(vehicle: VehicleParams | None = None, config: ExpertConfig = ExpertConfig()):
+    """The experts' LQR forward controller (gain schedule) for ``vehicle`` (AV-21 defaults)."""
+    vehicle = av21() if vehicle is None else vehicle
+    return make_forward_controller(vehicle, ForwardConfig(lookahead_m=config.lookahead_m, q=config.q, r=config.r),
+                                   dt=config.dt)
+
+
 def expert_driver(track: Track, vehicle: VehicleParams | None = None, config: ExpertConfig = ExpertConfig(),
                   personality=None):
     """A :class:`~jaxrace.race.rollout.Driver` where every car is an expert.
@@ -406,8 +413,7 @@ def expert_driver(track: Track, vehicle: VehicleParams | None = None, config: Ex
     ref = raceline_reference(track)
     grip_v, grip_ax = _grip_profile(track, vehicle, config.grip_fraction)
     table = track_table(track, ref, grip_v, grip_ax)
-    fcfg = ForwardConfig(lookahead_m=config.lookahead_m, q=config.q, r=config.r)
-    ctrl = make_forward_controller(vehicle, fcfg, dt=config.dt)
+    ctrl = expert_controller(vehicle, config)
     step = race_minor(lambda veh, cars, frenet, active, ds_, group: expert_step(
         config, table, ctrl, veh, cars, frenet, active, ds_, group))
 
