@@ -525,8 +525,8 @@ def _collide(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, length, wi
     if not batched:
         out = per_race_slots()
     else:
-        out = _paged(solve, tri, cand_f, count, cars["vx"], cars["vy"], cars["omega"], num_cars, min(
-            k_max * num_races, max(k_max, math.ceil(config.batch_slots_per_race * num_races))))
+        num_shared = min(k_max * num_races, max(k_max, math.ceil(config.batch_slots_per_race * num_races)))
+        out = _paged(solve, tri, cand_f, count, cars, num_cars, num_shared)
 
     shift_x, shift_y, vx, vy, om, partner, rel_speed, impulse, in_contact = out
     unflat = lambda x: x.reshape(num_races, num_cars)
@@ -544,7 +544,7 @@ def _collide(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, length, wi
     return new_pos, new_vel, keep(unflat(om), omega), record
 
 
-def _paged(solve, tri, cand_f, count, vx, vy, omega, num_cars, num_shared):
+def _paged(solve, tri, cand_f, count, cars, num_cars, num_shared):
     """The batched solve: every race's contacts on S = ``num_shared`` shared slots, page by page.
 
     A page is the longest run of races from ``start`` whose contacts fit in
@@ -562,7 +562,7 @@ def _paged(solve, tri, cand_f, count, vx, vy, omega, num_cars, num_shared):
     races = jnp.arange(num_races)
     m = jnp.arange(num_shared)
     flat_size = num_races * num_cars
-    zero = jnp.zeros(flat_size, cand_f.dtype)
+    zero = jnp.zeros(flat_size, cars["vx"].dtype)
     none = jnp.full(flat_size, -1, jnp.int32)
 
     def remaining(start):
@@ -585,7 +585,7 @@ def _paged(solve, tri, cand_f, count, vx, vy, omega, num_cars, num_shared):
     def more(carry):
         return jnp.sum(remaining(carry[0])) > 0
 
-    no_contacts = (zero, zero, vx, vy, omega, none, zero, zero, none >= 0)
+    no_contacts = (zero, zero, cars["vx"], cars["vy"], cars["omega"], none, zero, zero, none >= 0)
     return jax.lax.while_loop(more, page, (jnp.int32(0), no_contacts))[1]
 
 
