@@ -126,6 +126,17 @@ def test_packing_fills_worlds_and_each_race_once():
         pack_worlds([3, 12], 11)
 
 
+def test_every_shard_packs_into_the_world_count_the_chunk_is_compiled_for():
+    # The chunk is lowered for num_worlds(config) before any shard exists; every
+    # shard's field sizes, in whatever order its key draws, must pack into as many.
+    rng = np.random.default_rng(3)
+    for config in (GenerateConfig(hours=60).sized(), GenerateConfig(max_cars=5, races_per_shard=37),
+                   GenerateConfig(max_cars=1, races_per_shard=9), GenerateConfig(solo_fraction=0.6)):
+        sizes = config.field_sizes(config.races_per_shard)
+        counts = {Packing(rng.permutation(sizes), config.max_cars).num_worlds for _ in range(5)}
+        assert counts == {generate_mod.num_worlds(config)}
+
+
 def test_pack_then_unpack_gives_every_race_its_cars_back():
     rng = np.random.default_rng(1)
     sizes = np.array([3, 1, 4, 2, 4, 1])

@@ -454,9 +454,10 @@ def _race_slots(packing: Packing):
     return jnp.asarray(packing.world, jnp.int32), jnp.asarray(packing.slot, jnp.int32)
 
 
-def _compile_unpack(rec_info, packing: Packing):
+def _compile_unpack(rec_info, num_races: int, max_cars: int):
     """:func:`_unpack_records` compiled ahead of time for a chunk's record shapes (``rec_info``)."""
-    return _unpack_records.lower(rec_info, *_race_slots(packing)).compile()
+    slots = jax.ShapeDtypeStruct((num_races, max_cars), jnp.int32)  # (_race_slots)
+    return _unpack_records.lower(rec_info, slots, slots).compile()
 
 
 def _shared_meta(track):
@@ -486,12 +487,36 @@ def _race_meta(config, shard, n, swaps, pers, params):
     return metas
 
 
+def num_worlds(config: GenerateConfig) -> int:
+    """Worlds a shard of ``config`` packs into (the same for every shard: first-fit decreasing
+    sees the field sizes largest first, and every shard holds the same sizes in another order)."""
+    return len(pack_worlds(config.field_sizes(config.races_per_shard), config.max_cars))
+
+
+def _shard_shapes(config: GenerateConfig, track, arrays):
+    """Shapes and dtypes of :func:`_shard_races`' (world params without track, world states, world
+    keys), placed as :func:`_mesh_put` places them: what the chunk is lowered for, before any
+    shard's arrays exist."""
+    r, c, w = config.races_per_shard, config.max_cars, num_worlds(config)
+    _, veh, mu, states, k_drv = jax.eval_shape(arrays, jr.PRNGKey(0), track)
+
+    def packed(x):
+        return jax.ShapeDtypeStruct((w, c) + x.shape[2:], x.dtype) if x.shape[:2] == (r, c) else x
+
+    params = RaceParams(track=None, vehicle=jax.tree_util.tree_map(packed, veh), mu_scale=packed(mu),
+                        group=jax.ShapeDtypeStruct((w, c), jnp.int32))
+    states = jax.tree_util.tree_map(packed, states).replace(t=jax.ShapeDtypeStruct((w,), states.t.dtype))
+    keys = jax.eval_shape(lambda k: jr.split(k, w), k_drv)
+    return _mesh_put((params, states, keys), w)
+
+
 def _mesh_put(tree, num_races: int):
     """Shards the leading (race) axis of every leaf over all local devices.
 
     The race axis is padded (repeating the last race) to a multiple of the
     device count; the caller drops the padding, so what a shard holds does
-    not depend on how many devices made it.
+    not depend on how many devices made it. ``jax.ShapeDtypeStruct`` leaves
+    get the padded shape and the sharding.
     """
     mesh = race_mesh()
     if mesh.size == 1:
@@ -502,6 +527,8 @@ def _mesh_put(tree, num_races: int):
     def put(x):
         if np.ndim(x) < 1 or np.shape(x)[0] != num_races:
             return x
+        if isinstance(x, jax.ShapeDtypeStruct):  # (shapes to lower for: _shard_shapes)
+            return jax.ShapeDtypeStruct((num_races + pad,) + x.shape[1:], x.dtype, sharding=spec)
         if pad:
             x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)], axis=0)
         return jax.device_put(x, spec)
@@ -547,31 +574,32 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     def shard(k):
         return _shard_races(config, track, jr.fold_in(base_key, k), arrays)
 
-    # Set-up work that compiles runs in the writer's thread beside the chunk's
-    # tracing (one core of Python): the first shard's races while the drivers
-    # are built, the record unpacking while the chunk compiles (about 3 s at 60 h).
-    first = pool.submit(shard, todo[0]) if todo else None
-    chunk = make_chunk_fn(config, track)
-    compiled = {}  # (world count) -> (compiled chunk, future of the compiled unpacking)
+    # The chunk is traced for a shard's shapes (one core of Python), then the
+    # first shard's races and the record unpacking are made in the writer's
+    # thread while it compiles (XLA's compile lets go of the interpreter; traced
+    # beside it, each of the two took twice as long).
+    run = unpack = first = None
+    if todo:
+        chunk = make_chunk_fn(config, track)
+        params_a, states_a, keys_a = _shard_shapes(config, track, arrays)
+        lowered = chunk.lower(params_a.replace(track=track), states_a, keys_a)
+        rec_info = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), lowered.out_info[0])
+        first = pool.submit(shard, todo[0])
+        unpack = pool.submit(_compile_unpack, rec_info, config.races_per_shard, config.max_cars)
+        run = lowered.compile()
+        unpack = unpack.result()
 
     for j, k in enumerate(todo):
         world_params, states, n, keys, params, packing = first.result() if j == 0 else shard(k)
         w = packing.num_worlds
         params_s, states_s, keys_s = _mesh_put((world_params.replace(track=None), states, keys), w)
-        args = (params_s.replace(track=track), states_s, keys_s)
-        if w not in compiled:  # (every shard of a run packs into as many worlds: one compile)
-            lowered = chunk.lower(*args)
-            rec_info = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), lowered.out_info[0])
-            unpacking = pool.submit(_compile_unpack, rec_info, packing)  # (beside the compile below)
-            compiled[w] = (lowered.compile(), unpacking)
-        run, unpack = compiled[w]
-        rec, swaps, pers = run(*args)
+        rec, swaps, pers = run(params_s.replace(track=track), states_s, keys_s)
         if len(jax.local_devices()) > 1:
             # Unpacked on one device: the races' gathers cross the blocks of
             # worlds (0.9 s a shard split over two devices, 0.2 s on one after a
             # 0.05 s copy).
             rec = jax.device_put(rec, jax.local_devices()[0])
-        rec = _to_host(rec, packing, unpack.result())  # (padding worlds unread)
+        rec = _to_host(rec, packing, unpack)  # (padding worlds unread)
         swaps, pers = jax.tree_util.tree_map(lambda x: x[:w], (swaps, pers))
         swaps = packing.unpack(swaps).sum(axis=1)
         pers = jax.tree_util.tree_map(packing.unpack, pers)

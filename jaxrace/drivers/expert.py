@@ -250,9 +250,11 @@ def track_table(track: Track, ref, grip_v, grip_ax) -> TrackTable:
     """The table of a track, its reference path (race line) and the experts' grip profile."""
     cols = [ref.ey, ref.slope, ref.kappa, ref.v, ref.ax, track.curvature, track.w_left, track.w_right,
             track.bank, grip_v, grip_ax]
-    pts = jnp.stack([jnp.asarray(c, jnp.float32) for c in cols], axis=-1)
-    pts = jnp.concatenate([pts[-1:], pts, pts[:2]], axis=0)  # points -1 .. N + 1
-    rows = jnp.concatenate([pts[:-1], pts[1:]], axis=-1)
+    # On the host: the same values (copies), and none of the half-dozen
+    # op-by-op compiles the device's stack and slices cost a cold start.
+    pts = np.stack([np.asarray(c, np.float32) for c in cols], axis=-1)
+    pts = np.concatenate([pts[-1:], pts, pts[:2]], axis=0)  # points -1 .. N + 1
+    rows = jnp.asarray(np.concatenate([pts[:-1], pts[1:]], axis=-1))
     return TrackTable(rows=rows, length=jnp.asarray(track.length, jnp.float32),
                       ds=jnp.asarray(track.ds, jnp.float32))
 
