@@ -6,8 +6,8 @@ Runs the CLI in a fresh process (imports, track and race line, compile,
 simulation, compression and writing all included; the install excluded) with
 the persistent compilation cache disabled, so the compile counts too. The
 folder is deleted first. ``devices``: the devices the command split its
-worlds over (JAX's local devices: one on a CPU unless ``XLA_FLAGS`` asks
-for more; ``jaxrace._runtime`` says why generation keeps one).
+worlds over (JAX's local devices: on a CPU one per core, or ``--cpu-devices
+N``, which sets ``JAXRACE_CPU_DEVICES``; ``jaxrace._runtime``).
 """
 
 from __future__ import annotations
@@ -31,12 +31,16 @@ def main():
     parser.add_argument("--episode-steps", type=int, default=1000)
     parser.add_argument("--keep", action="store_true", help="keep the dataset folder")
     parser.add_argument("--warm-cache", action="store_true", help="allow the persistent compilation cache")
+    parser.add_argument("--cpu-devices", type=int, default=None,
+                        help="JAX CPU devices for the command (default: one per core; 1: no split)")
     args = parser.parse_args()
     out = pathlib.Path(args.out)
     shutil.rmtree(out, ignore_errors=True)
     env = dict(os.environ)
     if not args.warm_cache:
         env["JAXRACE_CACHE_DIR"] = "off"
+    if args.cpu_devices is not None:
+        env["JAXRACE_CPU_DEVICES"] = str(args.cpu_devices)
     cmd = [sys.executable, "-m", "jaxrace.cli", "generate", "--hours", str(args.hours), "--out", str(out),
            "--races-per-shard", str(args.races_per_shard), "--episode-steps", str(args.episode_steps), "--quiet"]
     t0 = time.perf_counter()

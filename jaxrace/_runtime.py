@@ -36,14 +36,16 @@ core is a device of its own and the races are split between them
 device per core this process may run on, before JAX starts its backends;
 ``JAXRACE_CPU_DEVICES=N`` sets the count (1 turns it off), and a device count
 already given in ``XLA_FLAGS`` (``--xla_force_host_platform_device_count``)
-is left as it is. The simulator benchmark calls it (where a GPU is the
-default device it changes nothing the benchmark uses). ``jaxrace generate``
-does not: there the shard writer's thread shares the cores with the
-simulation, and split over the two cores of the development CPU the
-simulation lost more to it than it gained (60 h in 71.4 s on two devices
-against 59.8 s on one, 66.8 and 70.1 s on four against 62.6 s on one,
-``python benchmarks/generate.py --hours 60``, alternating, 21 December
-2026), although a shard's chunk alone ran 1.3 x faster on two.
+is left as it is. The simulator benchmark and ``jaxrace generate`` call it
+(where a GPU is the default device it changes nothing they use). Generation
+gains less from the split than the simulator, because the shard writer's
+thread shares the cores with the simulation: on the 2-core development CPU
+a shard's chunk ran 1.3-1.65 x faster on two devices, the whole 60 h run
+4-13 % faster (alternating runs of ``python benchmarks/generate.py --hours
+60`` with and without ``--cpu-devices 1``, 21 December 2026, README
+Benchmarks); on 20 December, with the writer compressing at zstd level 3
+(2.5 s a shard instead of about 1 s), two devices had been slower end to end
+(71.4 against 59.8 s).
 """
 
 from __future__ import annotations

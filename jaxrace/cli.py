@@ -164,6 +164,12 @@ def _add_race(sub):
 def _cmd_generate(args) -> int:
     import pathlib
 
+    from jaxrace._runtime import use_cpu_cores
+
+    try:
+        use_cpu_cores()  # on a CPU, one JAX device per core, the worlds split between them (jaxrace._runtime)
+    except ValueError as e:  # (a bad JAXRACE_CPU_DEVICES)
+        raise JaxraceError(str(e)) from None
     from jaxrace.data.generate import GenerateConfig, generate
 
     config = GenerateConfig(hours=args.hours, track=args.track, max_cars=args.cars, seed=args.seed,

@@ -27,6 +27,13 @@ def test_user_mistakes_print_one_line_and_exit_2():
     assert "Traceback" not in proc.stderr
 
 
+def test_a_bad_device_count_stops_generate_before_it_writes(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("JAXRACE_CPU_DEVICES", "two")
+    assert main(["generate", "--hours", "0.01", "--out", str(tmp_path / "d"), "--quiet"]) == 2
+    assert capsys.readouterr().err.startswith("jaxrace: error: JAXRACE_CPU_DEVICES must be a whole number")
+    assert not (tmp_path / "d").exists()
+
+
 def test_tracks_list_json(capsys):
     assert main(["tracks", "list", "--json", "--procedural", "1"]) == 0
     rows = json.loads(capsys.readouterr().out)

@@ -113,7 +113,10 @@ def test_a_killed_run_resumes_to_the_same_dataset(reference, tmp_path):
     target.mkdir()
     fifo = target / "shard-00001.mcap.tmp"
     os.mkfifo(fifo)
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    # One device, as the resumed half below runs in this process (the command
+    # alone takes one per core, and other device counts round differently).
+    env = dict(os.environ, PYTHONUNBUFFERED="1", JAXRACE_CPU_DEVICES="1")
+    env.pop("XLA_FLAGS", None)
     cmd = [sys.executable, "-m", "jaxrace.cli", "generate", "--out", str(target)] + SMALL_ARGS
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
@@ -160,10 +163,11 @@ def test_another_configuration_in_the_same_folder_is_refused(reference):
 def test_sharded_over_two_host_devices_equals_one_device(reference, tmp_path):
     out, _ = reference
     target = tmp_path / "two_devices"
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", PYTHONUNBUFFERED="1")
-    code = ("import jax; assert len(jax.local_devices()) == 2; from jaxrace.cli import main; "
-            f"raise SystemExit(main(['generate', '--out', {str(target)!r}] + {SMALL_ARGS!r}))")
-    subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, timeout=600)
+    # The command's own split: one CPU device per core, here two whatever the machine has.
+    env = dict(os.environ, JAXRACE_CPU_DEVICES="2", PYTHONUNBUFFERED="1")
+    env.pop("XLA_FLAGS", None)
+    subprocess.run([sys.executable, "-m", "jaxrace.cli", "generate", "--out", str(target)] + SMALL_ARGS,
+                   env=env, check=True, capture_output=True, timeout=600)
     # The same races to float rounding: XLA partitions and fuses the program
     # differently (and the race axis is padded to the device count), so a
     # few values differ in their last bits and drift by far less than a mm.

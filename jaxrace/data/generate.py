@@ -33,15 +33,19 @@ current tactical offset), so that expert minus forward is a residual of
 control, not of the choice of lane.
 
 Determinism: shard k's races are a pure function of (seed, k) and the
-configuration; nothing depends on wall-clock time, the device count or the
-order shards are written in, so a resumed or sharded run writes the same
-bytes. A shard is written under a temporary name and renamed when complete;
+configuration; nothing depends on wall-clock time or the order shards are
+written in, so a resumed run, or one whose shards several processes make,
+writes the same bytes. The number of devices per process changes float
+rounding only (XLA compiles the blocks of worlds for their own shapes; the
+same races, positions within a millimetre), as does the host's instruction
+set. A shard is written under a temporary name and renamed when complete;
 a rerun skips the shards that exist and verify.
 
 Devices: the worlds of a chunk are split over all local devices
 (:mod:`jaxrace.race.devices`: ``jax.shard_map`` over a 1-D mesh, each device
 simulating its block of worlds; on a CPU JAX has one device unless told
-otherwise, :mod:`jaxrace._runtime`); with ``jax.distributed`` each process takes
+otherwise, and the ``jaxrace`` command asks for one per core,
+:mod:`jaxrace._runtime`); with ``jax.distributed`` each process takes
 the shards k with k % process_count == process_index and process 0 writes
 the manifest listing them all.
 """
