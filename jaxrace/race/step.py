@@ -78,6 +78,18 @@ def _materialise(tree, one):
     return jax.tree.map(lambda x: x / one if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
 
 
+def materialised(tree, track: Track):
+    """``tree`` computed once, into memory, for every consumer (:func:`_materialise`).
+
+    For a driver's commands, which the race step and whatever logs them both
+    read: XLA:CPU otherwise repeats the whole driver's maths inside each of
+    its consumers. The run-time 1.0 is the track's point spacing over
+    itself (a track captured as a constant folds it away, and then nothing
+    changes).
+    """
+    return _materialise(tree, jax.lax.stop_gradient(track.ds / track.ds))
+
+
 def _per_car(fn, shared, *cars):
     """Calls ``fn(shared, *cars)``; under vmap over races, once on the flattened cars.
 
