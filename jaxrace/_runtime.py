@@ -40,12 +40,13 @@ is left as it is. The simulator benchmark and ``jaxrace generate`` call it
 (where a GPU is the default device it changes nothing they use). Generation
 gains less from the split than the simulator, because the shard writer's
 thread shares the cores with the simulation: on the 2-core development CPU
-a shard's chunk ran 1.3-1.65 x faster on two devices, the whole 60 h run
-4-13 % faster (alternating runs of ``python benchmarks/generate.py --hours
-60`` with and without ``--cpu-devices 1``, 21 December 2026, README
-Benchmarks); on 20 December, with the writer compressing at zstd level 3
-(2.5 s a shard instead of about 1 s), two devices had been slower end to end
-(71.4 against 59.8 s).
+a shard's chunk ran 1.3-1.65 x faster on two devices, while the whole 60 h
+run (``python benchmarks/generate.py --hours 60``, alternating with one
+device, 21 December 2026) was faster in seven of eleven pairs and slower in
+four, by the medians of the last five pairs 63.25 against 64.82 s: a gain
+within the host's noise (README, Benchmarks). On 20 December, with the
+writer compressing at zstd level 3 (2.5 s a shard instead of about 1 s),
+two devices had been slower end to end (71.4 against 59.8 s).
 """
 
 from __future__ import annotations
