@@ -87,7 +87,12 @@ def materialised(tree, track: Track):
     itself (a track captured as a constant folds it away, and then nothing
     changes).
     """
-    return _materialise(tree, jax.lax.stop_gradient(track.ds / track.ds))
+    return _materialise(tree, _runtime_one(track))
+
+
+def _runtime_one(track: Track):
+    """Exactly 1.0, known only at run time where the track is an argument (for :func:`_materialise`)."""
+    return jax.lax.stop_gradient(track.ds / track.ds)
 
 
 def _per_car(fn, shared, *cars):
@@ -213,8 +218,7 @@ def _track_rows(track: Track) -> _TrackRows:
         [track.xy, normals, jnp.stack([track.heading, track.w_left, track.w_right, track.bank], axis=-1)],
         axis=1)
     points = jnp.concatenate([pts[n - 1:], pts, pts[:1]], axis=0)
-    one = jax.lax.stop_gradient(track.ds / track.ds)
-    return _TrackRows(window=window, points=points, length=track.length, ds=track.ds, one=one)
+    return _TrackRows(window=window, points=points, length=track.length, ds=track.ds, one=_runtime_one(track))
 
 
 def _num_points(rows: _TrackRows) -> int:
