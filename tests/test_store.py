@@ -93,7 +93,7 @@ def assert_records_equal(got, want):
 
 
 def test_field_table():
-    assert F.FORMAT_VERSION == 1
+    assert F.FORMAT_VERSION == 2 and F.READABLE_VERSIONS == (1, 2)
     fields = F.CAR_FIELDS
     for name in ("x", "y", "s"):
         assert fields[name].dtype == "<f4"
@@ -108,6 +108,8 @@ def test_field_table():
         if f.dtype == "<f2":
             assert "float16" in f.description  # its precision is documented
     assert F.RAW_BYTES_PER_SAMPLE == sum(f.itemsize for f in fields.values())
+    assert {n: f.fill for n, f in fields.items() if f.fill} == {"contact": -1}  # no partner
+    assert F.field_table()["contact"]["fill"] == -1
 
 
 def test_round_trip(tmp_path, monkeypatch):
@@ -435,8 +437,8 @@ def test_errors_name_the_file(tmp_path):
     # Manifest of another format version.
     mpath = tmp_path / "manifest.json"
     manifest = json.loads(mpath.read_text())
-    mpath.write_text(json.dumps({**manifest, "format_version": 2}))
-    with pytest.raises(JaxraceError, match=f"{mpath}.*format version 2"):
+    mpath.write_text(json.dumps({**manifest, "format_version": 3}))
+    with pytest.raises(JaxraceError, match=f"{mpath}.*format version 3, .* reads versions 1 and 2"):
         S.Dataset(tmp_path)
     mpath.write_text("{not json")
     with pytest.raises(JaxraceError, match=str(mpath)):
@@ -444,12 +446,86 @@ def test_errors_name_the_file(tmp_path):
 
 
 def test_shard_of_another_format_version(tmp_path, monkeypatch):
-    monkeypatch.setattr(F, "FORMAT_VERSION", 2)
-    S.write_shard(tmp_path / "v2.mcap", make_records(1, 5, 2), make_meta(1), {})
+    monkeypatch.setattr(F, "FORMAT_VERSION", 3)
+    S.write_shard(tmp_path / "v3.mcap", make_records(1, 5, 2), make_meta(1), {})
     monkeypatch.undo()
-    with pytest.raises(JaxraceError, match="v2.mcap.*format version 2"):
-        S.read_shard(tmp_path / "v2.mcap")
+    with pytest.raises(JaxraceError, match="v3.mcap.*format version 3, .* reads versions 1 and 2"):
+        S.read_shard(tmp_path / "v3.mcap")
     assert S.complete_shards(tmp_path) == set()
+
+
+def test_version_1_dataset_reads(tmp_path, monkeypatch):
+    # Version 1 differs only in that every message holds all car slots, which
+    # is what version 2 writes for races whose every slot holds data.
+    monkeypatch.setattr(F, "FORMAT_VERSION", 1)
+    infos, recs, _ = write_dataset(tmp_path)
+    monkeypatch.undo()
+    assert json.loads((tmp_path / "manifest.json").read_text())["format_version"] == 1
+    ds = S.Dataset(tmp_path, verify=True)
+    assert ds.shard(0).header["format_version"] == "1"
+    assert_records_equal(ds.shard(1).records, recs[1])
+
+
+def _fielded_records(sizes, num_steps=30, num_cars=5):
+    """Races of ``sizes`` cars in ``num_cars`` slots, the later slots holding the fills."""
+    rec = make_records(len(sizes), num_steps, num_cars, seed=3)
+    rec["active"][:] = 1
+    for k, n in enumerate(sizes):
+        rec["active"][k, num_steps // 2:, n - 1] = 0  # a car that retires stays stored
+        for name, spec in F.CAR_FIELDS.items():
+            rec[name][k, :, n:] = spec.fill
+    return rec
+
+
+def _message_cars(path):
+    with open(path, "rb") as fh:
+        return [F.decode_car_steps(m.data)[0]["num_cars"] for _, _, m in make_reader(fh).iter_messages(
+            topics=[S.TOPIC_CARS], log_time_order=False)]
+
+
+def test_slots_without_a_car_are_not_stored(tmp_path):
+    sizes = [5, 1, 3, 2]
+    rec = _fielded_records(sizes)
+    path = tmp_path / "s.mcap"
+    info = S.write_shard(path, rec, make_meta(4), {})
+    assert _message_cars(path) == sizes
+    shard = S.read_shard(path, sha256=info.sha256)
+    assert_records_equal(shard.records, rec)  # the later slots read back as the fills
+    assert (shard.records["contact"][1, :, 1:] == -1).all() and (shard.records["x"][1, :, 1:] == 0).all()
+    assert info.samples == int(rec["active"].sum())
+    # Against the same races with every slot stored: the shard is smaller.
+    full = dict(rec, active=np.ones_like(rec["active"]))
+    full_info = S.write_shard(tmp_path / "full.mcap", full, make_meta(4), {})
+    assert _message_cars(tmp_path / "full.mcap") == [5] * 4 and info.bytes < full_info.bytes
+
+
+@pytest.mark.parametrize("name, value", [("x", -0.0), ("laps", 1), ("contact", 0), ("fwd_steer", 1e-30),
+                                         ("active", 1)])
+def test_a_slot_holding_anything_but_its_fill_is_stored(tmp_path, name, value):
+    rec = _fielded_records([2, 2])
+    spec = F.CAR_FIELDS[name]
+    rec[name][1, 7, 3] = np.asarray(value, spec.np_dtype)  # one value in race 1's slot 3, beyond its field
+    path = tmp_path / "s.mcap"
+    S.write_shard(path, rec, make_meta(2), {})
+    assert _message_cars(path) == [2, 4]
+    got = S.read_shard(path).records
+    assert_records_equal(got, rec)
+    assert got["x"][1, 7, 3].tobytes() == rec["x"][1, 7, 3].tobytes()  # -0.0 keeps its sign bit
+
+
+def test_message_with_more_cars_than_the_shard_is_an_error(tmp_path, monkeypatch):
+    rec = _fielded_records([5])
+    real = F.encode_car_steps
+
+    def wider(race, t0, dt, arrays):  # one slot more than the shard's 5
+        return real(race, t0, dt, {n: np.concatenate([a, a[:, :1]], axis=1) for n, a in arrays.items()})
+
+    monkeypatch.setattr(F, "encode_car_steps", wider)
+    S.write_shard(tmp_path / "s.mcap", rec, make_meta(1), {})
+    monkeypatch.undo()
+    with pytest.raises(JaxraceError, match="s.mcap: CarSteps message \\(race 0, steps 0\\+30, 6 cars\\) "
+                                           "does not fit the shard \\(1 races, 30 steps, 5 cars"):
+        S.read_shard(tmp_path / "s.mcap")
 
 
 def test_complete_shards(tmp_path):
@@ -528,7 +604,7 @@ def test_no_wall_clock_in_the_file(tmp_path):
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert header.library == f"jaxrace {jaxrace.__version__}; mcap-python {mcap.__version__}"
     assert (stats.message_start_time, stats.message_end_time) == (0, 0)
-    assert meta["jaxrace"]["format_version"] == "1" and meta["jaxrace"]["samples"] == str(
+    assert meta["jaxrace"]["format_version"] == "2" and meta["jaxrace"]["samples"] == str(
         int(make_records(1, 5, 2)["active"].sum()))
 
 

@@ -1,12 +1,16 @@
-"""The on-disk record format of a jaxrace dataset (format version 1).
+"""The on-disk record format of a jaxrace dataset (format version 2; version 1 files read too).
 
 A dataset shard is an MCAP file with three channels (layout in
 :mod:`jaxrace.data.store`); this module defines what travels in them:
 
 * :data:`CAR_FIELDS`, the per-car-per-step record table: name -> dtype,
   per-sample shape, unit, description and the protobuf field number that
-  carries it. Every field of a race block is one contiguous little-endian
-  array of shape (num_steps, num_cars, *shape), row-major.
+  carries it, and the fill value of a slot without a car. Every field of a
+  race block is one contiguous little-endian array of shape (num_steps,
+  num_cars, *shape), row-major, where ``num_cars`` is the number of the
+  race's slots the message holds: slots 0 to ``num_cars - 1`` of the shard's
+  ``cars``. Later slots hold no car and read back as every field's fill
+  (version 2; in version 1 files every message holds all the shard's slots).
 * The protobuf schemas (``jaxrace.v1.CarSteps`` for the car records,
   ``jaxrace.v1.SharedArrays`` for track geometry) as a serialized
   ``FileDescriptorSet`` with a comment on every field, so any MCAP reader can
@@ -29,10 +33,13 @@ usual range. The expert's and the forward controller's commands are float32:
 the learning target is their difference, a small number from two close ones.
 
 Sizes (measured by ``benchmarks/store_throughput.py`` on synthetic racing
-trajectories): 70 bytes per sample raw, about 56.8 bytes with zstd level 1
+trajectories, every slot a car): 70 bytes per sample raw, about 56.8 bytes with zstd level 1
 (55.4 at level 3), so 60 car-hours (21.6 M samples) take about 1.23 GB. The budget is 1.5 GB: with
 every float field float32 the same data take 1.40 GB, too close to it for
-trajectories that compress worse than the synthetic ones.
+trajectories that compress worse than the synthetic ones. The generated 60 h
+dataset takes 1.235 GB (56.8 bytes per sample) in version 2, which stores
+each race's own slots; version 1 stored all 11 slots of every race, about
+half of them empty, in 1.209 GB, at three times the compression time.
 """
 
 from __future__ import annotations
@@ -48,7 +55,8 @@ from google.protobuf import descriptor_pb2
 
 from jaxrace.errors import JaxraceError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)  # version 1: every message holds all car slots
 SAMPLE_RATE_HZ = 100  # one record per car per 0.01 s simulation step
 SAMPLES_PER_CAR_HOUR = 3600 * SAMPLE_RATE_HZ
 
@@ -73,6 +81,7 @@ class FieldSpec:
       unit: SI unit, or "" for counts, indices and flags.
       description: meaning, and the precision of float16 fields.
       number: protobuf field number in ``jaxrace.v1.CarSteps`` (stable across versions).
+      fill: the value of a car slot without a car (and of slots a message does not hold).
     """
 
     name: str
@@ -81,6 +90,7 @@ class FieldSpec:
     unit: str
     description: str
     number: int
+    fill: int = 0
 
     @property
     def np_dtype(self) -> np.dtype:
@@ -120,7 +130,7 @@ CAR_FIELDS: dict[str, FieldSpec] = {
         FieldSpec("epsi", _F2, (), "rad", "heading relative to the centre line "
                   "(float16: error <= 1.2e-4 rad below 0.5 rad)", 30),
         FieldSpec("laps", _I2, (), "", "completed laps", 31),
-        FieldSpec("contact", _I1, (), "", "index of the car slot in contact, -1 for none", 32),
+        FieldSpec("contact", _I1, (), "", "index of the car slot in contact, -1 for none", 32, fill=-1),
         FieldSpec("contact_speed", _F2, (), "m/s", "closing speed of the contact, 0 for none "
                   "(float16: error <= 0.008 m/s below 32 m/s)", 33),
         FieldSpec("wall", _U1, (), "", "1 while touching a wall, else 0", 34),
@@ -152,6 +162,7 @@ def field_table() -> dict[str, dict[str, Any]]:
             "unit": f.unit,
             "description": f.description,
             "field_number": f.number,
+            "fill": f.fill,
         }
         for name, f in CAR_FIELDS.items()
     }
@@ -195,14 +206,17 @@ def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
         _comment(sci, [4, 0, 2, j], text)
 
     cars = fdp.message_type.add(name="CarSteps")
-    _comment(sci, [4, 1], "A block of consecutive simulation steps of one race, all car slots. "
-             "Bulk fields hold (num_steps, num_cars, *shape) arrays, row-major, little-endian; "
-             "message log time = simulation time of step_start.")
+    _comment(sci, [4, 1], "A block of consecutive simulation steps of one race, its car slots 0 to "
+             "num_cars - 1. Bulk fields hold (num_steps, num_cars, *shape) arrays, row-major, "
+             "little-endian; message log time = simulation time of step_start. The shard's later "
+             "slots (metadata 'cars') hold no car: every field its 'fill' (field table), "
+             "contact -1, all others 0.")
     header = (
         ("race", 1, _FD.TYPE_UINT32, "race index within the shard"),
         ("step_start", 2, _FD.TYPE_UINT32, "index of the first step of the block in the race"),
         ("num_steps", 3, _FD.TYPE_UINT32, "steps in the block"),
-        ("num_cars", 4, _FD.TYPE_UINT32, "car slots"),
+        ("num_cars", 4, _FD.TYPE_UINT32, "car slots held: the race's slots up to the last one "
+         "that is ever active or holds a value other than its fill"),
         ("dt", 5, _FD.TYPE_DOUBLE, "step length, s"),
     )
     for j, (name, num, ftype, text) in enumerate(header):

@@ -18,9 +18,11 @@ Shard layout (MCAP, zstd chunk compression, chunks of ``CHUNK_SIZE``):
 * ``/jaxrace/races`` (JSON, JSON schema ``jaxrace.v1.Race``): one small
   message per race, ``{"race", "meta", "stats"}``, sequence = race index.
 * ``/jaxrace/car_steps`` (protobuf ``jaxrace.v1.CarSteps``): one message per
-  race and block of steps, every record field of all car slots, about
-  ``MESSAGE_BYTES`` raw; log time = simulation time of the block's first step,
-  sequence = race index.
+  race and block of steps, every record field of the race's car slots (up to
+  its last slot that is ever active or holds anything but the fills; the
+  shard's later slots read back as the fills), at most about
+  ``MESSAGE_BYTES`` raw; log time = simulation time of the block's first
+  step, sequence = race index.
 
 Why one channel for all car fields rather than one per field group: every
 consumer (feature computation, replay) needs all fields of a race at once, so
@@ -182,20 +184,47 @@ def _prepare_records(records) -> dict[str, np.ndarray]:
     return out
 
 
-def _race_stats(rec: dict[str, np.ndarray]) -> list[dict[str, int]]:
-    active = rec["active"] != 0  # (R, T, C)
-    car_active = active.any(axis=1)  # (R, C)
-    laps = rec["laps"].astype(np.int64)
-    completed = np.clip(laps.max(axis=1) - laps[:, 0], 0, None) * car_active
-    stats = {
-        "active_cars": car_active.sum(axis=1),
-        "active_samples": active.sum(axis=(1, 2)),
-        "laps": completed.sum(axis=1),
-        "contact_samples": ((rec["contact"] >= 0) & active).sum(axis=(1, 2)),
-        "wall_samples": ((rec["wall"] != 0) & active).sum(axis=(1, 2)),
+def _race_stats(race: dict[str, np.ndarray]) -> dict[str, int]:
+    """Counts of one race's records ((T, c, ...) per field)."""
+    active = race["active"] != 0  # (T, c)
+    car_active = active.any(axis=0)  # (c,)
+    laps = race["laps"].astype(np.int64)
+    completed = np.clip(laps.max(axis=0) - laps[0], 0, None) * car_active
+    return {
+        "active_cars": int(car_active.sum()),
+        "active_samples": int(np.count_nonzero(active)),
+        "laps": int(completed.sum()),
+        "contact_samples": int(np.count_nonzero((race["contact"] >= 0) & active)),
+        "wall_samples": int(np.count_nonzero((race["wall"] != 0) & active)),
     }
-    num_races = active.shape[0]
-    return [{k: int(v[i]) for k, v in stats.items()} for i in range(num_races)]
+
+
+def _stored_cars(rec: dict[str, np.ndarray]) -> np.ndarray:
+    """Per race, the car slots its messages hold: 1 + its last slot that is ever
+    active or holds a value other than its field's fill (at least 1).
+
+    The later slots are not written and read back as the fills, so nothing is
+    lost. In a generated shard they are the slots beyond each race's field,
+    about half of a shard's (R, T, C) records, which compressed at a third of
+    the speed of the data (a shard of the 60 h run: CRCs and zstd 1.02-1.13 s
+    over all slots, 0.35-0.39 s over the races' own). Checking that they hold
+    only fills costs 0.08 s there: one count of nonzero bytes per field and race.
+    """
+    active = rec["active"].any(axis=1)  # (R, C)
+    num_cars = active.shape[1]
+    cars = np.where(active.any(axis=1), num_cars - np.argmax(active[:, ::-1], axis=1), 1)
+    # Each field as bytes that are all zero exactly where it holds its fill
+    # (bitwise: a float -0.0 is not the fill 0 and is kept).
+    nonfill = [a.view(np.uint8).reshape(a.shape[:3] + (-1,)) if spec.fill == 0 else a != spec.fill
+               for a, spec in ((rec[n], F.CAR_FIELDS[n]) for n in F.CAR_FIELDS)]
+
+    def holds(k, lo, hi):
+        return any(np.count_nonzero(v[k, :, lo:hi]) for v in nonfill)
+
+    for k in np.flatnonzero(cars < num_cars):
+        if holds(k, cars[k], num_cars):
+            cars[k] = next(j + 1 for j in range(num_cars - 1, cars[k] - 1, -1) if holds(k, j, j + 1))
+    return cars
 
 
 def _steps_per_message(num_steps: int, num_cars: int) -> int:
@@ -273,7 +302,10 @@ def write_shard(path, records: dict, race_meta: Sequence[dict], shared_meta: dic
       path: final file name, usually :func:`shard_path`.
       records: every :data:`~jaxrace.data.format.CAR_FIELDS` name -> array
         (R, T, C, *shape); cast to the field's dtype (integers are range
-        checked, float16 fields overflow checked).
+        checked, float16 fields overflow checked). Each race's messages hold
+        its slots up to the last one that is ever active or holds a value
+        other than its field's fill (:func:`_stored_cars`); the later slots
+        read back as the fills.
       race_meta: R JSON-able dicts (track name, seeds, active cars, vehicle
         and driver parameters as lists, summary metrics). NumPy values become
         JSON numbers and lists, non-finite floats null. ``summary()`` reads
@@ -286,15 +318,58 @@ def write_shard(path, records: dict, race_meta: Sequence[dict], shared_meta: dic
     Returns:
       ShardInfo(path, races, samples = active car-steps, bytes, sha256).
     """
-    path = pathlib.Path(path)
     rec = _prepare_records(records)
-    num_races, num_steps, num_cars = rec["x"].shape[:3]
+    cars = _stored_cars(rec)
+    races = [{n: a[k, :, :cars[k]] for n, a in rec.items()} for k in range(len(cars))]
+    return write_races(path, races, race_meta, shared_meta, num_cars=rec["x"].shape[2], dt=dt)
+
+
+def _check_races(races, num_cars: int) -> int:
+    """The step count of ``races`` (:func:`write_races`), after checking their fields, dtypes and shapes."""
+    if not races:
+        raise JaxraceError("a shard needs at least one race")
+    num_steps = None
+    for k, race in enumerate(races):
+        if not isinstance(race, dict) or set(race) != set(F.CAR_FIELDS):
+            got = sorted(race) if isinstance(race, dict) else type(race).__name__
+            raise JaxraceError(f"race {k}: records must be a dict of every field of format "
+                               f"{F.FORMAT_VERSION}, got {got}")
+        c = race["x"].shape[1] if np.ndim(race["x"]) >= 2 else 0
+        for name, spec in F.CAR_FIELDS.items():
+            a = race[name]
+            if not isinstance(a, np.ndarray) or a.dtype != spec.np_dtype or a.ndim != 2 + len(spec.shape) \
+                    or a.shape[1:] != (c,) + spec.shape:
+                what = f"{a.dtype.str}{a.shape}" if isinstance(a, np.ndarray) else type(a).__name__
+                raise JaxraceError(f"race {k}: field {name!r} is {what}, expected {spec.dtype} (steps, "
+                                   f"{c}){'+' + str(spec.shape) if spec.shape else ''}")
+        num_steps = race["x"].shape[0] if num_steps is None else num_steps
+        if race["x"].shape[0] != num_steps or not 1 <= c <= num_cars or num_steps < 1:
+            raise JaxraceError(f"race {k}: {race['x'].shape[0]} steps of {c} cars, the shard has "
+                               f"{num_steps} steps of 1 to {num_cars} cars")
+    return num_steps
+
+
+def write_races(path, races: Sequence[dict[str, np.ndarray]], race_meta: Sequence[dict], shared_meta: dict, *,
+                num_cars: int, dt: float = 1.0 / F.SAMPLE_RATE_HZ) -> ShardInfo:
+    """Writes one shard of races given race by race, as :func:`write_shard` stores them.
+
+    ``races``: per race, every field name -> array (T, c, *shape) of the
+    field's storage dtype (any strides: views into a larger array are fine),
+    its car slots 0 to c - 1 of the shard's ``num_cars`` (1 <= c); the
+    slots from c up read back as the fills. No cast and no range check: for
+    callers that produce the storage dtypes themselves (the generator, from
+    its packed worlds). Other arguments and the result as :func:`write_shard`.
+    """
+    path = pathlib.Path(path)
+    races = list(races)
+    num_steps = _check_races(races, num_cars)
+    num_races = len(races)
     race_meta = list(race_meta)
     if len(race_meta) != num_races:
         raise JaxraceError(f"{len(race_meta)} race metadata dicts for {num_races} races")
     if not isinstance(shared_meta, dict):
         raise JaxraceError(f"shared_meta must be a dict, got {type(shared_meta).__name__}")
-    stats = _race_stats(rec)
+    stats = [_race_stats(race) for race in races]
     race_json = []
     for k, meta in enumerate(race_meta):
         if not isinstance(meta, dict):
@@ -337,10 +412,11 @@ def write_shard(path, records: dict, race_meta: Sequence[dict], shared_meta: dic
             w.add_message(ch_shared, log_time=0, data=shared_bytes, publish_time=0, sequence=0)
             for k, data in enumerate(race_json):
                 w.add_message(ch_races, log_time=0, data=data, publish_time=0, sequence=k)
-            for k in range(num_races):
+            for k, race in enumerate(races):
                 for t0 in range(0, num_steps, block):
                     t1 = min(t0 + block, num_steps)
-                    data = F.encode_car_steps(k, t0, dt, {n: a[k, t0:t1] for n, a in rec.items()})
+                    data = F.encode_car_steps(k, t0, dt, {n: np.ascontiguousarray(a[t0:t1])
+                                                          for n, a in race.items()})
                     t_ns = int(round(t0 * dt * 1e9))
                     w.add_message(ch_cars, log_time=t_ns, data=data, publish_time=t_ns, sequence=k)
             w.finish()
@@ -452,6 +528,10 @@ class _Opened(NamedTuple):
     num_cars: int
 
 
+def _versions() -> str:
+    return " and ".join(str(v) for v in F.READABLE_VERSIONS)
+
+
 def _open(path, data) -> _Opened:
     """``data``: the shard's bytes or an open file (read by seeking)."""
     stream = io.BytesIO(data) if isinstance(data, (bytes, bytearray, memoryview)) else data
@@ -464,9 +544,9 @@ def _open(path, data) -> _Opened:
     if header is None or summary is None:
         raise JaxraceError(f"{path}: an MCAP file but not a jaxrace shard (no '{METADATA_NAME}' metadata)")
     version = header.get("format_version")
-    if version != str(F.FORMAT_VERSION):
+    if version not in {str(v) for v in F.READABLE_VERSIONS}:
         raise JaxraceError(f"{path}: jaxrace shard of format version {version}, this jaxrace "
-                           f"{jaxrace.__version__} reads version {F.FORMAT_VERSION}")
+                           f"{jaxrace.__version__} reads versions {_versions()}")
     topics = {c.topic: c for c in summary.channels.values()}
     for topic in (TOPIC_SHARED, TOPIC_RACES, TOPIC_CARS):
         if topic not in topics:
@@ -527,16 +607,17 @@ def _decode_records(path, data: bytes) -> dict[str, np.ndarray]:
         covered = np.zeros(R, np.int64)
         for _, _, message in op.reader.iter_messages(topics=[TOPIC_CARS], log_time_order=False):
             head, arrays = F.decode_car_steps(message.data)
-            k, t0, n = head["race"], head["step_start"], head["num_steps"]
-            if set(arrays) != set(F.CAR_FIELDS) or not (k < R and t0 + n <= T and head["num_cars"] == C):
-                raise JaxraceError(f"{path}: CarSteps message (race {k}, steps {t0}+{n}) does not fit the "
-                                   f"shard ({R} races, {T} steps, {C} cars, fields {sorted(arrays)})")
+            k, t0, n, c = head["race"], head["step_start"], head["num_steps"], head["num_cars"]
+            if set(arrays) != set(F.CAR_FIELDS) or not (k < R and t0 + n <= T and c <= C):
+                raise JaxraceError(f"{path}: CarSteps message (race {k}, steps {t0}+{n}, {c} cars) does not "
+                                   f"fit the shard ({R} races, {T} steps, {C} cars, fields {sorted(arrays)})")
             for name, a in arrays.items():
                 spec = F.CAR_FIELDS[name]
-                if a.dtype != spec.np_dtype or a.shape != (n, C) + spec.shape:
+                if a.dtype != spec.np_dtype or a.shape != (n, c) + spec.shape:
                     raise JaxraceError(f"{path}: field {name!r} stored as {a.dtype.str}{a.shape}, format "
-                                       f"{F.FORMAT_VERSION} has {spec.dtype}{(n, C) + spec.shape}")
-                out[name][k, t0:t0 + n] = a
+                                       f"{F.FORMAT_VERSION} has {spec.dtype}{(n, c) + spec.shape}")
+                out[name][k, t0:t0 + n, :c] = a
+                out[name][k, t0:t0 + n, c:] = spec.fill  # slots without a car
             covered[k] += n
         if not np.all(covered == T):
             bad = int(np.flatnonzero(covered != T)[0])
@@ -678,9 +759,9 @@ def load_manifest(folder) -> dict:
     if not isinstance(manifest, dict) or manifest.get("format") != DATASET_FORMAT:
         raise JaxraceError(f"{path}: not a jaxrace dataset manifest")
     version = manifest.get("format_version")
-    if version != F.FORMAT_VERSION:
+    if version not in F.READABLE_VERSIONS:
         raise JaxraceError(f"{path}: dataset format version {version}, this jaxrace "
-                           f"{jaxrace.__version__} reads version {F.FORMAT_VERSION}")
+                           f"{jaxrace.__version__} reads versions {_versions()}")
     try:
         for s in manifest["shards"]:
             s["file"], s["races"], s["samples"], s["bytes"], s["sha256"]  # noqa: B018
