@@ -13,9 +13,12 @@ import time
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from jaxrace.cli import main
 from jaxrace.data import Dataset
+from jaxrace.data.format import decode_car_steps
+from jaxrace.data.store import TOPIC_CARS, write_shard
 from jaxrace.data.generate import GenerateConfig, generate
 
 # Two small shards: 6 races x 150 steps each.
@@ -65,6 +68,21 @@ def test_dataset_holds_what_the_manifest_says(reference):
     assert samples == manifest["totals"]["samples"]
     assert abs(manifest["totals"]["car_hours"] - samples / 360000) < 1e-9
     assert samples >= SMALL.hours * 360000  # at least the hours asked for
+
+
+def test_shards_store_each_races_own_cars_as_write_shard_does(reference, tmp_path):
+    # The generator writes each race from its cars' world slots; the general
+    # writer, given the decoded (R, T, C) records, makes the same bytes.
+    out, manifest = reference
+    ds = Dataset(out)
+    for i, entry in enumerate(manifest["shards"]):
+        shard = ds.shard(i)
+        with open(ds.shard_file(i), "rb") as fh:
+            cars = [decode_car_steps(m.data)[0]["num_cars"] for _, _, m in make_reader(fh).iter_messages(
+                topics=[TOPIC_CARS], log_time_order=False)]
+        assert cars == [m["cars"] for m in shard.race_meta]
+        again = write_shard(tmp_path / f"{i}.mcap", shard.records, shard.race_meta, shard.shared)
+        assert again.sha256 == entry["sha256"] and again.samples == entry["samples"]
 
 
 @pytest.mark.parametrize("hours, kwargs", [

@@ -157,27 +157,47 @@ def test_pack_then_unpack_gives_every_race_its_cars_back():
     np.testing.assert_array_equal(back, want.astype(back.dtype))
 
 
-def test_records_unpacked_on_the_device_match_the_host_unpack_in_the_files_dtypes():
+def test_race_records_are_each_races_world_slots():
     rng = np.random.default_rng(2)
     sizes = np.array([3, 1, 4, 2, 4, 1])
     packing = Packing(sizes, 4)
     w, t, c = packing.num_worlds + 1, 6, 4  # one padding world, as _mesh_put may add
     worlds = {"x": rng.normal(size=(w, t, c)).astype(np.float32) * 300.0,  # (W, T, C, ...) per field
-              "vy": rng.normal(size=(w, t, c)).astype(np.float32),
+              "vy": rng.normal(size=(w, t, c)).astype(np.float16),
               "fwd_steer": rng.normal(size=(w, t, c, 4)).astype(np.float32),
               "contact": rng.integers(-1, 4, size=(w, t, c)).astype(np.int8)}
-    assert "fwd_steer" in generate_mod.CAR_MAJOR_FIELDS and "x" not in generate_mod.CAR_MAJOR_FIELDS
 
-    def chunk_layout(worlds):  # as make_chunk_fn stacks them
-        return {k: jnp.asarray(np.moveaxis(v, (0, 1, 2), (2, 0, 1)) if k in generate_mod.CAR_MAJOR_FIELDS
-                               else np.moveaxis(v, 1, 0)) for k, v in worlds.items()}  # (T, C, W, ...) / (T, W, C, ...)
+    def chunk_layout(worlds):  # make_chunk_fn's records: world-major device arrays
+        return {k: jnp.asarray(v) for k, v in worlds.items()}
 
-    out = generate_mod._to_host(chunk_layout(worlds), packing)
+    fine = {"vy": jnp.zeros(w, bool).at[w - 1].set(True)}  # an overflow in the padding world is not read
+    races = generate_mod.race_records(chunk_layout(worlds), fine, packing, sizes)
+    assert len(races) == len(sizes)
     for name, x in worlds.items():
-        want = packing.unpack(x[:packing.num_worlds], car_axis=2, fill=-1 if name == "contact" else 0)
-        want = want.astype(CAR_FIELDS[name].np_dtype)  # NumPy's float16 rounding
-        assert out[name].dtype == CAR_FIELDS[name].np_dtype and out[name].flags.c_contiguous
-        np.testing.assert_array_equal(out[name].view(np.uint8), np.ascontiguousarray(want).view(np.uint8))
-    worlds["vy"][1, 2, 0] = 7e4  # beyond float16
+        want = packing.unpack(x[:packing.num_worlds], car_axis=2)  # (R, T, C, ...)
+        for r, n in enumerate(sizes):
+            got = races[r][name]
+            assert got.dtype == x.dtype and got.shape == (t, n) + x.shape[3:]
+            np.testing.assert_array_equal(got, want[r, :, :n], err_msg=f"{name}, race {r}")
+    world = int(packing.world[2, 0])
     with pytest.raises(JaxraceError, match=r"record fields \['vy'\]: values beyond the range of float16"):
-        generate_mod._to_host(chunk_layout(worlds), packing)
+        generate_mod.race_records(chunk_layout(worlds), {"vy": jnp.zeros(w, bool).at[world].set(True)},
+                                  packing, sizes)
+
+
+def test_storage_dtypes_round_as_numpy_and_flag_only_a_real_cars_overflow():
+    x = np.array([1.0 / 3.0, 7e4, np.inf, 7e4, -65519.0, 65520.0], np.float32)
+    real = jnp.array([True, False, True, False, True, False])
+    out = {k: jnp.asarray(x) for k in generate_mod.FLOAT16_FIELDS}
+    out["x"] = jnp.asarray(x)  # a float32 field passes through
+    got, overflow = jax.jit(generate_mod._storage_dtypes)(out, real)
+    assert set(generate_mod.FLOAT16_FIELDS) == {k for k, f in CAR_FIELDS.items() if f.dtype == "<f2"}
+    with np.errstate(over="ignore"):
+        want = x.astype(np.float16)
+    for k in generate_mod.FLOAT16_FIELDS:
+        assert got[k].dtype == jnp.float16
+        np.testing.assert_array_equal(np.asarray(got[k]).view(np.uint16), want.view(np.uint16))
+        assert not bool(overflow[k])  # the 7e4 and 65520 (-> inf) are in slots without a car; inf was inf
+    assert got["x"].dtype == jnp.float32
+    _, overflow = jax.jit(generate_mod._storage_dtypes)(out, real.at[5].set(True))
+    assert all(bool(v) for v in overflow.values())

@@ -52,6 +52,7 @@ the manifest listing them all.
 
 from __future__ import annotations
 
+import bisect
 import concurrent.futures
 import dataclasses
 import math
@@ -343,6 +344,26 @@ def lane_forward_commands(track, vehicle=None, config: ForwardConfig = ForwardCo
 CAR_MAJOR_FIELDS = frozenset({"steer_cmd", "accel_cmd", "fwd_steer", "fwd_accel", "tactic"})
 
 
+FLOAT16_FIELDS = tuple(k for k, f in CAR_FIELDS.items() if f.np_dtype == np.float16)
+
+
+def _storage_dtypes(out, real):
+    """One world's step records in the files' dtypes: float16 fields rounded as NumPy rounds them.
+
+    ``real`` (C,): the slots that hold a car of some race. Returns (records,
+    {float16 field: bool}: a real car's finite value overflowed float16).
+    Cast here, in the chunk, the records leave the device in the files'
+    layout of dtypes and the writer copies each race's slots straight from
+    the packed worlds (:func:`race_records`).
+    """
+    out, overflow = dict(out), {}
+    for k in FLOAT16_FIELDS:
+        x16 = out[k].astype(jnp.float16)
+        overflow[k] = jnp.any(jnp.isfinite(out[k]) & ~jnp.isfinite(x16) & real)
+        out[k] = x16
+    return out, overflow
+
+
 def _car_major(x):
     """(W, C, ...) -> (C, W, ...): the layout in which the drivers compute a field."""
     return jnp.swapaxes(x, 0, 1)
@@ -352,8 +373,9 @@ def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceC
     """The jitted function that simulates one shard and returns its records.
 
     ``chunk(world params, world states, world keys) -> (records, swaps (W, C),
-    personalities)``: records stacked over the T steps, (T, W, C, ...) per
-    field, (T, C, W, ...) for :data:`CAR_MAJOR_FIELDS`. With several
+    personalities, overflow)``: records of the T steps in the files'
+    dtypes, (W, T, C, ...) per field; overflow {float16 field: (W,) bool}, where a
+    car's finite value overflowed float16 (:func:`_storage_dtypes`). With several
     ``devices`` (default: the local devices) the worlds are split between
     them, W a multiple of their count (:func:`_mesh_put`).
     """
@@ -375,12 +397,13 @@ def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceC
             "contact_speed": race.contact.rel_speed, "wall": race.wall_contact.astype(jnp.uint8),
             "tactic": ds.tactic.astype(jnp.int8), "active": race.active.astype(jnp.uint8),
         }
+        out, overflow = _storage_dtypes(out, params.group >= 0)
         new, _ = race_step(params, race, controls, race_config)
         # Position swaps, counted for the car that moved ahead (i), within its own race.
         swaps = jnp.sum((race.s[:, None] < race.s[None, :]) & (new.s[:, None] > new.s[None, :])
                         & race.active[:, None] & race.active[None, :]
                         & (params.group[:, None] == params.group[None, :]), axis=1)
-        return new, ds, out, swaps
+        return new, ds, out, swaps, overflow
 
     def chunk(params, states, keys):
         axes = params_axes(params)
@@ -389,79 +412,62 @@ def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceC
         batched_step = jax.vmap(step, in_axes=(axes, 0, 0, 0, None))
 
         def body(carry, i):
-            races, ds = carry
-            races, ds, out, swaps = batched_step(params, races, ds, keys, i)
+            races, ds, overflow = carry
+            races, ds, out, swaps, over = batched_step(params, races, ds, keys, i)
             out = {k: _car_major(v) if k in CAR_MAJOR_FIELDS else v for k, v in out.items()}
-            return (races, ds), (out, swaps)
+            overflow = {k: overflow[k] | over[k] for k in overflow}
+            return (races, ds, overflow), (out, swaps)
 
-        (_, ds), (rec, swaps) = jax.lax.scan(body, (states, dstates), jnp.arange(config.episode_steps))
-        return rec, jnp.sum(swaps, axis=0), ds.personality
+        no_overflow = {k: jnp.zeros(keys.shape[:1], bool) for k in FLOAT16_FIELDS}
+        (_, ds, overflow), (rec, swaps) = jax.lax.scan(body, (states, dstates, no_overflow),
+                                                       jnp.arange(config.episode_steps))
+        # World-major, (W, T, C, ...): a race's records are then rows of
+        # consecutive slots, which the writer copies at memory speed.
+        rec = {k: jnp.moveaxis(v, 2, 0) if k in CAR_MAJOR_FIELDS else jnp.swapaxes(v, 0, 1)
+               for k, v in rec.items()}
+        return rec, jnp.sum(swaps, axis=0), ds.personality, overflow
 
     # Worlds never interact: each device runs the chunk on its block of
     # worlds (jaxrace.race.devices), with no traffic between devices.
-    world_axes = ({k: 2 if k in CAR_MAJOR_FIELDS else 1 for k in CAR_FIELDS}, 0, 0)
+    world_axes = ({k: 0 for k in CAR_FIELDS}, 0, 0, 0)
     in_axes = (RaceParams(track=None, vehicle=0, mu_scale=0, group=0), 0, 0)
     return jax.jit(over_devices(chunk, in_axes, world_axes, devices))
 
 
-# What a slot beyond a race's field holds in the files (its car is absent: no contact partner).
-_FILL = {"contact": -1}
+def _world_blocks(x, axis: int) -> tuple[list[int], list[np.ndarray]]:
+    """A chunk output's blocks along its world ``axis``, one per device: (first worlds, NumPy arrays).
 
-
-@jax.jit
-def _unpack_records(rec, world, slot):
-    """The chunk's world records -> per-race records in the files' layout and dtypes, on the device.
-
-    ``rec``: :func:`make_chunk_fn`'s records ((T, W, C, ...), or (T, C, W,
-    ...) for :data:`CAR_MAJOR_FIELDS`; W may include padding worlds);
-    ``world``, ``slot`` (R, C): where each race's car slots are
-    (:class:`Packing`, world -1 beyond the race's field). Returns ((R, T, C,
-    ...) arrays, each float16 field in float16, the rounding the same as
-    NumPy's; {field: bool} where a finite value overflowed float16). Done
-    here, not with NumPy on the host: the strided (C, T) transposes and the
-    float16 casts took about 1.6 s of the 3.8 s write of a 512-race shard.
+    On a CPU the arrays are the device buffers themselves (no copy).
     """
-    present = world >= 0
-    world = jnp.maximum(world, 0)
-    out, overflow = {}, {}
-    for name, x in rec.items():
-        t = x.shape[0]
-        if name in CAR_MAJOR_FIELDS:
-            index = slot * x.shape[2] + world
-        else:
-            index = world * x.shape[2] + slot
-        y = x.reshape((t, x.shape[1] * x.shape[2]) + x.shape[3:])[:, index]  # (T, R, C, ...)
-        y = jnp.swapaxes(y, 0, 1)
-        mask = jnp.expand_dims(present, (1,) + tuple(range(3, y.ndim)))  # (R, 1, C, 1...)
-        y = jnp.where(mask, y, jnp.asarray(_FILL.get(name, 0), y.dtype))
-        dtype = CAR_FIELDS[name].np_dtype
-        if dtype == np.float16 and y.dtype != jnp.float16:
-            y16 = y.astype(jnp.float16)
-            overflow[name] = jnp.any(jnp.isfinite(y) & ~jnp.isfinite(y16))
-            y = y16
-        out[name] = y
-    return out, overflow
+    shards = sorted(x.addressable_shards, key=lambda sh: sh.index[axis].start or 0)
+    return [sh.index[axis].start or 0 for sh in shards], [np.asarray(sh.data) for sh in shards]
 
 
-def _to_host(rec, packing: Packing, unpack=_unpack_records):
-    """Per-race host records of a chunk (``unpack``: :func:`_unpack_records` or its compiled form);
-    float16 overflow is an error."""
-    out, overflow = unpack(rec, *_race_slots(packing))
-    bad = sorted(name for name, flag in jax.device_get(overflow).items() if flag)  # one transfer
+def race_records(rec, overflow, packing: Packing, sizes) -> list[dict[str, np.ndarray]]:
+    """Per race, field -> (T, n, ...) view of the chunk's records in its cars' world slots.
+
+    ``rec``, ``overflow``: :func:`make_chunk_fn`'s records and float16
+    overflow flags (world axes possibly split over devices and padded);
+    ``sizes`` (R,): the races' field sizes. A race's cars sit in consecutive
+    slots of one world (:class:`Packing`), so each view is a strided slice,
+    which :func:`jaxrace.data.store.write_races` copies as it encodes. A real
+    car's float16 overflow is an error naming the fields.
+    """
+    w = packing.num_worlds
+    bad = sorted(k for k, flag in jax.device_get(overflow).items() if np.asarray(flag)[:w].any())
     if bad:
         raise JaxraceError(f"record fields {bad}: values beyond the range of float16 "
                            f"(max {np.finfo(np.float16).max})")
-    return {name: np.asarray(x) for name, x in out.items()}
-
-
-def _race_slots(packing: Packing):
-    return jnp.asarray(packing.world, jnp.int32), jnp.asarray(packing.slot, jnp.int32)
-
-
-def _compile_unpack(rec_info, num_races: int, max_cars: int):
-    """:func:`_unpack_records` compiled ahead of time for a chunk's record shapes (``rec_info``)."""
-    slots = jax.ShapeDtypeStruct((num_races, max_cars), jnp.int32)  # (_race_slots)
-    return _unpack_records.lower(rec_info, slots, slots).compile()
+    blocks = {k: _world_blocks(x, 0) for k, x in rec.items()}
+    races = []
+    for r, n in enumerate(np.asarray(sizes)):
+        world, j = int(packing.world[r, 0]), int(packing.slot[r, 0])
+        race = {}
+        for k, (starts, parts) in blocks.items():
+            b = bisect.bisect_right(starts, world) - 1
+            race[k] = parts[b][world - starts[b], :, j:j + n]
+        races.append(race)
+    return races
 
 
 def _shared_meta(track):
@@ -572,45 +578,40 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     target = config.hours * SAMPLES_PER_CAR_HOUR
     pending = []
 
-    def write(k, rec, metas):
-        return store.write_shard(store.shard_path(out, k), rec, metas, _shared_meta(track))
+    def write(k, races, metas):
+        return store.write_races(store.shard_path(out, k), races, metas, _shared_meta(track),
+                                 num_cars=config.max_cars)
 
     def shard(k):
         return _shard_races(config, track, jr.fold_in(base_key, k), arrays)
 
     # The chunk is traced for a shard's shapes (one core of Python), then the
-    # first shard's races and the record unpacking are made in the writer's
-    # thread while it compiles (XLA's compile lets go of the interpreter; traced
-    # beside it, each of the two took twice as long).
-    run = unpack = first = None
+    # first shard's races are made in the writer's thread while it compiles
+    # (XLA's compile lets go of the interpreter; traced beside it, each of the
+    # two took twice as long).
+    run = first = None
     if todo:
         chunk = make_chunk_fn(config, track)
         params_a, states_a, keys_a = _shard_shapes(config, track, arrays)
         lowered = chunk.lower(params_a.replace(track=track), states_a, keys_a)
-        rec_info = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), lowered.out_info[0])
         first = pool.submit(shard, todo[0])
-        unpack = pool.submit(_compile_unpack, rec_info, config.races_per_shard, config.max_cars)
         run = lowered.compile()
-        unpack = unpack.result()
 
     for j, k in enumerate(todo):
         world_params, states, n, keys, params, packing = first.result() if j == 0 else shard(k)
         w = packing.num_worlds
         params_s, states_s, keys_s = _mesh_put((world_params.replace(track=None), states, keys), w)
-        rec, swaps, pers = run(params_s.replace(track=track), states_s, keys_s)
-        if len(jax.local_devices()) > 1:
-            # Unpacked on one device: the races' gathers cross the blocks of
-            # worlds (0.9 s a shard split over two devices, 0.2 s on one after a
-            # 0.05 s copy).
-            rec = jax.device_put(rec, jax.local_devices()[0])
-        rec = _to_host(rec, packing, unpack)  # (padding worlds unread)
-        swaps, pers = jax.tree_util.tree_map(lambda x: x[:w], (swaps, pers))
+        rec, swaps, pers, overflow = run(params_s.replace(track=track), states_s, keys_s)
+        # The writer copies each race's cars from the world records as it
+        # encodes them (padding worlds unread), in its thread while the next
+        # chunk computes.
+        races = race_records(rec, overflow, packing, n)
+        swaps, pers = jax.tree_util.tree_map(lambda x: np.asarray(x)[:w], (swaps, pers))
         swaps = packing.unpack(swaps).sum(axis=1)
         pers = jax.tree_util.tree_map(packing.unpack, pers)
         metas = _race_meta(config, k, n, swaps, pers, params)
-        # Compression and the file write run in a thread while the next chunk computes.
-        pending.append(pool.submit(write, k, rec, metas))
-        samples_done += int(rec["active"].sum(dtype=np.int64))
+        pending.append(pool.submit(write, k, races, metas))
+        samples_done += sum(int(np.count_nonzero(race["active"])) for race in races)
         if progress:
             el = time.perf_counter() - t0
             rate = samples_done / max(el, 1e-9)
