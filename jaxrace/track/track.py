@@ -117,34 +117,40 @@ def _closed(points: np.ndarray) -> np.ndarray:
 
 
 def segments_intersect(xy: np.ndarray) -> tuple[int, int] | None:
-    """First pair (i, j) of non-adjacent segments of a closed polyline that cross, else None."""
+    """First pair (i, j), i < j, of non-adjacent segments of a closed polyline that cross, else None.
+
+    Sort and sweep: with the segments sorted by the low end of their x
+    range, those whose x ranges overlap segment a's are the ones after it
+    that start before its x range ends (one ``searchsorted``), so only those
+    pairs get the y-range and orientation tests (about 3 candidates per
+    segment on a race track, where the boxed all-pairs test took 0.4 s for
+    the built-in oval's 2,462 points).
+    """
     p = np.asarray(xy, np.float64)
     q = np.roll(p, -1, axis=0)
     n = len(p)
-    # Coarse boxes first, so the O(N^2) test is cheap in practice.
     lo = np.minimum(p, q)
     hi = np.maximum(p, q)
-    chunk = 512
-    for start in range(0, n, chunk):
-        i = np.arange(start, min(n, start + chunk))[:, None]
-        j = np.arange(n)[None, :]
-        gap = np.abs(i - j)
-        near = (gap <= 1) | (gap >= n - 1)
-        box = np.all((lo[i] <= hi[j]) & (lo[j] <= hi[i]), axis=-1) & ~near & (j > i)
-        ii, jj = np.nonzero(box)
-        if ii.size == 0:
-            continue
-        a, b = p[i[ii, 0]], q[i[ii, 0]]
-        c, d = p[jj], q[jj]
+    order = np.argsort(lo[:, 0], kind="stable")
+    ends = np.searchsorted(lo[order, 0], hi[order, 0], side="right")
+    counts = np.maximum(ends - np.arange(n) - 1, 0)
+    first = np.repeat(np.arange(n), counts)
+    second = first + 1 + np.arange(first.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    a, b = order[first], order[second]
+    i, j = np.minimum(a, b), np.maximum(a, b)
+    gap = j - i
+    keep = (gap > 1) & (gap < n - 1) & (lo[i, 1] <= hi[j, 1]) & (lo[j, 1] <= hi[i, 1])
+    i, j = i[keep], j[keep]
 
-        def orient(u, v, w):
-            return np.sign((v[:, 0] - u[:, 0]) * (w[:, 1] - u[:, 1]) - (v[:, 1] - u[:, 1]) * (w[:, 0] - u[:, 0]))
+    def orient(u, v, w):
+        return np.sign((v[:, 0] - u[:, 0]) * (w[:, 1] - u[:, 1]) - (v[:, 1] - u[:, 1]) * (w[:, 0] - u[:, 0]))
 
-        cross = (orient(a, b, c) * orient(a, b, d) < 0) & (orient(c, d, a) * orient(c, d, b) < 0)
-        if np.any(cross):
-            k = int(np.argmax(cross))
-            return int(i[ii[k], 0]), int(jj[k])
-    return None
+    cross = (orient(p[i], q[i], p[j]) * orient(p[i], q[i], q[j]) < 0) & \
+        (orient(p[j], q[j], p[i]) * orient(p[j], q[j], q[i]) < 0)
+    if not np.any(cross):
+        return None
+    k = np.lexsort((j[cross], i[cross]))[0]
+    return int(i[cross][k]), int(j[cross][k])
 
 
 def validate_outline(source: str, xy, w_left, w_right, bank=None) -> tuple[np.ndarray, ...]:
