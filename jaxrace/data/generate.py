@@ -21,8 +21,10 @@ a shard are packed into worlds of ``max_cars`` slots (first-fit decreasing
 by field size: about 5.7 cars fill 11 slots per race on average, the packed
 worlds are more than 99 % full) and simulated together; cars of different
 races in one world do not interact (:attr:`jaxrace.race.state.RaceParams.group`).
-Each race is unpacked into its own ``max_cars`` slots before it is written,
-so the files hold one race per race index with its cars in slots 0..n-1.
+The writer copies each race's cars from their world slots
+(:func:`race_records`), so the files hold one race per race index with its
+cars in slots 0..n-1 of ``max_cars`` (the later slots are not stored and
+read back as the fills: format version 2).
 
 Per car and step the shard keeps the state the expert acted on (pose,
 velocities, yaw rate, steering, Frenet s/ey/epsi, laps, the last contact
