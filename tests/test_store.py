@@ -513,6 +513,31 @@ def test_a_slot_holding_anything_but_its_fill_is_stored(tmp_path, name, value):
     assert got["x"][1, 7, 3].tobytes() == rec["x"][1, 7, 3].tobytes()  # -0.0 keeps its sign bit
 
 
+def test_write_races_stores_what_write_shard_stores_and_checks_its_input(tmp_path):
+    sizes = [3, 1, 2]
+    rec = _fielded_records(sizes, num_cars=4)
+    races = [{n: a[k, :, :sizes[k]] for n, a in rec.items()} for k in range(3)]  # strided views
+    info = S.write_races(tmp_path / "r.mcap", races, make_meta(3), make_shared(), num_cars=4)
+    want = S.write_shard(tmp_path / "s.mcap", rec, make_meta(3), make_shared())
+    assert info.sha256 == want.sha256 and info.samples == want.samples
+    assert_records_equal(S.read_shard(tmp_path / "r.mcap").records, rec)
+
+    def bad(races, match, num_cars=4):
+        with pytest.raises(JaxraceError, match=match):
+            S.write_races(tmp_path / "bad.mcap", races, make_meta(len(races)), {}, num_cars=num_cars)
+        assert not (tmp_path / "bad.mcap").exists()
+
+    bad([], "at least one race")
+    bad([{k: v for k, v in races[0].items() if k != "ey"}], "race 0: records must be a dict of every field")
+    bad([races[0], dict(races[1], vy=races[1]["vy"].astype(np.float32))],
+        r"race 1: field 'vy' is <f4\(30, 1\), expected <f2 \(steps, 1\)")
+    bad([dict(races[0], fwd_steer=races[0]["fwd_steer"][..., :2])], r"race 0: field 'fwd_steer' .*\+\(4,\)")
+    bad([races[0], {n: a[:20] for n, a in races[1].items()}], "race 1: 20 steps of 1 cars, the shard has 30 steps")
+    bad([races[0]], "race 0: 30 steps of 3 cars, the shard has 30 steps of 1 to 2 cars", num_cars=2)
+    with pytest.raises(JaxraceError, match="2 race metadata dicts for 3 races"):
+        S.write_races(tmp_path / "bad.mcap", races, make_meta(2), {}, num_cars=4)
+
+
 def test_message_with_more_cars_than_the_shard_is_an_error(tmp_path, monkeypatch):
     rec = _fielded_records([5])
     real = F.encode_car_steps
