@@ -120,8 +120,13 @@ def test_params_round_trip_and_mismatch(tmp_path):
     assert q["inner"]["b"].dtype == jnp.int32
     with pytest.raises(JaxraceError, match="no such checkpoint folder"):
         T.load_params(str(tmp_path / "missing"), p)
-    with pytest.raises(JaxraceError, match="does not match"):
+    with pytest.raises(JaxraceError, match=r"does not match the model \(w: stored \(3, 2\) float32, "
+                                           r"the model has \(5, 5\) float32\)"):
         T.load_params(str(tmp_path / "w"), {"w": jnp.zeros((5, 5)), "inner": {"b": jnp.ones(4, jnp.int32)}})
+    with pytest.raises(JaxraceError, match=r"does not match the model \(inner/b: .*int32.*float32"):
+        T.load_params(str(tmp_path / "w"), {"w": p["w"], "inner": {"b": jnp.ones(4)}})
+    with pytest.raises(JaxraceError, match=r"model leaves \['v'\] not stored"):
+        T.load_params(str(tmp_path / "w"), {**p, "v": jnp.ones(2)})
 
 
 @pytest.mark.parametrize("kwargs, match", [

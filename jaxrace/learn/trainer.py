@@ -253,11 +253,52 @@ def load_params(path: str, like: PyTree) -> PyTree:
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), jnp.asarray(x).dtype), like)
     ckpt = ocp.StandardCheckpointer()
     try:
+        # Compared before reading: a restore that fails part-way leaves orbax's
+        # pending reads to be garbage-collected later, with a warning.
+        problem = _mismatch(_stored_leaves(ckpt, os.path.abspath(path)), abstract)
+        if problem:
+            raise JaxraceError(f"{path}: checkpoint does not match the model ({problem})")
         return ckpt.restore(os.path.abspath(path), abstract)
     except (ValueError, KeyError, TypeError) as e:
         raise JaxraceError(f"{path}: checkpoint does not match the model ({str(e).splitlines()[0]})") from e
     finally:
         ckpt.close()
+
+
+def _stored_leaves(ckpt, path: str) -> dict[str, tuple] | None:
+    """{leaf path: (shape, dtype)} of a checkpoint's arrays from its metadata; None if it has none."""
+    try:
+        meta = ckpt.metadata(path)
+    except (ValueError, KeyError, TypeError, OSError):
+        return None
+    tree = getattr(getattr(meta, "item_metadata", meta), "tree", None)
+    if tree is None:
+        return None
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    if not all(hasattr(x, "shape") and hasattr(x, "dtype") for _, x in leaves):
+        return None
+    return {_leaf_name(k): (tuple(x.shape), np.dtype(x.dtype)) for k, x in leaves}
+
+
+def _leaf_name(path) -> str:
+    """``a/b/0``: orbax stores a list's items under the keys "0", "1", ..."""
+    return "/".join(str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in path)
+
+
+def _mismatch(stored: dict[str, tuple] | None, abstract: PyTree) -> str:
+    """The first difference between a checkpoint's leaves and the model's, or "" (also without metadata)."""
+    if stored is None:
+        return ""
+    want = {_leaf_name(k): (tuple(x.shape), np.dtype(x.dtype))
+            for k, x in jax.tree_util.tree_flatten_with_path(abstract)[0]}
+    if set(stored) != set(want):
+        return (f"stored leaves {sorted(set(stored) - set(want))} not in the model, model leaves "
+                f"{sorted(set(want) - set(stored))} not stored")
+    for name in sorted(want):
+        if stored[name] != want[name]:
+            (s_shape, s_dtype), (m_shape, m_dtype) = stored[name], want[name]
+            return f"{name}: stored {s_shape} {s_dtype}, the model has {m_shape} {m_dtype}"
+    return ""
 
 
 # ---------------------------------------------------------------------------
