@@ -54,7 +54,6 @@ the manifest listing them all.
 
 from __future__ import annotations
 
-import bisect
 import concurrent.futures
 import dataclasses
 import math
@@ -436,13 +435,12 @@ def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceC
     return jax.jit(over_devices(chunk, in_axes, world_axes, devices))
 
 
-def _world_blocks(x, axis: int) -> tuple[list[int], list[np.ndarray]]:
-    """A chunk output's blocks along its world ``axis``, one per device: (first worlds, NumPy arrays).
+def _world_blocks(x) -> list[np.ndarray]:
+    """A chunk output's blocks of worlds (its axis 0), one per device, in world order.
 
     On a CPU the arrays are the device buffers themselves (no copy).
     """
-    shards = sorted(x.addressable_shards, key=lambda sh: sh.index[axis].start or 0)
-    return [sh.index[axis].start or 0 for sh in shards], [np.asarray(sh.data) for sh in shards]
+    return [np.asarray(sh.data) for sh in sorted(x.addressable_shards, key=lambda sh: sh.index[0].start or 0)]
 
 
 def race_records(rec, overflow, packing: Packing, sizes) -> list[dict[str, np.ndarray]]:
@@ -456,19 +454,17 @@ def race_records(rec, overflow, packing: Packing, sizes) -> list[dict[str, np.nd
     car's float16 overflow is an error naming the fields.
     """
     w = packing.num_worlds
-    bad = sorted(k for k, flag in jax.device_get(overflow).items() if np.asarray(flag)[:w].any())
+    bad = sorted(k for k, flag in jax.device_get(overflow).items() if flag[:w].any())
     if bad:
         raise JaxraceError(f"record fields {bad}: values beyond the range of float16 "
                            f"(max {np.finfo(np.float16).max})")
-    blocks = {k: _world_blocks(x, 0) for k, x in rec.items()}
+    blocks = {k: _world_blocks(x) for k, x in rec.items()}
+    starts = np.cumsum([0] + [len(b) for b in next(iter(blocks.values()))[:-1]])  # every field splits alike
     races = []
     for r, n in enumerate(np.asarray(sizes)):
         world, j = int(packing.world[r, 0]), int(packing.slot[r, 0])
-        race = {}
-        for k, (starts, parts) in blocks.items():
-            b = bisect.bisect_right(starts, world) - 1
-            race[k] = parts[b][world - starts[b], :, j:j + n]
-        races.append(race)
+        b = int(np.searchsorted(starts, world, side="right")) - 1
+        races.append({k: parts[b][world - starts[b], :, j:j + n] for k, parts in blocks.items()})
     return races
 
 

@@ -334,7 +334,8 @@ def _check_races(races, num_cars: int) -> int:
             got = sorted(race) if isinstance(race, dict) else type(race).__name__
             raise JaxraceError(f"race {k}: records must be a dict of every field of format "
                                f"{F.FORMAT_VERSION}, got {got}")
-        c = race["x"].shape[1] if np.ndim(race["x"]) >= 2 else 0
+        shape = np.shape(race["x"])
+        c = shape[1] if len(shape) >= 2 else 0
         for name, spec in F.CAR_FIELDS.items():
             a = race[name]
             if not isinstance(a, np.ndarray) or a.dtype != spec.np_dtype or a.ndim != 2 + len(spec.shape) \

@@ -274,23 +274,24 @@ def _stored_leaves(ckpt, path: str) -> dict[str, tuple] | None:
     tree = getattr(getattr(meta, "item_metadata", meta), "tree", None)
     if tree is None:
         return None
-    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
-    if not all(hasattr(x, "shape") and hasattr(x, "dtype") for _, x in leaves):
+    if not all(hasattr(x, "shape") and hasattr(x, "dtype") for x in jax.tree.leaves(tree)):
         return None
-    return {_leaf_name(k): (tuple(x.shape), np.dtype(x.dtype)) for k, x in leaves}
+    return _leaf_table(tree)
 
 
-def _leaf_name(path) -> str:
-    """``a/b/0``: orbax stores a list's items under the keys "0", "1", ..."""
-    return "/".join(str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in path)
+def _leaf_table(tree: PyTree) -> dict[str, tuple]:
+    """{``a/b/0``: (shape, dtype)} of a tree's leaves (orbax stores a list's items under "0", "1", ...)."""
+    def name(path):
+        return "/".join(str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in path)
+
+    return {name(k): (tuple(x.shape), np.dtype(x.dtype)) for k, x in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
 def _mismatch(stored: dict[str, tuple] | None, abstract: PyTree) -> str:
     """The first difference between a checkpoint's leaves and the model's, or "" (also without metadata)."""
     if stored is None:
         return ""
-    want = {_leaf_name(k): (tuple(x.shape), np.dtype(x.dtype))
-            for k, x in jax.tree_util.tree_flatten_with_path(abstract)[0]}
+    want = _leaf_table(abstract)
     if set(stored) != set(want):
         return (f"stored leaves {sorted(set(stored) - set(want))} not in the model, model leaves "
                 f"{sorted(set(want) - set(stored))} not stored")
