@@ -111,6 +111,24 @@ def test_the_shard_plan_holds_the_hours_asked_for(hours, kwargs):
     assert config.sized().plan() == (shards, races) and config.sized().num_shards() == shards
 
 
+def test_generation_programs_take_the_cpu_compiler_options_on_cpu_only():
+    import types
+
+    import jax
+
+    from jaxrace.data.generate import CPU_COMPILER_OPTIONS, _compiler_options
+
+    assert CPU_COMPILER_OPTIONS == {"xla_backend_optimization_level": 2}
+    assert jax.local_devices()[0].platform == "cpu"
+    assert _compiler_options() == CPU_COMPILER_OPTIONS
+    assert _compiler_options(jax.local_devices()) == CPU_COMPILER_OPTIONS
+    options = _compiler_options()
+    options["xla_backend_optimization_level"] = 3  # a copy: the module's options stay
+    assert CPU_COMPILER_OPTIONS["xla_backend_optimization_level"] == 2
+    # Another platform keeps XLA's own defaults.
+    assert _compiler_options([types.SimpleNamespace(platform="gpu")]) is None
+
+
 def test_same_seed_gives_the_same_bytes_and_another_seed_does_not(reference, tmp_path):
     out, _ = reference
     again = generate(tmp_path / "again", SMALL, progress=False)

@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import functools
 import math
 import pathlib
 import sys
@@ -243,6 +244,26 @@ class Packing:
         return np.moveaxis(out, 1, car_axis)
 
 
+# XLA:CPU compiles the generation programs at backend optimisation level 2
+# (LLVM -O2) instead of its default 3. The 60 h chunk's LLVM code generation
+# took 10.9 s at level 3 and 5.0 s at level 2; its whole compile 16.1-24.2 s
+# (27.8-41.1 CPU-s) against 11.0-18.4 s (18.5-29.3 CPU-s), eight processes of
+# each, alternating (21 December 2026, the 2-core development CPU). The
+# compiled chunk is about as fast: in one process, alternating, 1.98-2.53 s a
+# shard at level 3 against 1.70-2.43 s at level 2 (six runs each), and in
+# another level 2 took 1.067 x as long (median of ten pairs). Its records
+# differ from level 3's in the last bits (other instruction choices round
+# differently); level 1 gives level 2's bits. The shard set-up program gives
+# the same bits at either level and compiles in 1.99 instead of 2.56 s.
+CPU_COMPILER_OPTIONS = {"xla_backend_optimization_level": 2}
+
+
+def _compiler_options(devices=None) -> dict | None:
+    """:data:`CPU_COMPILER_OPTIONS` where the programs run on CPU devices, else XLA's defaults."""
+    platform = (list(devices)[0] if devices else jax.local_devices()[0]).platform
+    return dict(CPU_COMPILER_OPTIONS) if platform == "cpu" else None
+
+
 def _shard_races(config: GenerateConfig, track, key, arrays):
     """Race params, initial states and field sizes of one shard (pure in the key), packed into worlds.
 
@@ -271,7 +292,7 @@ def _shard_arrays(config: GenerateConfig):
     r, c = config.races_per_shard, config.max_cars
     sizes = config.field_sizes(r)
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=_compiler_options())
     def arrays(key, track):
         k_n, k_solo, k_veh, k_mu, k_start, k_drv = jr.split(key, 6)
         del k_solo  # (kept so the other keys of a shard stay what they were)
@@ -432,7 +453,7 @@ def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceC
     # worlds (jaxrace.race.devices), with no traffic between devices.
     world_axes = ({k: 0 for k in CAR_FIELDS}, 0, 0, 0)
     in_axes = (RaceParams(track=None, vehicle=0, mu_scale=0, group=0), 0, 0)
-    return jax.jit(over_devices(chunk, in_axes, world_axes, devices))
+    return jax.jit(over_devices(chunk, in_axes, world_axes, devices), compiler_options=_compiler_options(devices))
 
 
 def _world_blocks(x) -> list[np.ndarray]:
