@@ -249,12 +249,14 @@ class Packing:
 # took 10.9 s at level 3 and 5.0 s at level 2; its whole compile 16.1-24.2 s
 # (27.8-41.1 CPU-s) against 11.0-18.4 s (18.5-29.3 CPU-s), eight processes of
 # each, alternating (21 December 2026, the 2-core development CPU). The
-# compiled chunk is about as fast: in one process, alternating, 1.98-2.53 s a
-# shard at level 3 against 1.70-2.43 s at level 2 (six runs each), and in
-# another level 2 took 1.067 x as long (median of ten pairs). Its records
-# differ from level 3's in the last bits (other instruction choices round
-# differently); level 1 gives level 2's bits. The shard set-up program gives
-# the same bits at either level and compiles in 1.99 instead of 2.56 s.
+# compiled chunk is as fast: its kernels' time over 300 steps (the profiler's
+# per-kernel trace) 1,108 against 1,117 ms at level 3, one kernel 3x slower
+# (an any-reduction, 21 ms) and the rest the same or quicker; whole chunks in
+# one process, alternating, level 2 / level 3 medians of ten pairs 1.067,
+# 1.03 and 1.001 (three processes). Its records differ from level 3's in the
+# last bits (other instruction choices round differently); level 1 gives
+# level 2's bits. The shard set-up program gives the same bits at either
+# level and compiles in 1.99 instead of 2.56 s.
 CPU_COMPILER_OPTIONS = {"xla_backend_optimization_level": 2}
 
 
