@@ -308,6 +308,37 @@ def test_long_straight_approaches_the_power_drag_limit():
     assert capped.v.max() == 70.0
 
 
+def test_drivetrain_drag_in_the_profile():
+    """A linear drag lowers the power-limited top speed; engine braking adds to the brakes, within grip."""
+    n = 8001
+    lim = GGVLimits(v_max=200.0, drag_linear=40.0)
+    prof = speed_profile(np.zeros(n), np.full(n - 1, 1.0), lim, closed=False, v_start=0.0)
+    lo, hi = 1.0, 200.0  # P / v = c_d v^2 + c_v v, by bisection
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if lim.power_w / mid > lim.drag_coeff * mid**2 + lim.drag_linear * mid else (lo, mid)
+    assert prof.v[-1] == pytest.approx(lo, rel=1e-3) and prof.v[-1] < lo
+    assert lo < (lim.power_w / lim.drag_coeff) ** (1 / 3)
+
+    kappa, ds = _kidney()
+    base = speed_profile(kappa, ds, GGVLimits())
+    engine = GGVLimits(engine_brake_power_w=30e3)
+    braked = speed_profile(kappa, ds, engine)
+    assert braked.ax.min() < base.ax.min() and braked.lap_time_s < base.lap_time_s
+    v_next = np.roll(braked.v, -1)
+    cd, cl = engine.drag_coeff / engine.mass, engine.downforce_coeff / engine.mass
+    a_n = engine.g + cl * v_next**2
+    brake = np.minimum(engine.mu * a_n, engine.max_brake_accel / engine.g * a_n
+                       + engine.engine_brake_power_w / (engine.mass * v_next)) + cd * v_next**2
+    assert np.all(-braked.ax <= brake + 1e-9)
+    # Brakes that already reach the grip leave the engine nothing to add.
+    grip = GGVLimits(max_brake_accel=100.0)
+    np.testing.assert_allclose(speed_profile(kappa, ds, grip._replace(engine_brake_power_w=30e3)).v,
+                               speed_profile(kappa, ds, grip).v, rtol=1e-12)
+    with pytest.raises(JaxraceError, match="GGVLimits.drag_linear"):
+        speed_profile(kappa, ds, GGVLimits(drag_linear=-1.0))
+
+
 def _kidney(n=3000):
     """Closed curvature sequence: two hairpins and two straights, braking across the start."""
     s = np.arange(n) / n

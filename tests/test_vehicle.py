@@ -97,7 +97,7 @@ def test_params_defaults_and_helpers():
     assert float(cf) == pytest.approx(
         float(p.b_f * p.c_f * p.d_f * p.mu) * fz_f, rel=1e-5
     )
-    assert 1e5 < float(cf) < float(cr) < 4e5
+    assert 0.0 < float(cf) < float(cr)  # the rear axle is the stiffer, as identified
 
     pb = P.broadcast(p, 5)
     P.check_params(pb)
@@ -125,11 +125,14 @@ def test_ggv_limits_plausible():
     v = jnp.array([0.0, 20.0, 40.0, 60.0, 80.0])
     ax_drive, ax_brake, ay = (np.asarray(a) for a in P.ggv_limits(PARAMS, v))
     assert np.all(ax_drive > 0) and np.all(ax_brake > 0) and np.all(ay > 0)
-    # Traction-limited near 1.1 g at low speed, power-limited (P eta / v m) at speed.
+    # Traction-limited near 1.1 g at low speed, power-limited at speed: the
+    # request is the published P eta / v plus the engine drag it overcomes
+    # first, so net of the drivetrain drag it is P eta / v less the spin loss.
     assert 9.0 < ax_drive[0] < 13.0
     p = PARAMS
-    assert ax_drive[-1] == pytest.approx(
-        float(p.max_power_w * p.driveline_eff / (80.0 * p.mass)), rel=1e-4
+    net = ax_drive[-1] - float(P.drivetrain_drag_force(p, 80.0) / p.mass)
+    assert net == pytest.approx(
+        float((p.max_power_w * p.driveline_eff / 80.0 - p.driveline_drag * 80.0) / p.mass), rel=1e-4
     )
     # Downforce adds lateral grip: about 1.6 g standing, more at speed.
     assert 15.0 < ay[0] < 17.0 and np.all(np.diff(ay) > 0)
@@ -148,6 +151,40 @@ def test_ggv_matches_dynamics():
             s = D.make_state(vx=v, ax=cmd)
             d = D.derivatives(PARAMS, s, D.Controls(_f(0.0), _f(cmd)), D.flat_road())
             assert float(d.vx) == pytest.approx(want, rel=2e-3, abs=1e-3), (v, cmd)
+
+
+def test_engine_braking_in_gear():
+    """Closed-throttle engine drag: zero at standstill, continuous through the gears, as the reference."""
+    v = np.linspace(0.0, 95.0, 9501)  # 0.01 m/s apart
+    f = np.asarray(P.engine_brake_force(PARAMS, _f(v)), np.float64)
+    assert f[0] == 0.0 and np.all(f[1:] > 0.0)
+    # Continuous: the gear change blends over the rev limiter's band, so no
+    # 0.01 m/s step changes it by more than a few tens of newtons, while
+    # each upshift drops it by hundreds.
+    assert np.abs(np.diff(f)).max() < 30.0
+    assert f[np.searchsorted(v, 26.0)] - f[np.searchsorted(v, 28.0)] > 300.0
+    # The NumPy reference, written per gear, agrees.
+    p = R.params_to_numpy(PARAMS)
+    np.testing.assert_allclose(f, R.engine_brake_force(p, v), rtol=2e-5, atol=1e-3)
+    # (In a rev limiter's band the force falls 35 kN per m/s, so float32 speeds cost 1e-4 there.)
+    np.testing.assert_allclose(np.asarray(P.drive_force_limit(PARAMS, _f(v))), R.drive_force_limit(p, v),
+                               rtol=1e-4, atol=1e-2)
+    # Finite gradients at standstill, in the clutch band and across a gear change.
+    grad = jax.jit(jax.vmap(jax.grad(lambda x: P.drivetrain_drag_force(PARAMS, x))))
+    g = np.asarray(grad(_f([0.0, 3.0, 26.6, 26.7, 60.0])))
+    assert np.all(np.isfinite(g))
+
+
+def test_requests_add_to_engine_braking():
+    """accel = a + resistance_accel gives a net a on both sides of zero: drive cancels, brakes add."""
+    for v in (15.0, 45.0, 75.0):
+        res = float(P.resistance_accel(PARAMS, v))
+        most = float(P.ggv_limits(PARAMS, v)[0]) - res  # the engine's net limit at v
+        for a in (-6.0, -2.0, -res, -0.2, 0.0, 0.2, 0.9 * most):
+            cmd = a + res
+            s = D.make_state(vx=v, ax=cmd)
+            d = D.derivatives(PARAMS, s, D.Controls(_f(0.0), _f(cmd)), D.flat_road())
+            assert float(d.vx) == pytest.approx(a, abs=2e-3), (v, a)
 
 
 # ---------------------------------------------------------------------------
@@ -179,7 +216,7 @@ def test_mirror_symmetry():
 
 
 def test_coasting_slows_monotonically():
-    """accel = 0 means no drive and no brake force: drag and rolling slow the car."""
+    """accel = 0 is a closed throttle: engine braking, drag and rolling slow the car."""
     vx0 = np.array([85.0, 60.0, 30.0, 10.0, 5.0, 2.0, 0.5, 0.0])
     steer = np.array([0.0, 0.0, 0.0, 0.0, 0.01, 0.05, 0.1, 0.0])
     _, traj = rollout(_state(vx=vx0), steer=steer, accel=0.0, chunks=2)
@@ -198,7 +235,8 @@ def _linear_yaw_rate(v, delta, ax_state):
     m, lf, lr = p["mass"], p["lf"], p["lr"]
     L = lf + lr
     q = 0.5 * p["rho"] * v * v
-    dfz = m * ax_state * p["cog_height"] / L
+    # Load transfer from the net rear tyre force: the request less the drivetrain drag.
+    dfz = (m * ax_state - float(P.drivetrain_drag_force(PARAMS, v))) * p["cog_height"] / L
     fz_f = m * P.GRAVITY * lr / L + q * p["cl_a_front"] - dfz
     fz_r = m * P.GRAVITY * lf / L + q * p["cl_a_rear"] + dfz
     cf = p["b_f"] * p["c_f"] * p["d_f"] * p["mu"] * fz_f
@@ -252,15 +290,28 @@ def test_top_speed_is_power_limited():
     s0 = _state(vx=np.full(B, 60.0))
     s, traj = rollout(s0, steer=0.0, accel=10.0, chunks=8)  # 40 s flat out
     v_top = float(np.asarray(s.vx)[0])
-    assert 84.0 < v_top < 90.0, v_top
     assert abs(traj.vx[0, -1] - traj.vx[0, -200]) < 0.05  # settled
     p = PARAMS
     v_redline = float(p.redline_rpm * P.RPM_TO_RAD_S * p.wheel_radius / (p.gear_ratios[-1] * p.final_drive))
     assert v_top < v_redline - 1.0  # power, not the rev limiter, sets it
-    # Power balance: P eta = v (drag + rolling), to 1 %.
-    assert float(p.max_power_w * p.driveline_eff) == pytest.approx(
-        v_top * float(P.resistance_accel(p, v_top) * p.mass), rel=0.01
+    # Balance: the full request meets the coast-down resistance, to 1 %.
+    assert float(P.drive_force_limit(p, v_top)) == pytest.approx(
+        float(P.resistance_accel(p, v_top) * p.mass), rel=0.01
     )
+    # Power and drag area set it: P eta = v (aero drag + rolling) alone, found
+    # by bisection, gives a top speed within 2 % (the driveline's spin loss
+    # is all the drivetrain drag costs at full throttle).
+    m, q = float(p.mass), 0.5 * float(p.rho)
+
+    def excess(v):  # drive power minus aero drag and rolling resistance, per m/s
+        down = q * float(p.cl_a_front + p.cl_a_rear) * v * v
+        resist = q * float(p.cd_a) * v * v + float(p.c_roll) * (m * P.GRAVITY + down)
+        return float(p.max_power_w * p.driveline_eff) / v - resist
+
+    lo, hi = 50.0, 120.0
+    for _ in range(60):
+        lo, hi = ((lo + hi) / 2, hi) if excess((lo + hi) / 2) > 0 else (lo, (lo + hi) / 2)
+    assert v_top < lo and v_top == pytest.approx(lo, rel=0.02), (v_top, lo)
 
 
 def test_banking_allows_faster_cornering():

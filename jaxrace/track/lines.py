@@ -35,26 +35,41 @@ def ggv_from_vehicle(params=None) -> GGVLimits:
     high-speed cornering; rolling resistance is folded into the drag (its
     downforce part, c_roll * 0.5 rho ClA v^2) and into the power (its weight
     part, c_roll m g at top speed); power is at the wheels (times the driveline
-    efficiency); the top speed is the rev limit in top gear; the low-speed
-    drive limit and the brake limit come from the same force laws as the
-    dynamics (:func:`jaxrace.vehicle.params.ggv_limits`).
+    efficiency); the driveline's spin loss is the linear drag; the engine's
+    closed-throttle drag in gear (:func:`jaxrace.vehicle.params.engine_brake_force`)
+    enters the braking pass as the power P_eb that best fits it as P_eb / v
+    (least squares over 20 m/s to the top speed: in each gear the drag
+    grows with engine speed while the gear ratio falls, so v F_eb stays
+    within about 30 % of P_eb); the top speed is the rev limit in top
+    gear; the low-speed drive limit and the brake limit come from the same
+    force laws as the dynamics (:func:`jaxrace.vehicle.params.ggv_limits`,
+    less the drivetrain drag it counts in the request).
     """
-    from jaxrace.vehicle.params import av21, ggv_limits
+    from jaxrace.vehicle.params import av21, drivetrain_drag_force, engine_brake_force, ggv_limits
 
     p = av21() if params is None else params
     f = lambda v: float(np.asarray(v))  # noqa: E731
-    drive0, _, _ = jax.jit(ggv_limits)(p, 1.0)  # (one compile, not one per op: 0.7 s)
-    wheelbase = f(p.lf) + f(p.lr)
     top_gear = f(np.asarray(p.gear_ratios)[-1])
     v_rev = f(p.redline_rpm) * 2 * math.pi / 60 * f(p.wheel_radius) / (top_gear * f(p.final_drive))
+    speeds = np.concatenate([[1.0], np.arange(20.0, v_rev, 0.5)])
+
+    @jax.jit  # one compile, not one per op (0.7 s)
+    def curves(v):
+        return ggv_limits(p, v)[0] - drivetrain_drag_force(p, v) / p.mass, engine_brake_force(p, v)
+
+    drive, f_eb = (np.asarray(a, np.float64) for a in curves(jnp.asarray(speeds, jnp.float32)))
+    v = speeds[1:]
+    engine_brake_power = float(np.sum(f_eb[1:] / v) / np.sum(1.0 / v**2))
+    wheelbase = f(p.lf) + f(p.lr)
     return GGVLimits(
         mass=f(p.mass), g=GRAVITY, mu=f(p.mu) * min(f(p.d_f), f(p.d_r)),
         drag_coeff=0.5 * f(p.rho) * (f(p.cd_a) + f(p.c_roll) * (f(p.cl_a_front) + f(p.cl_a_rear))),
         downforce_coeff=0.5 * f(p.rho) * min(f(p.cl_a_front) * wheelbase / f(p.lr),
                                              f(p.cl_a_rear) * wheelbase / f(p.lf)),
         power_w=f(p.max_power_w) * f(p.driveline_eff) - f(p.c_roll) * f(p.mass) * GRAVITY * v_rev,
-        max_drive_accel=f(drive0),
-        max_brake_accel=f(p.max_brake_force) / f(p.mass), v_max=v_rev, p=2.0)
+        max_drive_accel=float(drive[0]),
+        max_brake_accel=f(p.max_brake_force) / f(p.mass), v_max=v_rev, p=2.0,
+        drag_linear=f(p.driveline_drag), engine_brake_power_w=engine_brake_power)
 
 
 def with_raceline(track: Track, vehicle=None, margin: float = RACELINE_MARGIN_M) -> Track:

@@ -8,21 +8,25 @@ mass m at speed v needs, in the road plane and along the road normal
     a_lat(v) = v^2 kappa cos(b) - g sin(b)
     a_n(v)   = g cos(b) + v^2 kappa sin(b) + c_l v^2 / m
 
-with c_l = 0.5 rho C_l A (downforce) and c_d = 0.5 rho C_d A (drag). The tyres
-give at most mu a_n in any direction, on a friction "ellipse" of exponent p:
+with c_l = 0.5 rho C_l A (downforce) and c_d = 0.5 rho C_d A (drag); c_v
+(kg/s) is a resistance proportional to speed (the driveline's spin loss) and
+P_eb (W) the engine's closed-throttle drag as a power. The tyres give at most
+mu a_n in any direction, on a friction "ellipse" of exponent p:
 
     (|a_x| / (mu a_n))^p + (|a_lat| / (mu a_n))^p <= 1.
 
 1. Cornering limit: |a_lat(v)| <= mu a_n(v) is linear in v^2, so the largest
    v is exact (no fixed-point iteration); it is capped at v_max.
 2. Forward pass (acceleration): v_{i+1} <= sqrt(v_i^2 + 2 a_f(v_i) ds_i),
-   a_f = min(mu a_n e(v), max_drive_accel, power / (m v)) - c_d v^2 / m,
+   a_f = min(mu a_n e(v), max_drive_accel, power / (m v)) - (c_d v^2 + c_v v) / m,
    e = (1 - (|a_lat| / (mu a_n))^p)^(1/p) the share of grip left over.
 3. Backward pass (braking), the same on the reversed path with
-   a_b = mu_b a_n e(v) + c_d v^2 / m, where the brake's friction share
-   mu_b = min(mu, max_brake_accel / g) * mu_i / limits.mu (so max_brake_accel
-   is the deceleration on a flat road with no downforce, and it grows with
-   downforce and banking like the tyres' grip).
+   a_b = min(mu a_n e(v), mu_b a_n e(v) + P_eb / (m v)) + (c_d v^2 + c_v v) / m,
+   where the brake's friction share mu_b = min(mu, max_brake_accel / g) *
+   mu_i / limits.mu (so max_brake_accel is the deceleration on a flat road
+   with no downforce, and it grows with downforce and banking like the
+   tyres' grip); engine braking adds to the brakes through the tyres, so
+   together they stay within the grip.
 4. Closed track: both passes run over two laps and the consistent lap is
    kept, so the profile is periodic.
 
@@ -55,6 +59,10 @@ class GGVLimits(NamedTuple):
       mu: tyre-road friction coefficient.
       drag_coeff: 0.5 rho C_d A, kg/m (drag force = drag_coeff v^2).
       downforce_coeff: 0.5 rho C_l A (total), kg/m (downforce = downforce_coeff v^2).
+      drag_linear: resistance proportional to speed, kg/s (force = drag_linear v),
+        in both passes.
+      engine_brake_power_w: closed-throttle engine drag as a power, W (force =
+        engine_brake_power_w / v), in the braking pass.
       power_w: power at the wheels, W.
       max_drive_accel: traction/torque-limited acceleration at low speed, m/s^2.
       max_brake_accel: braking deceleration on a flat road with no
@@ -73,6 +81,8 @@ class GGVLimits(NamedTuple):
     max_brake_accel: float = 13.26
     v_max: float = 89.408
     p: float = 2.0
+    drag_linear: float = 0.0
+    engine_brake_power_w: float = 0.0
 
 
 class SpeedProfile(NamedTuple):
@@ -98,7 +108,7 @@ def _check_limits(limits: GGVLimits) -> GGVLimits:
         value = getattr(limits, name)
         if not (np.isfinite(value) and value > 0):
             raise JaxraceError(f"GGVLimits.{name} must be a positive number, got {value}")
-    for name in ("drag_coeff", "downforce_coeff"):
+    for name in ("drag_coeff", "downforce_coeff", "drag_linear", "engine_brake_power_w"):
         value = getattr(limits, name)
         if not (np.isfinite(value) and value >= 0):
             raise JaxraceError(f"GGVLimits.{name} must be a non-negative number, got {value}")
@@ -161,8 +171,8 @@ def _pass(v, kappa, cos_b, sin_b, mu_i, mu_brake, ds, lim: GGVLimits, braking: b
     For braking the arrays come reversed and a is the deceleration.
     """
     m, g, p = lim.mass, lim.g, lim.p
-    cd_m, cl_m = lim.drag_coeff / m, lim.downforce_coeff / m
-    drive_max, power_m = lim.max_drive_accel, lim.power_w / m
+    cd_m, cl_m, cv_m = lim.drag_coeff / m, lim.downforce_coeff / m, lim.drag_linear / m
+    drive_max, power_m, engine_m = lim.max_drive_accel, lim.power_w / m, lim.engine_brake_power_w / m
     inv_p = 1.0 / p
     out = list(v)
     vi = out[0]
@@ -174,10 +184,12 @@ def _pass(v, kappa, cos_b, sin_b, mu_i, mu_brake, ds, lim: GGVLimits, braking: b
         grip = (mu_brake[i] if braking else mu_i[i]) * a_n
         use = abs(a_lat) / (mu_i[i] * a_n) if a_n > 0.0 else 1.0
         left = (1.0 - use**p) ** inv_p if use < 1.0 else 0.0
+        resist = cd_m * v2 + cv_m * vi
         if braking:
-            a = grip * left + cd_m * v2
+            engine = engine_m / vi if vi > 1.0 else engine_m
+            a = min(mu_i[i] * a_n * left, grip * left + engine) + resist
         else:
-            a = min(grip * left, drive_max, power_m / vi if vi > 1e-3 else drive_max) - cd_m * v2
+            a = min(grip * left, drive_max, power_m / vi if vi > 1e-3 else drive_max) - resist
         reach = v2 + 2.0 * a * ds[i]
         nxt = math.sqrt(reach) if reach > 0.0 else 0.0
         if nxt < out[i + 1]:

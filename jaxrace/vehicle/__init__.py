@@ -1,9 +1,11 @@
 """Vehicle model: AV-21 parameters and the dynamic single-track model.
 
 `params` holds `VehicleParams` and what follows from them (g-g-v limits,
-cornering stiffness); `dynamics` the JAX model for one car (vmap for many);
-`reference` a slow NumPy float64 copy of the same model for tests and
-benchmarks.
+cornering stiffness, the powertrain's drive limit and drag); `dynamics` the
+JAX model for one car (vmap for many); `reference` a slow NumPy float64 copy
+of the same model for tests and benchmarks; `identified` the published
+identified single-track model of the real car, the yardstick the validation
+benchmark sets the model beside.
 """
 
 from jaxrace.vehicle.dynamics import (
@@ -29,6 +31,8 @@ from jaxrace.vehicle.params import (
     check_params,
     cornering_stiffness,
     drive_force_limit,
+    drivetrain_drag_force,
+    engine_brake_force,
     ggv_limits,
     randomize,
     resistance_accel,
@@ -50,6 +54,8 @@ __all__ = [
     "cornering_stiffness",
     "derivatives",
     "drive_force_limit",
+    "drivetrain_drag_force",
+    "engine_brake_force",
     "flat_road",
     "ggv_limits",
     "make_state",

@@ -14,11 +14,16 @@ Actuators::
     delta_dot = clip((clip(steer_cmd, +-delta_max) - delta) / tau_s, +-rate_max)
     ax_dot    = (clip(accel_cmd, +-ACCEL_CMD_LIMIT) - ax) / tau_a
 
-``ax`` is the lagged request for tractive force per unit mass: ``m ax`` is
-asked of the engine (ax > 0, rear wheels) or the brakes (ax < 0, split by
-the front bias). ``accel = 0`` therefore means zero drive and zero brake
-force: the car coasts on drag, rolling resistance and gravity. A speed
-controller that wants a net acceleration adds `params.resistance_accel`.
+``ax`` is the lagged longitudinal request per unit mass: ``m ax`` is asked
+of the engine (ax > 0, combustion force at the rear wheels, up to
+`params.drive_force_limit`) or of the brakes (ax < 0, split by the front
+bias). The drivetrain's drag ``F_dt`` (`params.drivetrain_drag_force`:
+engine friction and pumping in the selected gear, driveline spin loss)
+always comes off the rear wheels, so ``accel = 0`` is a closed throttle in
+gear: the car coasts on engine braking, drag, rolling resistance and
+gravity; a brake request adds to the engine braking and a drive request
+cancels it before it drives. A speed controller that wants a net
+acceleration adds `params.resistance_accel`, which counts all of these.
 
 Forces (g = 9.81, L = lf + lr, h = cog height, q = rho vx^2 / 2)::
 
@@ -26,19 +31,21 @@ Forces (g = 9.81, L = lf + lr, h = cog height, q = rho vx^2 / 2)::
     a_n    = r (vx cos epsi - vy sin epsi)            centripetal, toward road-left
     W_n    = m (g cos bank + a_n tan bank)            weight normal to the road
     Fz0_f  = W_n lr / L + F_down_f,  Fz0_r = W_n lf / L + F_down_r
-    F_req  = m ax;  F_drive = min(F_req+, F_eng(vx));  F_brake = min(F_req-, F_b,max)
-    F_lt   = min(F_drive, mu_x Fz0_r / (1 - mu_x h / L)) - min(F_brake, mu_x Fz0)
+    F_req  = m ax;  F_drive = min(F_req+, F_max(vx));  F_brake = min(F_req-, F_b,max)
+    F_lt   = clip(F_drive - F_dt(vx) - F_brake, -mu_x Fz0, mu_x Fz0_r / (1 - mu_x h / L))
     Fz_f   = Fz0_f - F_lt h / L,   Fz_r = Fz0_r + F_lt h / L
     Fx_f   = -min(bias F_brake, mu_x Fz_f)
-    Fx_r   = clip(F_drive - (1 - bias) F_brake, +-mu_x Fz_r)
+    Fx_r   = clip(F_drive - F_dt(vx) - (1 - bias) F_brake, +-mu_x Fz_r)
     alpha_f = delta - atan((vy + lf r) / vx),   alpha_r = -atan((vy - lr r) / vx)
     Fy0    = mu_y Fz sin(C atan(B a - E (B a - atan(B a))))     per axle
     s      = (Fx / (mu_x Fz))^2 + (Fy0 / (mu_y Fz))^2;  (Fx, Fy) *= 1 / sqrt(max(s, 1))
     F_roll = c_roll (Fz_f + Fz_r)
 
-with ``mu_x = mu mu_scale d_x``, ``mu_y = mu mu_scale d_{f,r}`` and the
-engine limit ``F_eng`` of `params.drive_force_limit` (best gear, torque and
-power limits, rev limiter). Rigid-body equations in the road plane, with
+with ``mu_x = mu mu_scale d_x``, ``mu_y = mu mu_scale d_{f,r}``, ``Fz0 =
+Fz0_f + Fz0_r``, the drive limit ``F_max`` of `params.drive_force_limit`
+(best gear, torque and power limits, rev limiter, plus the engine drag the
+throttle first cancels) and the drivetrain drag ``F_dt`` of
+`params.drivetrain_drag_force`. Rigid-body equations in the road plane, with
 body-frame gravity ``(g_x, g_y) = g sin(bank) (sin epsi, cos epsi)`` pulling
 toward the low (left for bank > 0) side::
 
@@ -63,9 +70,8 @@ Blend: ``w = smoothstep((vx - v_blend_low) / (v_blend_high - v_blend_low))``;
 each velocity derivative is ``kin + w (dyn - kin)``, and ``vx_dot >= 0``
 where ``vx <= 0`` (no reverse). Below ``v_blend_low`` the model is purely
 kinematic, above ``v_blend_high`` purely dynamic. The tyre model's stiffest
-lateral mode (about ``-820 / vx`` 1/s at static load) is stable for the
-default 10 ms Heun step from about 4 m/s, and the blend weight keeps it so
-in the band. The blend is on vx, not on the speed over ground, on purpose:
+mode (yaw, about ``-380 / vx`` 1/s at static load) is stable for the
+default 10 ms Heun step from about 2 m/s, below the band. The blend is on vx, not on the speed over ground, on purpose:
 with vx >= 0 a spun car ends up sliding sideways at vx = 0, where the
 dynamic model (both axles at 90 deg slip, unequal Magic Formula plateaus)
 would spin it up like a top; the capped kinematic relaxation slides it to a
@@ -107,6 +113,7 @@ from jaxrace.vehicle.params import (
     GRAVITY,
     VehicleParams,
     drive_force_limit,
+    drivetrain_drag_force,
     rear_traction_limit,
 )
 
@@ -375,12 +382,11 @@ def _derivatives(p: VehicleParams, s: CarState, u: Controls, rt: _RoadTerms) -> 
     f_req = m * s.ax
     f_drive = jnp.minimum(jnp.maximum(f_req, 0.0), drive_force_limit(p, vx))
     f_brake = jnp.minimum(jnp.maximum(-f_req, 0.0), p.max_brake_force)
+    f_dt = drivetrain_drag_force(p, vx)  # engine braking and driveline loss, on the rear wheels
 
     # Longitudinal load transfer from the force the tyres can deliver (the
     # request alone would overstate it under wheelspin or lock-up).
-    f_lt = jnp.minimum(f_drive, rear_traction_limit(p, fz0_r, mu_x)) - jnp.minimum(
-        f_brake, mu_x * (fz0_f + fz0_r)
-    )
+    f_lt = jnp.clip(f_drive - f_dt - f_brake, -mu_x * (fz0_f + fz0_r), rear_traction_limit(p, fz0_r, mu_x))
     dfz = f_lt * p.cog_height / wheelbase
     fz_min = 0.5 * FZ_MIN_FRAC * m * GRAVITY
     fz_f = jnp.maximum(fz0_f - dfz, fz_min)
@@ -391,7 +397,7 @@ def _derivatives(p: VehicleParams, s: CarState, u: Controls, rt: _RoadTerms) -> 
     fx_max_r = mu_x * fz_r
     bias = p.brake_bias_front
     fx_f_req = -jnp.minimum(bias * f_brake, fx_max_f)
-    fx_r_req = jnp.clip(f_drive - (1.0 - bias) * f_brake, -fx_max_r, fx_max_r)
+    fx_r_req = jnp.clip(f_drive - f_dt - (1.0 - bias) * f_brake, -fx_max_r, fx_max_r)
 
     # Slip angles. vx is floored, not switched: below the floor the dynamic
     # branch has blend weight 0, and max() has a finite gradient everywhere.

@@ -17,10 +17,20 @@ Derived quantities used by planners (all on a flat road, no slipstream):
   aero downforce ``0.5 rho ClA_{f,r} v^2`` on each axle;
 * cornering stiffness ``C_alpha = B C (mu D) Fz`` (slope of the Magic Formula
   at zero slip), `cornering_stiffness`;
-* the engine limit at the wheels ``F_eng(v) = max_i s_i(v) min(T_max G_i
-  G_fd eta / r_w, P_max eta / v)`` (best gear ``i``, soft rev limiter
-  ``s_i``), `drive_force_limit`;
-* the g-g-v limits of `ggv_limits` and the resistance of `resistance_accel`.
+* the engine's full-throttle force at the wheels ``F_eng(v) = max_i s_i(v)
+  min(T_max G_i G_fd eta / r_w, P_max eta / v)`` (best gear ``i``, soft
+  rev limiter ``s_i``) and the largest drive request, `drive_force_limit`;
+* the drivetrain's drag with the throttle closed, engine friction and
+  pumping reflected through the selected gear plus a driveline spin loss,
+  `engine_brake_force` and `drivetrain_drag_force`;
+* the g-g-v limits of `ggv_limits` and the coast-down deceleration of
+  `resistance_accel`.
+
+The longitudinal request (``Controls.accel``, see `jaxrace.vehicle.dynamics`)
+is the combustion force per unit mass when positive and the brake force when
+negative; the drivetrain drag comes off it in both cases, so ``accel = 0`` is
+a closed throttle in gear (engine braking), and a drive request cancels the
+engine drag before it drives the car.
 """
 
 from __future__ import annotations
@@ -48,6 +58,23 @@ class VehicleParams:
     Shapes: scalars for one car, ``gear_ratios`` is ``(num_gears,)``; with a
     leading car axis every leaf gains it in front (``(num_cars,)`` and
     ``(num_cars, num_gears)``).
+
+    Two groups are set against the car's published identification and logs
+    (issue 30; the reasons and figures are at the values in `av21`):
+
+    * Lateral tyres: the cornering stiffness at static load, ``B C mu D
+      Fz``, matches the slope of BrianN92's identified per-axle Magic
+      Formula at its zero-force point (75.1 / 101.8 kN/rad front / rear); the
+      load-normalised peak ``D`` stays a racing slick's 1.6, and the shape
+      ``C``, ``E`` comes from the AV24 block's MF 5.2 coefficients, which
+      keeps the peak slip angle near 8 deg.
+    * Drivetrain drag: closed-throttle engine friction and pumping torque,
+      ``T_0 + T_1 omega`` through the selected gear, plus a driveline spin
+      loss, fitted to the real car's coast-down (about 1.4 m/s^2 at
+      10-15 m/s, 1.6 at 15-20 m/s); the full-throttle curve is the published
+      brake power and torque, so only the spin loss costs top speed.
+
+    ``benchmarks/vehicle_validation.py`` measures both against those figures.
     """
 
     # --- mass, geometry, inertia (racing-facts 3.1) ---
@@ -61,14 +88,14 @@ class VehicleParams:
     cog_height: jax.Array  # m, CoG above ground. BrianN92 AV21/AV24 0.275
     # --- tyres (racing-facts 3.2) ---
     mu: jax.Array  # -, road friction multiplier on every tyre peak. 1.0 nominal
-    b_f: jax.Array  # 1/rad, front lateral MF stiffness factor B. BrianN92 17.20
-    c_f: jax.Array  # -, front lateral MF shape factor C. BrianN92 1.672
+    b_f: jax.Array  # 1/rad, front lateral MF stiffness factor B. 9.3: B C mu D Fz = identified 75 kN/rad
+    c_f: jax.Array  # -, front lateral MF shape factor C. AV24 block PCy1 1.36-1.55: 1.45
     d_f: jax.Array  # -, front lateral peak / Fz (load-normalised D). chosen 1.6
-    e_f: jax.Array  # -, front lateral MF curvature factor E. BrianN92 0.183
-    b_r: jax.Array  # 1/rad, rear lateral MF B. BrianN92 17.47
-    c_r: jax.Array  # -, rear lateral MF C. BrianN92 1.758
+    e_f: jax.Array  # -, front lateral MF curvature factor E. AV24 block PEy1 -1.2 to -2.5: -1.5
+    b_r: jax.Array  # 1/rad, rear lateral MF B. 9.7: B C mu D Fz = identified 102 kN/rad
+    c_r: jax.Array  # -, rear lateral MF C. as the front, 1.45
     d_r: jax.Array  # -, rear lateral peak / Fz. chosen 1.6
-    e_r: jax.Array  # -, rear lateral MF E. BrianN92 -0.083
+    e_r: jax.Array  # -, rear lateral MF E. as the front, -1.5
     d_x: jax.Array  # -, longitudinal friction peak / Fz. BrianN92 MF_Long D 1.7
     # --- aerodynamics (racing-facts 3.3) ---
     cd_a: jax.Array  # m^2, drag coefficient times area. AWSIM 0.8581 (A=1)
@@ -83,6 +110,10 @@ class VehicleParams:
     gear_ratios: jax.Array  # (num_gears,), -, gearbox ratios 1..6. AWSIM
     final_drive: jax.Array  # -, final drive ratio. AWSIM 3.0
     driveline_eff: jax.Array  # -, engine-to-wheel efficiency. AV24 block 0.994
+    engine_friction_nm: jax.Array  # N m, closed-throttle engine drag at 0 rpm (intercept). coast-down fit 25
+    engine_friction_slope: jax.Array  # N m s/rad, its growth with engine speed. coast-down fit 0.019
+    idle_rpm: jax.Array  # rpm, below it the clutch slips and engine drag fades out. chosen 2000
+    driveline_drag: jax.Array  # N s/m, driveline spin loss at the wheels per m/s. chosen 1.0
     # --- brakes (racing-facts 3.4, 3.5) ---
     max_brake_force: jax.Array  # N, brake system limit at the contact patches
     brake_bias_front: jax.Array  # -, front share of brake force. AWSIM 0.54
@@ -121,20 +152,43 @@ def av21() -> VehicleParams:
         # Road friction: BrianN92 identified 1.0489; we keep 1.0 as the
         # nominal dry track so that Road.mu_scale reads as "grip vs nominal".
         mu=f32(1.0),
-        # Lateral Magic Formula shape per axle from BrianN92's identified fit
-        # (MF_Lat, AV24 block); shifts Sh/Sv dropped so the car is symmetric.
-        b_f=f32(17.20),
-        c_f=f32(1.672),
-        e_f=f32(0.183),
-        b_r=f32(17.47),
-        c_r=f32(1.758),
-        e_r=f32(-0.083),
-        # Load-normalised lateral peak: chosen. The fit's D in newtons
-        # (2651 / 3452 N) over static axle loads is only about 0.8: that fit
-        # comes from oval laps far below the peak. Racing slicks peak near
-        # 1.5-1.8 (the same source's longitudinal D is 1.7, TUM's generic
-        # single-seater uses 1.7); 1.6 gives about 1.6 g mechanical grip and
-        # mild understeer, B C D = 46 / 49 per rad (front / rear).
+        # Lateral tyres: the slope from the identified fit, the peak from
+        # racing slicks, the shape between them from the AV24 block.
+        # * Slope. BrianN92's single-track fit (m 800 kg, lf 1.7, lr 1.2;
+        #   front B 17, C 1.67, D 2651 N, E 0.2, Sh 0.007 rad, Sv 134.7 N;
+        #   rear B 17.4, C 1.7, D 3452 N, E -0.08, Sh 0.01 rad, Sv 194.07 N)
+        #   has axle stiffness B C D = 75.3 / 102.1 kN/rad; its shifts move
+        #   the zero-slip point off the curve's centre, where the slope is
+        #   72.6 / 95.1 kN/rad, and the point of zero force (straight
+        #   running, alpha = -0.0088 / -0.0119 rad) to 75.1 / 101.8 kN/rad
+        #   (jaxrace.vehicle.identified.axle_stiffness). A symmetric tyre
+        #   runs straight at zero force, so that slope is the target:
+        #   B C mu D Fz at static load (3480 / 4516 N here) gives B C =
+        #   13.48 / 14.09 per rad.
+        # * Peak. The fit's D over static load is only about 0.8: it comes
+        #   from oval laps far below the peak, so it says nothing about the
+        #   grip there. Racing slicks peak near 1.5-1.8 (the same source's
+        #   longitudinal D is 1.7, TUM's generic single-seater uses 1.7, the
+        #   AV24 block's PDy1 is 1.14-1.71); D stays 1.6, about 1.6 g
+        #   mechanical grip, and scales with load, downforce included.
+        # * Shape. Halving the slope at the same peak pushes the peak slip
+        #   angle out: with the fit's C and E (1.672 / 0.183 front) it
+        #   would sit at 10.4 deg and the force fall to 62 % by 90 deg.
+        #   The AV24 block's MF 5.2 coefficients, the only ones published
+        #   for this car family that see the peak, give C (PCy1) 1.36-1.55
+        #   and E (PEy1) -1.2 to -2.5: C 1.45, E -1.5 put the peak at
+        #   8.0 / 7.7 deg (90 % of it by 4.9 / 4.7 deg) and keep 84 % at
+        #   30 deg, 79 % at 90 deg, a racing slick's plateau (TUM's generic
+        #   single-seater MF peaks at 6.0 deg; the fit's own curve at
+        #   4.6 deg, but at half this peak). The slope then leaves
+        #   B = 9.3 / 9.7 per rad. Shifts are dropped so the car is
+        #   symmetric.
+        b_f=f32(9.3),
+        c_f=f32(1.45),
+        e_f=f32(-1.5),
+        b_r=f32(9.7),
+        c_r=f32(1.45),
+        e_r=f32(-1.5),
         d_f=f32(1.6),
         d_r=f32(1.6),
         d_x=f32(1.7),  # BrianN92 longitudinal MF D (friction coefficient)
@@ -149,6 +203,25 @@ def av21() -> VehicleParams:
         gear_ratios=f32([2.9167, 1.8750, 1.3809, 1.1154, 0.9600, 0.8889]),
         final_drive=f32(3.0),  # AWSIM, AV24 block
         driveline_eff=f32(0.994),  # AV24 block
+        # Engine braking: no AV-21 figure is published, so the closed-
+        # throttle friction and pumping torque T_0 + T_1 omega is fitted to
+        # the real car's coast-down (issue 30: about 1.4 m/s^2 at 10-15 m/s
+        # and 1.6 at 15-20 m/s, in first gear here), with aero, rolling and
+        # driveline losses counted: 25 N m + 0.018 N m s/rad, i.e. 31-39 N m
+        # from 3000 to 7500 rpm, a friction mean effective pressure
+        # (4 pi T / V_d, V_d = 2.0 l) of 193 kPa at 3000 rpm and 246 kPa at
+        # 7500 rpm, the order of rubbing friction plus closed-throttle
+        # pumping in a spark-ignition engine.
+        engine_friction_nm=f32(25.0),
+        engine_friction_slope=f32(0.018),
+        # Idle: chosen (no AV-21 figure). 2000 rpm is 7.2 m/s in first gear,
+        # below the speeds the coast-down figures cover.
+        idle_rpm=f32(2000.0),
+        # Driveline spin loss (gearbox churning, bearings, spool): chosen
+        # small, no AV-21 figure. 1 N per m/s is 0.02 m/s^2 of the coast-down
+        # at 15 m/s and 7 kW (2 % of peak power) at 84 m/s, which costs the
+        # flat-out top speed 0.7 %.
+        driveline_drag=f32(1.0),
         # BrianN92's decel limit 13.26 m/s^2 at this mass, as a force so a
         # heavier car brakes less. Close to the tyres' own limit at low speed.
         max_brake_force=f32(13.26 * mass),
@@ -166,9 +239,10 @@ def av21() -> VehicleParams:
         # AWSIM brake: 5 Hz and 0.04 s delay (tau about 0.03 s); engine
         # response is slower, 0.05 s covers both.
         accel_tau=f32(0.05),
-        # Kinematic blend band: below 3 m/s the tyre model is stiff
-        # (lateral eigenvalue about -820 / vx 1/s) and explicit integration
-        # at 10 ms would be unstable; by 6 m/s it is stable (see dynamics).
+        # Kinematic blend band: at low speed the tyre model is stiff (yaw
+        # eigenvalue about -380 / vx 1/s) and explicit integration at 10 ms
+        # is unstable below about 2 m/s; the band keeps the dynamic model
+        # out until 3 m/s and fully in from 6 m/s (see dynamics).
         v_blend_low=f32(3.0),
         v_blend_high=f32(6.0),
     )
@@ -286,7 +360,11 @@ _RANGES = (
     ("redline_rpm", 100.0, 1e5),
     ("gear_ratios", 1e-3, 100.0),
     ("final_drive", 1e-3, 100.0),
-    ("driveline_eff", 0.0, 1.0),
+    ("driveline_eff", 1e-3, 1.0),
+    ("engine_friction_nm", 0.0, 1e4),
+    ("engine_friction_slope", 0.0, 100.0),
+    ("idle_rpm", 1.0, 1e5),
+    ("driveline_drag", 0.0, 1e4),
     ("max_brake_force", 0.0, 1e7),
     ("brake_bias_front", 0.0, 1.0),
     ("max_steer", 1e-3, 0.78),
@@ -345,22 +423,12 @@ def aero_forces(params: VehicleParams, vx, drag_scale=1.0, downforce_scale=1.0):
     )
 
 
-def drive_force_limit(params: VehicleParams, vx):
-    """Most drive force the engine can put at the wheels at ``vx`` (N).
+def _engine_forces(params: VehicleParams, vx):
+    """Full-throttle force and closed-throttle engine drag at the wheels (N, N).
 
-    Automatic best gear: for each gear ``i`` the engine turns at
-    ``w_i = vx G_i G_fd / r_w`` and gives ``min(T_max G_i G_fd eta / r_w,
-    P_max eta / vx)`` (flat torque up to the power corner, then flat power),
-    faded to zero over the last `REV_LIMITER_BAND_RPM` below redline; the
-    best gear is the largest of these. No engine braking: a zero request
-    gives zero force.
-
-    Args:
-        params: one car's parameters (or broadcastable leaves).
-        vx: forward speed (m/s), >= 0.
-
-    Returns:
-        Force (N), same shape as ``vx``.
+    One pass over the gears for both, so the dynamics reads each gear's
+    engine speed and rev-limiter fade once. See `drive_force_limit` and
+    `engine_brake_force` for the laws.
     """
     eta = params.driveline_eff
     wheel_to_engine = params.final_drive / params.wheel_radius  # (rad/s)/(m/s)
@@ -371,13 +439,89 @@ def drive_force_limit(params: VehicleParams, vx):
     moving = vx > 1e-3
     f_power = jnp.where(moving, params.max_power_w * eta / jnp.where(moving, vx, 1.0), 1e9)
     best = jnp.zeros_like(vx * eta)
-    for i in range(_num_gears(params)):  # static unroll: stays one fused loop
-        g = params.gear_ratios[..., i]
-        f_torque = params.max_torque_nm * g * wheel_to_engine * eta
-        omega = vx * g * wheel_to_engine
-        fade = jnp.clip((omega_red - omega) / band, 0.0, 1.0)
+    # Engine drag in the selected gear: the gear weights w_i move from gear i
+    # to gear i + 1 across gear i's rev-limiter band, so the drag is a
+    # continuous function of speed; sum_i w_i k_i and sum_i w_i k_i^2 (k_i
+    # the gear's wheel-to-engine ratio) carry it through the loop.
+    remaining = jnp.ones_like(best)
+    k1 = jnp.zeros_like(best)
+    k2 = jnp.zeros_like(best)
+    num_gears = _num_gears(params)
+    for i in range(num_gears):  # static unroll: stays one fused loop
+        k = params.gear_ratios[..., i] * wheel_to_engine
+        f_torque = params.max_torque_nm * k * eta
+        fade = jnp.clip((omega_red - vx * k) / band, 0.0, 1.0)
         best = jnp.maximum(best, fade * jnp.minimum(f_torque, f_power))
-    return best
+        w = remaining * fade if i < num_gears - 1 else remaining  # past the top gear's limiter: still in it
+        k1 = k1 + w * k
+        k2 = k2 + w * (k * k)
+        remaining = remaining - w
+    # T_f(omega) k / eta with omega = k vx: engine torque reflected to the
+    # wheels, divided by eta because the power now flows from the wheels back.
+    t = jnp.clip(vx * k1 / (params.idle_rpm * RPM_TO_RAD_S), 0.0, 1.0)
+    clutch = t * t * (3.0 - 2.0 * t)
+    f_brake = clutch * (params.engine_friction_nm * k1 + params.engine_friction_slope * vx * k2) / eta
+    return best, f_brake
+
+
+def engine_brake_force(params: VehicleParams, vx):
+    """Closed-throttle drag of the engine at the rear wheels at ``vx`` (N, >= 0).
+
+    The friction and pumping torque of a closed-throttle engine grows with
+    its speed, ``T_f(omega) = T_0 + T_1 omega`` (`engine_friction_nm`,
+    `engine_friction_slope`), and reaches the wheels through the selected
+    gear: ``F = T_f(omega_i) k_i / eta`` with ``omega_i = k_i vx`` and ``k_i =
+    G_i G_fd / r_w``. The selected gear is the one `drive_force_limit`
+    drives in, the lowest gear still below its rev limiter; across a gear's
+    limiter band the drag blends linearly into the next gear's. Below
+    `idle_rpm` of engine speed the clutch slips: the drag fades out with a
+    smoothstep in engine speed, so it is zero at standstill.
+
+    Args:
+        params: one car's parameters (or broadcastable leaves).
+        vx: forward speed (m/s), >= 0.
+
+    Returns:
+        Force (N), same shape as ``vx``.
+    """
+    return _engine_forces(params, vx)[1]
+
+
+def drivetrain_drag_force(params: VehicleParams, vx):
+    """Everything the drivetrain takes from the rear wheels with the throttle closed (N, >= 0).
+
+    ``F_dt = engine_brake_force(vx) + c_dl vx``: engine drag in gear plus the
+    driveline's spin loss (`driveline_drag`, bearings and gear churning),
+    which acts whatever the throttle does.
+    """
+    return engine_brake_force(params, vx) + params.driveline_drag * vx
+
+
+def drive_force_limit(params: VehicleParams, vx):
+    """Largest useful drive request at ``vx`` (N): full throttle.
+
+    The request ``m ax`` (ax > 0) is the combustion force at the wheels; the
+    engine's own drag comes off it (`engine_brake_force`, what a closed
+    throttle leaves) and so does the driveline loss, so the net drive at
+    the rear tyres is ``min(m ax, F_max) - drivetrain_drag_force(vx)``. The
+    limit is ``F_max = F_eng(vx) + engine_brake_force(vx)``, where
+    ``F_eng`` is the published full-throttle curve at the wheels (brake
+    torque and power are measured net of engine friction): automatic best
+    gear, for each gear ``i`` ``min(T_max G_i G_fd eta / r_w, P_max eta /
+    vx)`` (flat torque up to the power corner, then flat power), faded to
+    zero over the last `REV_LIMITER_BAND_RPM` below redline; the best gear
+    is the largest of these. Flat out, the net is therefore ``F_eng(vx) -
+    c_dl vx``: only the driveline loss costs top speed.
+
+    Args:
+        params: one car's parameters (or broadcastable leaves).
+        vx: forward speed (m/s), >= 0.
+
+    Returns:
+        Force (N), same shape as ``vx``.
+    """
+    f_eng, f_brake = _engine_forces(params, vx)
+    return f_eng + f_brake
 
 
 def rear_traction_limit(params: VehicleParams, fz_r0, mu_x):
@@ -412,19 +556,24 @@ def ggv_limits(params: VehicleParams, v, mu_scale=1.0):
 
     The same force laws as `jaxrace.vehicle.dynamics`, in steady state:
 
-    * ``ax_drive_max = min(F_eng(v), mu_x Fz_r0 / (1 - mu_x h / L)) / m``:
-      engine (best gear, power, torque, rev limit) or rear traction with
-      load transfer;
-    * ``ax_brake_max``: deceleration magnitude, the brake force split by the
-      front bias, each axle capped by its grip ``mu_x Fz`` (load transfer
-      from the braking force itself);
+    * ``ax_drive_max = min(F_max(v), mu_x Fz_r0 / (1 - mu_x h / L) + F_dt(v)) / m``:
+      the full-throttle request of `drive_force_limit` (best gear, power,
+      torque, rev limit) or the request that saturates rear traction with
+      load transfer (``F_dt`` the `drivetrain_drag_force` the rear wheels
+      give up first);
+    * ``ax_brake_max``: deceleration magnitude of the brakes alone, the brake
+      force split by the front bias, the rear axle also carrying ``F_dt``,
+      each axle capped by its grip ``mu_x Fz`` (load transfer from the
+      braking force itself), less ``F_dt`` (it is in ``resistance_accel``);
+      below zero only where rear grip cannot carry even ``F_dt``;
     * ``ay_max = min(mu D_f Fz_f L / lr, mu D_r Fz_r L / lf) / m``: the axle
       that saturates first when the lateral force is shared as yaw balance
       requires (``F_f lf = F_r lr``);
 
     with ``Fz`` the static axle loads plus aero downforce at ``v`` and
-    ``mu_x = mu mu_scale d_x``. Aero drag and rolling resistance are NOT
-    subtracted: the net forward acceleration is ``ax - resistance_accel(v)``.
+    ``mu_x = mu mu_scale d_x``. Aero drag, rolling resistance and the
+    drivetrain drag are NOT subtracted: these are limits on the request, and
+    the net forward acceleration is ``ax - resistance_accel(v)``.
     The model's combined limit is a friction ellipse per axle, so
     ``(ax / ax_max)^2 + (ay / ay_max)^2 <= 1`` is the planner's envelope.
 
@@ -446,18 +595,24 @@ def ggv_limits(params: VehicleParams, v, mu_scale=1.0):
     mu_x = params.mu * mu_scale * params.d_x
     k = params.cog_height / wheelbase
 
-    f_drive = jnp.minimum(drive_force_limit(params, v), rear_traction_limit(params, fz_r, mu_x))
+    # Requests, as the dynamics reads them: the drivetrain drag comes off the
+    # rear wheels first, so the drive request that saturates rear traction is
+    # the traction limit plus that drag.
+    f_dt = drivetrain_drag_force(params, v)
+    f_drive = jnp.minimum(drive_force_limit(params, v), rear_traction_limit(params, fz_r, mu_x) + f_dt)
 
     # Brakes, as the dynamics computes them: transfer from the brake force
-    # capped by total grip, then each axle clipped to its own grip.
+    # plus the drivetrain drag, capped by total grip, then each axle clipped
+    # to its own grip (the drivetrain drag rides on the rear axle). The
+    # drag is then taken back out, since resistance_accel counts it.
     bias = params.brake_bias_front
     f_b = params.max_brake_force
-    f_lt = jnp.minimum(f_b, mu_x * (fz_f + fz_r))
+    f_lt = jnp.minimum(f_b + f_dt, mu_x * (fz_f + fz_r))
     fz_fb = fz_f + f_lt * k
     fz_rb = jnp.maximum(fz_r - f_lt * k, 0.0)
     f_brake = jnp.minimum(bias * f_b, mu_x * fz_fb) + jnp.minimum(
-        (1.0 - bias) * f_b, mu_x * fz_rb
-    )
+        (1.0 - bias) * f_b + f_dt, mu_x * fz_rb
+    ) - f_dt
 
     mu_l = params.mu * mu_scale
     ay = jnp.minimum(
@@ -468,11 +623,16 @@ def ggv_limits(params: VehicleParams, v, mu_scale=1.0):
 
 
 def resistance_accel(params: VehicleParams, v, drag_scale=1.0):
-    """Deceleration from aero drag and rolling resistance at ``v`` (m/s^2).
+    """Coast-down deceleration at ``v`` (m/s^2): throttle closed, in gear, flat road.
 
-    ``(0.5 rho CdA v^2 drag_scale + c_roll (m g + F_down)) / m`` on a flat
-    road; what `ggv_limits` leaves out.
+    ``(0.5 rho CdA v^2 drag_scale + c_roll (m g + F_down) + F_dt(v)) / m``
+    with ``F_dt`` the `drivetrain_drag_force` (engine drag in the selected
+    gear plus the driveline loss); what `ggv_limits` leaves out. A zero
+    request gives exactly this deceleration, and a request ``a +
+    resistance_accel(v)`` gives a net acceleration ``a`` while no limit
+    binds (the rear tyres' grip, the brakes', the engine's).
     """
     v = jnp.asarray(v, jnp.float32)
     drag, df_f, df_r = aero_forces(params, v, drag_scale)
-    return (drag + params.c_roll * (params.mass * GRAVITY + df_f + df_r)) / params.mass
+    resist = drag + params.c_roll * (params.mass * GRAVITY + df_f + df_r)
+    return (resist + drivetrain_drag_force(params, v)) / params.mass

@@ -62,8 +62,8 @@ def _road_array(road) -> np.ndarray:
     return np.asarray(road, np.float64)
 
 
-def drive_force_limit(p: dict, vx):
-    """Engine force at the wheels, best gear (N); see params.drive_force_limit."""
+def full_throttle_force(p: dict, vx):
+    """Published engine curve at the wheels, best gear (N); see params.drive_force_limit."""
     vx = np.asarray(vx, np.float64)
     eta = p["driveline_eff"]
     k = p["final_drive"] / p["wheel_radius"]
@@ -79,6 +79,47 @@ def drive_force_limit(p: dict, vx):
         fade = np.clip((omega_red - vx * g * k) / band, 0.0, 1.0)
         best = np.maximum(best, fade * np.minimum(f_torque, f_power))
     return best
+
+
+def engine_brake_force(p: dict, vx):
+    """Closed-throttle engine drag at the wheels (N); see params.engine_brake_force.
+
+    Written per gear: gear i is engaged while the lower gears are past their
+    rev limiters, ``share_i = fade_i * prod_{j < i} (1 - fade_j)`` (the top
+    gear takes whatever share is left), and each engaged gear contributes its
+    engine's friction torque at its own engine speed, reflected to the wheels.
+    """
+    vx = np.asarray(vx, np.float64)
+    ratio = p["final_drive"] / p["wheel_radius"]
+    omega_red = p["redline_rpm"] * RPM_TO_RAD_S
+    band = REV_LIMITER_BAND_RPM * RPM_TO_RAD_S
+    gears = p["gear_ratios"]
+    n = gears.shape[-1]
+    shape = np.broadcast(vx, p["driveline_eff"]).shape
+    below = np.ones(shape)  # product of (1 - fade) over the lower gears
+    force = np.zeros(shape)
+    omega_sel = np.zeros(shape)  # engine speed of the selected gear (share-weighted)
+    for i in range(n):
+        k = gears[..., i] * ratio
+        omega = vx * k
+        fade = np.clip((omega_red - omega) / band, 0.0, 1.0)
+        share = below * fade if i < n - 1 else below
+        torque = p["engine_friction_nm"] + p["engine_friction_slope"] * omega
+        force = force + share * torque * k / p["driveline_eff"]
+        omega_sel = omega_sel + share * omega
+        below = below * (1.0 - fade)
+    t = np.clip(omega_sel / (p["idle_rpm"] * RPM_TO_RAD_S), 0.0, 1.0)
+    return force * (3.0 * t**2 - 2.0 * t**3)
+
+
+def drive_force_limit(p: dict, vx):
+    """Largest drive request (N): full throttle plus the engine drag it cancels first."""
+    return full_throttle_force(p, vx) + engine_brake_force(p, vx)
+
+
+def drivetrain_drag_force(p: dict, vx):
+    """Engine drag in gear plus the driveline's spin loss (N)."""
+    return engine_brake_force(p, vx) + p["driveline_drag"] * np.asarray(vx, np.float64)
 
 
 def magic_formula(alpha, b, c, e):
@@ -120,9 +161,11 @@ def derivatives(p: dict, s: np.ndarray, u: np.ndarray, road: np.ndarray) -> np.n
     f_drive = np.minimum(np.maximum(f_req, 0.0), drive_force_limit(p, vx))
     f_brake = np.minimum(np.maximum(-f_req, 0.0), p["max_brake_force"])
 
+    f_dt = drivetrain_drag_force(p, vx)  # on the rear wheels, whatever the request
+
     ratio = np.minimum(mu_x * p["cog_height"] / wheelbase, MAX_TRANSFER_RATIO)
     rear_traction = mu_x * fz0_r / (1.0 - ratio)
-    f_lt = np.minimum(f_drive, rear_traction) - np.minimum(f_brake, mu_x * (fz0_f + fz0_r))
+    f_lt = np.clip(f_drive - f_dt - f_brake, -mu_x * (fz0_f + fz0_r), rear_traction)
     dfz = f_lt * p["cog_height"] / wheelbase
     fz_min = 0.5 * FZ_MIN_FRAC * m * GRAVITY
     fz_f = np.maximum(fz0_f - dfz, fz_min)
@@ -130,7 +173,7 @@ def derivatives(p: dict, s: np.ndarray, u: np.ndarray, road: np.ndarray) -> np.n
 
     bias = p["brake_bias_front"]
     fx_f_req = -np.minimum(bias * f_brake, mu_x * fz_f)
-    fx_r_req = np.clip(f_drive - (1.0 - bias) * f_brake, -mu_x * fz_r, mu_x * fz_r)
+    fx_r_req = np.clip(f_drive - f_dt - (1.0 - bias) * f_brake, -mu_x * fz_r, mu_x * fz_r)
 
     vx_s = np.maximum(vx, VX_FLOOR)
     alpha_f = delta - np.arctan((vy + lf * r) / vx_s)
