@@ -18,10 +18,19 @@ racing-facts.md 4.1). The command is
 
     steer = -K(vx) [e_y(d), de_y, e_psi, de_psi] + delta_ff(vx, kappa_ref(s))
 
-with delta_ff = (L + K_us vx^2) kappa + K_2 e_psi_ss the steady-turn
-feed-forward (kinematic, understeer and the heading-error offset), K from the DARE of the discretised error model at the control period,
-scheduled over speed (:mod:`jaxrace.control.lqr`), and the kinematic plus
-understeer feed-forward. It has no bank compensation and no actuator-delay
+with delta_ff = (L + K_us(vx) vx^2) kappa + K_2 e_psi_ss the steady-turn
+feed-forward (kinematic, understeer and the heading-error offset), K from
+the DARE of the discretised error model at the control period, scheduled
+over speed (:mod:`jaxrace.control.lqr`). The gains are designed on the axle
+stiffness at static load; the feed-forward's understeer gradient K_us(vx)
+and heading-error offset use the stiffness at the loads of steady running
+at the car's speed (downforce, and the rearward transfer of the drive force
+that holds the speed; `jaxrace.vehicle.params.cornering_stiffness`),
+interpolated on the same speed grid: the AV-21's tyres stiffen with load
+and its downforce sits further back than its weight, so K_us grows from
+about 2e-4 rad per m/s^2 standing to about 7e-4 at 70-80 m/s, and a
+static-load feed-forward would leave the feedback nearly half the steer
+of a fast turn. It has no bank compensation and no actuator-delay
 preview; that is deliberate, since the expert's skilled controller has both,
 and the difference is what a residual policy can learn.
 
@@ -44,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jaxrace.control.lqr import GainSchedule, build_gain_schedule, gain_at
+from jaxrace.control.lqr import GainSchedule, build_gain_schedule, gain_at, understeer_gradient
 from jaxrace.track.frenet import interp_periodic
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import CarState, Controls
@@ -140,11 +149,23 @@ class ForwardConfig:
 
 @struct.dataclass
 class ForwardController:
-    """Traced data of the forward controller: the gain schedule and its vehicle model."""
+    """Traced data of the forward controller: the gain schedule and its vehicle model.
+
+    Attributes:
+      schedule: LQR gains on the speed grid (S,), designed on the axle
+        stiffness at static load.
+      wheelbase: () L = lf + lr, m.
+      understeer: () K_us at static load, rad per m/s^2.
+      understeer_at_speed: (S,) K_us at the loads of steady running at each
+        grid speed, rad per m/s^2: the feed-forward's.
+      epsi_ss_gradient_at_speed: (S,) lf m / (cr L) at those loads, s^2/m.
+    """
 
     schedule: GainSchedule
     wheelbase: jnp.ndarray
     understeer: jnp.ndarray
+    understeer_at_speed: jnp.ndarray
+    epsi_ss_gradient_at_speed: jnp.ndarray
 
 
 def make_forward_controller(vehicle: VehicleParams | None = None, config: ForwardConfig = ForwardConfig(),
@@ -163,8 +184,12 @@ def make_forward_controller(vehicle: VehicleParams | None = None, config: Forwar
         r = config.r * jnp.maximum(speeds / config.r_ref_speed, 1.0) ** config.r_growth
     schedule = build_gain_schedule(speeds, q, r, dt, vehicle.mass, vehicle.lf, vehicle.lr, vehicle.iz, cf, cr,
                                    steer_tau=vehicle.steer_tau if config.steer_lag else None)
+    cf_v, cr_v = cornering_stiffness(vehicle, schedule.speeds)
+    wheelbase = vehicle.lf + vehicle.lr
     return ForwardController(schedule=schedule, wheelbase=schedule.wheelbase,
-                             understeer=schedule.understeer_gradient)
+                             understeer=schedule.understeer_gradient,
+                             understeer_at_speed=understeer_gradient(vehicle.mass, vehicle.lf, vehicle.lr, cf_v, cr_v),
+                             epsi_ss_gradient_at_speed=vehicle.lf * vehicle.mass / (cr_v * wheelbase))
 
 
 def error_state(track: Track, ref: Reference, car: CarState, s, ey, epsi, lookahead, offset=0.0, slope=None):
@@ -200,9 +225,10 @@ def forward_steer(ctrl: ForwardController, track: Track, ref: Reference, car: Ca
 def lqr_steer(ctrl: ForwardController, car: CarState, x, kappa, kappa_tyre, max_correction_accel=None):
     """LQR steer around the steady turn: ``delta* - K (x - x*)``.
 
-    ``delta* = L kappa + K_us vx^2 kappa_tyre`` is the steady road-wheel
+    ``delta* = L kappa + K_us(vx) vx^2 kappa_tyre`` is the steady road-wheel
     angle (``kappa_tyre`` lets a caller correct the tyre demand for
-    banking) and x* its steady error state (e_psi = e_psi_ss; with the
+    banking; ``K_us(vx)`` at the loads of the speed, see the module
+    docstring) and x* its steady error state (e_psi = e_psi_ss; with the
     steering-lag design also delta = delta*).
 
     ``max_correction_accel`` (m/s^2), when given, bounds the feedback
@@ -213,13 +239,14 @@ def lqr_steer(ctrl: ForwardController, car: CarState, x, kappa, kappa_tyre, max_
     sched = ctrl.schedule
     k = gain_at(sched, car.vx)
     vx2 = car.vx * car.vx
-    delta_ss = sched.wheelbase * kappa + sched.understeer_gradient * vx2 * kappa_tyre
-    epsi_ss = -sched.lr * kappa + sched.epsi_ss_gradient * vx2 * kappa_tyre
+    k_us = jnp.interp(car.vx, sched.speeds, ctrl.understeer_at_speed)
+    delta_ss = sched.wheelbase * kappa + k_us * vx2 * kappa_tyre
+    epsi_ss = -sched.lr * kappa + jnp.interp(car.vx, sched.speeds, ctrl.epsi_ss_gradient_at_speed) * vx2 * kappa_tyre
     u = delta_ss - jnp.dot(k[:4], x) + k[2] * epsi_ss
     if k.shape[-1] == 5:
         u = u - k[4] * (car.steer - delta_ss)
     if max_correction_accel is not None:
-        limit = ((sched.wheelbase + sched.understeer_gradient * vx2) * max_correction_accel
+        limit = ((sched.wheelbase + k_us * vx2) * max_correction_accel
                  / jnp.maximum(vx2, 25.0))
         u = delta_ss + jnp.clip(u - delta_ss, -limit, limit)
     return u

@@ -16,7 +16,8 @@ Derived quantities used by planners (all on a flat road, no slipstream):
 * static axle loads ``Fz_f0 = m g lr / L``, ``Fz_r0 = m g lf / L``, plus the
   aero downforce ``0.5 rho ClA_{f,r} v^2`` on each axle;
 * cornering stiffness ``C_alpha = B C (mu D) Fz`` (slope of the Magic Formula
-  at zero slip), `cornering_stiffness`;
+  at zero slip) at static load or at the loads of steady running at a speed,
+  `cornering_stiffness`;
 * the engine's full-throttle force at the wheels ``F_eng(v) = max_i s_i(v)
   min(T_max G_i G_fd eta / r_w, P_max eta / v)`` (best gear ``i``, soft
   rev limiter ``s_i``) and the largest drive request, `drive_force_limit`;
@@ -534,18 +535,33 @@ def rear_traction_limit(params: VehicleParams, fz_r0, mu_x):
     return mu_x * fz_r0 / (1.0 - ratio)
 
 
-def cornering_stiffness(params: VehicleParams):
-    """Front and rear axle cornering stiffness at static load (N/rad).
+def cornering_stiffness(params: VehicleParams, v=0.0):
+    """Front and rear axle cornering stiffness (N/rad) of the car running steadily at ``v`` on a flat road.
 
-    ``C_alpha = B C (mu D) Fz_static`` (slope of the Magic Formula at zero
-    slip), with ``Fz_f = m g lr / L`` and ``Fz_r = m g lf / L``; no downforce.
+    ``C_alpha = B C (mu D) Fz`` (slope of the Magic Formula at zero slip)
+    at the axle loads of steady running: the static weight ``m g lr / L``,
+    ``m g lf / L``, plus each axle's downforce ``0.5 rho ClA v^2``, shifted
+    rearward by ``F h / L`` where ``F`` is the rear tyres' drive force that
+    holds the speed against aero drag and rolling resistance. The tyres'
+    load-normalised peak scales with that load. ``v = 0`` (the default) is
+    the static load.
+
+    Args:
+        params: one car's parameters (or leaves broadcastable with ``v``).
+        v: speed (m/s), any shape.
 
     Returns:
-        ``(cf, cr)``, each of the shape of ``params.mass``.
+        ``(cf, cr)``, each of the broadcast shape of ``params.mass`` and ``v``.
     """
+    v = jnp.asarray(v, jnp.float32)
     wheelbase = params.wheelbase
-    fz_f = params.mass * GRAVITY * params.lr / wheelbase
-    fz_r = params.mass * GRAVITY * params.lf / wheelbase
+    drag, down_f, down_r = aero_forces(params, v)
+    weight = params.mass * GRAVITY
+    # A standing car needs no drive force (rolling resistance acts only while rolling).
+    drive = jnp.where(v > 0.0, drag + params.c_roll * (weight + down_f + down_r), 0.0)
+    transfer = drive * params.cog_height / wheelbase
+    fz_f = weight * params.lr / wheelbase + down_f - transfer
+    fz_r = weight * params.lf / wheelbase + down_r + transfer
     cf = params.b_f * params.c_f * params.mu * params.d_f * fz_f
     cr = params.b_r * params.c_r * params.mu * params.d_r * fz_r
     return cf, cr
