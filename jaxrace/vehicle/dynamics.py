@@ -71,11 +71,11 @@ each velocity derivative is ``kin + w (dyn - kin)``, and ``vx_dot >= 0``
 where ``vx <= 0`` (no reverse). Below ``v_blend_low`` the model is purely
 kinematic, above ``v_blend_high`` purely dynamic. The tyre model's stiffest
 mode (yaw, about ``-380 / vx`` 1/s at static load) is stable for the
-default 10 ms Heun step from about 2 m/s, below the band. The blend is on vx, not on the speed over ground, on purpose:
-with vx >= 0 a spun car ends up sliding sideways at vx = 0, where the
-dynamic model (both axles at 90 deg slip, unequal Magic Formula plateaus)
-would spin it up like a top; the capped kinematic relaxation slides it to a
-stop instead.
+default 10 ms Heun step from about 2 m/s, below the band. The blend is on
+vx, not on the speed over ground, on purpose: with vx >= 0 a spun car ends
+up sliding sideways at vx = 0, where the dynamic model (both axles at 90 deg
+slip, unequal Magic Formula plateaus) would spin it up like a top; the
+capped kinematic relaxation slides it to a stop instead.
 
 Integration (`step`): `DEFAULT_SUBSTEPS` substeps of the `DEFAULT_SCHEME`
 Runge-Kutta scheme per ``dt``; after every substep ``vx >= 0`` (no reverse:
