@@ -24,7 +24,7 @@ from jaxrace.track import (
     procedural_outline,
     to_frenet,
 )
-from jaxrace.track.track import segments_intersect
+from jaxrace.track.prepare import segments_intersect
 
 
 @functools.lru_cache(maxsize=None)
