@@ -369,6 +369,8 @@ def test_config_validation_names_the_bad_value():
         CollisionConfig(restitution=1.5)
     with pytest.raises(ValueError, match="iterations"):
         CollisionConfig(iterations=0)
+    with pytest.raises(ValueError, match="max_progress_gap_m"):
+        CollisionConfig(max_progress_gap_m=0.0)
 
 
 def _random_races(num_races, seed, spread):
@@ -420,6 +422,39 @@ def test_jit_and_vmap_match_eager(mode, spread):
     for g, w in zip(got, want):
         for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(w)):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=2e-4)
+
+
+_with_progress = jax.jit(jax.vmap(lambda a, p: resolve_collisions(DEFAULT, *a, progress=p, lap_length=2000.0),
+                                  in_axes=(None, 0)))
+
+
+def test_progress_filter_separates_the_levels_of_a_crossover():
+    """Bodies that overlap in x-y but are more than max_progress_gap_m apart in
+    progress (modulo the 2000 m lap) are on different levels and pass through
+    each other; closer ones collide as without the filter, in the batched
+    (vmapped) kernel as in the per-race call."""
+    state = scenario("t_bone", 30.0)
+    args = tuple(state[k] for k in ARGS)
+    progress = jnp.asarray([
+        [100.0, 103.0, 0.0, 0.0],  # 3 m apart: contact
+        [100.0, 1100.0, 0.0, 0.0],  # 1000 m: the other branch of a figure of eight
+        [1998.0, 4003.0, 0.0, 0.0],  # two laps on, 5 m across the line: contact
+        [100.0, 149.0, 0.0, 0.0],  # 49 m: inside the 50 m gap
+        [100.0, 151.0, 0.0, 0.0],  # 51 m: outside
+    ], jnp.float32)
+    pos, vel, omega, rec = _with_progress(args, progress)
+    touched = np.asarray(rec.in_contact[:, :2]).all(axis=1)
+    np.testing.assert_array_equal(touched, [True, False, True, True, False])
+    np.testing.assert_array_equal(pos[1], state["pos"])
+    np.testing.assert_array_equal(vel[1], state["vel"])
+    plain = run(DEFAULT, state)
+    for got, want in zip(jax.tree.leaves((pos[0], vel[0], omega[0], jax.tree.map(lambda x: x[0], rec))),
+                         jax.tree.leaves(plain)):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    single = jax.jit(lambda a, p: resolve_collisions(DEFAULT, *a, progress=p, lap_length=2000.0))
+    for r in range(len(progress)):
+        one = single(args, progress[r])
+        assert bool(one[3].in_contact[0]) == touched[r]
 
 
 def test_contact_cap_per_race():

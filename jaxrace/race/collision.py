@@ -11,7 +11,18 @@ first K = ``max_contacts`` candidates of a race, in pair order, get a slot.
 The test itself runs in a cyclic order (car i against car i + k mod C,
 k = 1..C/2: the partner rows are contiguous slices of the cars stacked on
 themselves, with no gather); the prefix counts that assign the slots map it
-back to pair order, so the choice of slots is the same.
+back to pair order, so the choice of slots is the same. Given the cars'
+progress along the lap, a pair whose progress differs by more than
+``max_progress_gap_m`` (modulo the lap) is never a candidate: on a track that
+crosses itself (a bridge, :mod:`jaxrace.track.prepare`) two cars can share an
+x-y position on different levels. Bodies that touch on one level are at most
+a body diagonal d apart, which along the centre line is at most
+d / (1 - kappa ey) <= d / FOLD_MARGIN = 26 m for the AV-21 (track
+preparation keeps the Frenet Jacobian 1 - kappa ey >= 0.2 across the road),
+plus the metre each car moved since its progress was measured, so the 50 m
+default never drops a real contact, and a crossover's branches are at least
+200 m apart. The fractional lap s / L - floor(s / L) of each car is
+compared, so the test needs no modulo per pair.
 
 Narrow phase (separating-axis test). For a slot with centre offset
 d = p_b - p_a, face axis k of a (unit u_a or v_a) and half extents
@@ -112,6 +123,9 @@ class CollisionConfig:
             batch (e.g. 0.25 gives 1024 slots for 4096 races). A step with
             more contacts than that runs the slots again on the races that
             did not fit (as many pages as it needs): same result, slower.
+        max_progress_gap_m: m; when the cars' progress is given, pairs whose
+            progress differs by more than this modulo the lap never collide
+            (cars on the two levels of a crossover; module docstring).
     """
 
     enabled: bool = True
@@ -124,6 +138,7 @@ class CollisionConfig:
     axis_speed_floor_mps: float = 1.0
     max_contacts: int = 4
     batch_slots_per_race: float = 0.25
+    max_progress_gap_m: float = 50.0
 
     def __post_init__(self):
         if not 0.0 <= self.restitution <= 1.0:
@@ -148,6 +163,8 @@ class CollisionConfig:
             raise ValueError(
                 f"batch_slots_per_race must be > 0, got {self.batch_slots_per_race!r}"
             )
+        if not self.max_progress_gap_m > 0.0:
+            raise ValueError(f"max_progress_gap_m must be > 0, got {self.max_progress_gap_m!r}")
 
 
 @struct.dataclass
@@ -414,12 +431,15 @@ def _pair_tables(num_cars: int):
     return ia.astype(np.int32), ib.astype(np.int32), tri @ perm, keep, np.concatenate([eye, eye])
 
 
-def _broad_phase(px, py, c, s, h, w, active, twice_eye, keep, group=None):
+def _broad_phase(px, py, c, s, h, w, active, twice_eye, keep, group=None, lap_frac=None, lap=None, gap=None):
     """Conservative SAT of all pairs with the batch's largest body: (K C, R) bool.
 
     px, py, c, s, active: (R, C); h, w: largest half length / width
     (scalars); rows in the cyclic order of :func:`_pair_tables`. ``group``
     (R, C) or None: pairs of different groups are never candidates.
+    ``lap_frac`` (R, C) or None: each car's fractional lap s / L - floor(s / L)
+    in [0, 1), with ``lap`` (R,) the lap length L, m: pairs more than ``gap``
+    m apart in progress (the shorter way round) are never candidates.
 
     The overlap of b along a's long axis is h_a + h_b |cos| + w_b |sin| <=
     h (1 + |cos|) + w |sin| for the largest half extents h, w, and likewise
@@ -439,7 +459,11 @@ def _broad_phase(px, py, c, s, h, w, active, twice_eye, keep, group=None):
     # partner of row i at shift k is row i + k, a contiguous slice, so the
     # pair loop reads no gather (XLA:CPU fuses a gather into the pair loop
     # and runs it 1.5-2x slower) and no pair array is written to memory.
-    fields = [px, py, c, s] + ([] if group is None else [group.astype(dtype)])
+    extra = [] if group is None else [group.astype(dtype)]
+    if lap_frac is not None:
+        extra.append(lap_frac)
+        gap_frac = gap / lap  # (R,): the gap as a fraction of the lap
+    fields = [px, py, c, s] + extra
     twice = jnp.einsum("kc,rc->kr", jnp.asarray(twice_eye, dtype), jnp.concatenate(fields, axis=0))
     field = lambda f, k: twice[k:k + num_cars, f * num_races:(f + 1) * num_races]  # noqa: E731
     blocks = []
@@ -456,6 +480,10 @@ def _broad_phase(px, py, c, s, h, w, active, twice_eye, keep, group=None):
                & (jnp.abs(dy * cb - dx * sb) < r_lat))
         if group is not None:
             hit = hit & (field(4, k) == field(4, 0))
+        if lap_frac is not None:
+            f = 4 if group is None else 5
+            apart = jnp.abs(field(f, k) - field(f, 0))
+            hit = hit & (jnp.minimum(apart, 1.0 - apart) <= gap_frac)
         blocks.append(hit)
     return jnp.concatenate(blocks, axis=0) & jnp.asarray(keep)
 
@@ -467,8 +495,11 @@ def _kth_pair(cum, k):
 
 
 def _collide(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, length, width, active, group=None,
-             batched=False):
+             progress=None, lap=None, batched=False):
     """Collision kernel for R races: per-car arrays (R, C), pos and vel (R, C, 2).
+
+    ``progress`` (R, C) and ``lap`` (R,), m, or None: the cars' progress and
+    the lap length, for the broad phase's progress filter.
 
     ``batched``: the vmapped (forward-only) call. It runs the solver on
     shared slots, page by page (:func:`_paged`; none on a step without
@@ -495,7 +526,12 @@ def _collide(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, length, wi
     length, width = finite(length), finite(width)
     h = 0.5 * jnp.max(length)
     w = 0.5 * jnp.max(width)
-    candidate = _broad_phase(px, py, c, s, h, w, active, twice_eye, keep, group)
+    lap_frac = None
+    if progress is not None:
+        turns = finite(progress) / lap[:, None]
+        lap_frac = turns - jnp.floor(turns)
+    candidate = _broad_phase(px, py, c, s, h, w, active, twice_eye, keep, group, lap_frac, lap,
+                             config.max_progress_gap_m)
     cand_f = candidate.astype(dtype)  # (K C, R), cyclic order
     tri = jnp.asarray(tri, dtype)  # cyclic order -> inclusive counts in pair order
     count = jnp.minimum(jnp.sum(cand_f, axis=0), k_max).astype(jnp.int32)  # (R,) slots per race
@@ -732,12 +768,19 @@ def _solve_slots(config, num_cars, num_races, num_ranks, cars, ia, ib, ranks_use
 
 
 @functools.lru_cache(maxsize=None)
-def _resolver(config: CollisionConfig):
-    return batched_over_races(functools.partial(_collide, config))
+def _resolver(config: CollisionConfig, with_group: bool, with_progress: bool):
+    def core(pos, yaw, vel, omega, mass, iz, length, width, active, *optional, batched=False):
+        optional = list(optional)
+        group = optional.pop(0) if with_group else None
+        progress, lap = (optional[0], optional[1]) if with_progress else (None, None)
+        return _collide(config, pos, yaw, vel, omega, mass, iz, length, width, active, group, progress, lap,
+                        batched=batched)
+
+    return batched_over_races(core)
 
 
 def resolve_collisions(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, length, width, active,
-                       group=None):
+                       group=None, progress=None, lap_length=None):
     """Detects and resolves all car-car contacts of one race.
 
     Args:
@@ -749,6 +792,10 @@ def resolve_collisions(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, 
         active: (C,) bool; inactive cars neither collide nor move.
         group: None, or (C,) int32: cars of different groups pass through
             each other (:attr:`jaxrace.race.state.RaceParams.group`).
+        progress: None, or (C,) progress along the track, m (counts laps),
+            with ``lap_length`` () m: cars more than
+            ``config.max_progress_gap_m`` apart in progress modulo the lap pass
+            through each other (the two levels of a crossover).
 
     Returns:
         (pos, vel, omega, ContactRecord) with the corrected positions and
@@ -760,5 +807,10 @@ def resolve_collisions(config: CollisionConfig, pos, yaw, vel, omega, mass, iz, 
     num_cars = jnp.shape(pos)[0]
     if not config.enabled or num_cars < 2:
         return pos, vel, omega, ContactRecord.empty(num_cars, jnp.result_type(pos))
+    if (progress is None) != (lap_length is None):
+        raise ValueError("progress and lap_length go together")
     args = (pos, yaw, vel, omega, mass, iz, length, width, active) + (() if group is None else (group,))
-    return _resolver(config)(*args)
+    if progress is not None:
+        dtype = jnp.result_type(pos)
+        args += (jnp.asarray(progress, dtype), jnp.asarray(lap_length, dtype))
+    return _resolver(config, group is not None, progress is not None)(*args)

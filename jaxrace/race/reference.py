@@ -274,8 +274,13 @@ def _cross2(a, b):
     return a[0] * b[1] - a[1] * b[0]
 
 
-def resolve_collisions(config: CollisionConfig, x, y, yaw, vel, omega, mass, iz, length, width, active):
+def resolve_collisions(config: CollisionConfig, x, y, yaw, vel, omega, mass, iz, length, width, active,
+                       progress=None, lap_length=None):
     """Car-car contacts of B races, (B, C) arrays (vel (B, C, 2) world frame).
+
+    ``progress`` (B, C) m and ``lap_length`` m, or None: pairs whose progress
+    differs by more than ``config.max_progress_gap_m`` modulo the lap are no
+    candidates (the two levels of a crossover).
 
     Returns (x, y, vel, omega, ContactRecord) with NumPy leaves (B, C).
     """
@@ -293,6 +298,10 @@ def resolve_collisions(config: CollisionConfig, x, y, yaw, vel, omega, mass, iz,
     cos_all, sin_all = np.cos(yaw), np.sin(yaw)
     candidate = np.stack([active[:, a] & active[:, b] & _sat_candidates(x, y, cos_all, sin_all, h, w, a, b)
                           for a, b in pairs], axis=1)  # (B, P)
+    if progress is not None:
+        apart = np.stack([np.abs(wrap_progress(progress[:, b] - progress[:, a], lap_length)) for a, b in pairs],
+                         axis=1)
+        candidate &= apart <= config.max_progress_gap_m
     for r in np.flatnonzero(candidate.any(axis=1)):
         act = active[r]
         p = np.stack([x[r], y[r]], axis=-1)
@@ -492,7 +501,8 @@ def reference_race_step(params: RaceParams, state: RaceState, controls: Controls
     c, sn = np.cos(new["yaw"]), np.sin(new["yaw"])
     vel = np.stack([new["vx"] * c - new["vy"] * sn, new["vx"] * sn + new["vy"] * c], axis=-1)
     new["x"], new["y"], vel, new["r"], contact = resolve_collisions(
-        config.collision, new["x"], new["y"], new["yaw"], vel, new["r"], mass, iz, length, width, active)
+        config.collision, new["x"], new["y"], new["yaw"], vel, new["r"], mass, iz, length, width, active,
+        progress=state.s, lap_length=tr.length)
     new["vx"] = np.maximum(vel[..., 0] * c + vel[..., 1] * sn, 0.0)
     new["vy"] = -vel[..., 0] * sn + vel[..., 1] * c
     # frenet
