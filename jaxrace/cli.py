@@ -17,26 +17,48 @@ import sys
 from jaxrace.errors import JaxraceError
 
 
-def _cmd_tracks_list(args) -> int:
-    from jaxrace.track.builtin import builtin_track
+def _track_files(paths) -> list[str]:
+    """The track files named on the command line: files as given, folders as their *.csv files."""
+    import pathlib
 
-    names = ["lvms"] + [f"procedural:{k}" for k in range(args.procedural)]
+    files = []
+    for text in paths:
+        path = pathlib.Path(text)
+        if path.is_dir():
+            found = sorted(str(f) for f in path.glob("*.csv"))
+            if not found:
+                raise JaxraceError(f"{text}: no .csv track files in this folder")
+            files.extend(found)
+        else:
+            files.append(text)
+    return files
+
+
+def _cmd_tracks_list(args) -> int:
+    import dataclasses
+
+    from jaxrace.track.io import get_track
+
+    names = _track_files(args.files) if args.files else ["lvms"] + [f"procedural:{k}" for k in range(args.procedural)]
     rows = []
     for name in names:
-        track = builtin_track(name)
-        rows.append({"name": name, "length_m": round(float(track.length), 1),
+        track = get_track(name, crossover=args.allow_crossover)
+        rows.append({"name": track.name if args.files else name, "length_m": round(float(track.length), 1),
                      "lap_time_s": round(track.lap_time_estimate(), 2),
                      "direction": "CCW" if track.direction() > 0 else "CW",
-                     "max_bank_deg": round(float(abs(track.bank).max()) * 57.29578, 1)})
+                     "max_bank_deg": round(float(abs(track.bank).max()) * 57.29578, 1),
+                     "preparation": dataclasses.asdict(track.preparation),
+                     "prepared": track.preparation.summary()})
     if args.json:
         print(json.dumps(rows))
         return 0
-    print(f"{'track':<16} {'length m':>9} {'lap s':>7} {'dir':>4} {'bank deg':>9}")
+    print(f"{'track':<16} {'length m':>9} {'lap s':>7} {'dir':>4} {'bank deg':>9}  prepared")
     for r in rows:
         print(f"{r['name']:<16} {r['length_m']:>9.1f} {r['lap_time_s']:>7.2f} {r['direction']:>4} "
-              f"{r['max_bank_deg']:>9.1f}")
-    print("procedural:<seed> gives a road course for any non-negative integer seed; "
-          "a path to a TUMFTM or TUM trajectory CSV loads a track file")
+              f"{r['max_bank_deg']:>9.1f}  {r['prepared']}")
+    if not args.files:
+        print("procedural:<seed> gives a road course for any non-negative integer seed; "
+              "a path to a TUMFTM or TUM trajectory CSV loads a track file")
     return 0
 
 
@@ -46,17 +68,18 @@ def _cmd_tracks_show(args) -> int:
 
     if not args.out.lower().endswith(".png"):
         raise JaxraceError(f"--out must name a .png file, got {args.out!r}")
-    track = get_track(args.track)
+    track = get_track(args.track, crossover=args.allow_crossover)
     path = save_track_png(track, args.out)
     print(f"wrote {path} ({track.name}: {float(track.length):.0f} m, "
           f"race line lap {track.lap_time_estimate():.2f} s)")
+    print(f"prepared: {track.preparation.summary()}")
     return 0
 
 
 def _cmd_tracks_export(args) -> int:
     from jaxrace.track.io import export_track, get_track
 
-    track = get_track(args.track)
+    track = get_track(args.track, crossover=args.allow_crossover)
     track_path, line_path = export_track(track, args.out)
     print(f"wrote {track_path}")
     if line_path is not None:
@@ -64,20 +87,27 @@ def _cmd_tracks_export(args) -> int:
     return 0
 
 
+_CROSSOVER_HELP = "the track file's centre line crosses itself at a bridge (a figure of eight, e.g. Suzuka)"
+
+
 def _add_tracks(sub):
     p = sub.add_parser("tracks", help="list, draw and export tracks")
     tsub = p.add_subparsers(dest="tracks_cmd", metavar="{list,show,export}", required=True)
-    p_list = tsub.add_parser("list", help="built-in tracks with length and lap-time estimate")
+    p_list = tsub.add_parser("list", help="tracks with length, lap-time estimate and what their preparation changed")
+    p_list.add_argument("files", nargs="*", help="track files or folders of them (default: the built-in tracks)")
     p_list.add_argument("--procedural", type=int, default=3, help="how many procedural seeds to list")
+    p_list.add_argument("--allow-crossover", action="store_true", help=_CROSSOVER_HELP)
     p_list.add_argument("--json", action="store_true", help="print JSON")
     p_list.set_defaults(func=_cmd_tracks_list)
     p_show = tsub.add_parser("show", help="draw a track to a PNG")
     p_show.add_argument("track", help="lvms, procedural:<seed> or a track CSV file")
     p_show.add_argument("--out", required=True, help="output .png path")
+    p_show.add_argument("--allow-crossover", action="store_true", help=_CROSSOVER_HELP)
     p_show.set_defaults(func=_cmd_tracks_show)
     p_exp = tsub.add_parser("export", help="write a track and its race line as TUMFTM CSV files")
     p_exp.add_argument("track", help="lvms, procedural:<seed> or a track CSV file")
     p_exp.add_argument("--out", required=True, help="output folder")
+    p_exp.add_argument("--allow-crossover", action="store_true", help=_CROSSOVER_HELP)
     p_exp.set_defaults(func=_cmd_tracks_export)
 
 
@@ -109,7 +139,7 @@ def _cmd_race(args) -> int:
 
     if args.png and not args.png.lower().endswith(".png"):
         raise JaxraceError(f"--png must name a .png file, got {args.png!r}")
-    track = get_track(args.track)
+    track = get_track(args.track, crossover=args.allow_crossover)
     out, _ = run_races(track, driver=args.driver, num_races=args.races, num_cars=args.cars, laps=args.laps,
                        start=args.start, seed=args.seed, randomize=args.randomize, progress=not args.json)
     if args.png:
@@ -149,6 +179,7 @@ def _add_race(sub):
 
     p = sub.add_parser("race", help="race batches of cars and print race metrics")
     p.add_argument("--track", default="lvms", help="lvms (default), procedural:<seed> or a track CSV")
+    p.add_argument("--allow-crossover", action="store_true", help=_CROSSOVER_HELP)
     p.add_argument("--cars", type=int, default=11, help="cars per race (default 11)")
     p.add_argument("--laps", type=int, default=5, help="laps to race (default 5)")
     p.add_argument("--races", type=int, default=256, help="races run in parallel (default 256)")

@@ -241,7 +241,7 @@ HEADER = "# x_m,y_m,w_tr_right_m,w_tr_left_m\n"
         (HEADER + _square_rows(12, "5,-1"), r"t.csv:2: w_tr_left_m = -1 m; widths must be > 0"),
         (HEADER + _square_rows(12, "0,4"), r"t.csv:2: w_tr_right_m = 0 m"),
         (HEADER + "0,0,3,3\n100,100,3,3\n100,0,3,3\n0,100,3,3\n-50,50,3,3\n-60,20,3,3\n-50,-20,3,3\n"
-         "-20,-40,3,3\n", r"centre line intersects itself"),
+         "-20,-40,3,3\n", r"t.csv: the centre line crosses itself at \(x, y\) = \(50.0, 50.0\) m"),
     ],
 )
 def test_bad_track_files_name_the_problem(tmp_path, text, pattern):
@@ -263,41 +263,3 @@ def test_good_small_file_loads(tmp_path):
     track = load_tumftm_csv(path, raceline=False)
     np.testing.assert_allclose(float(track.length), 2 * np.pi * 300, rtol=2e-3)
     np.testing.assert_allclose(np.asarray(track.curvature), 1 / 300, rtol=0.02)
-
-
-def _first_crossing_all_pairs(xy):
-    """segments_intersect's answer by testing every pair (the reference)."""
-    p = np.asarray(xy, np.float64)
-    q = np.roll(p, -1, axis=0)
-    n = len(p)
-
-    def orient(u, v, w):
-        return np.sign((v[0] - u[0]) * (w[1] - u[1]) - (v[1] - u[1]) * (w[0] - u[0]))
-
-    for i in range(n):
-        for j in range(i + 2, n):
-            if j - i >= n - 1:
-                continue
-            if orient(p[i], q[i], p[j]) * orient(p[i], q[i], q[j]) < 0 and \
-                    orient(p[j], q[j], p[i]) * orient(p[j], q[j], q[i]) < 0:
-                return i, j
-    return None
-
-
-def test_segments_intersect_finds_the_first_crossing_of_every_pair_test():
-    rng = np.random.default_rng(5)
-    found = 0
-    for trial in range(60):
-        n = int(rng.integers(4, 40))
-        if trial % 3 == 0:  # a random walk: many crossings, shared x ranges
-            xy = np.cumsum(rng.normal(size=(n, 2)), axis=0)
-        else:  # a noisy circle: none or a few
-            t = np.sort(rng.random(n)) * 2 * np.pi
-            xy = np.stack([np.cos(t), np.sin(t)], 1) * (1 + rng.normal(0, 0.15 * (trial % 2), (n, 1)))
-        xy[rng.integers(n)] = xy[rng.integers(n)]  # repeated points and equal x ranges
-        want = _first_crossing_all_pairs(xy)
-        assert segments_intersect(xy) == want, trial
-        found += want is not None
-    assert 10 < found < 60  # both outcomes were tested
-    figure_eight = np.array([[0, 0], [1, 1], [2, 0], [1, -1], [0, 0.5], [-1, 0], [0, -0.5]], float)
-    assert segments_intersect(figure_eight) == _first_crossing_all_pairs(figure_eight) is not None

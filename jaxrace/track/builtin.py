@@ -158,12 +158,13 @@ PROCEDURAL_PREFIX = "procedural:"
 
 @functools.lru_cache(maxsize=16)
 def _builtin_cached(name: str) -> Track:
+    # Analytic outlines carry no survey noise: no smoothing.
     if name == "lvms":
         xy, wl, wr, bank, _ = lvms_outline()
-        return make_track(xy, wl, wr, bank, name="lvms", source="builtin track lvms")
+        return make_track(xy, wl, wr, bank, name="lvms", source="builtin track lvms", smoothing_m=0.0)
     seed_text = name[len(PROCEDURAL_PREFIX):]
     xy, wl, wr = procedural_outline(int(seed_text))
-    return make_track(xy, wl, wr, None, name=name, source=name)
+    return make_track(xy, wl, wr, None, name=name, source=name, smoothing_m=0.0)
 
 
 def builtin_track(name: str) -> Track:

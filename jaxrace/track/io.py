@@ -15,6 +15,11 @@ Two formats are read:
   magnitude is the angle, and jaxrace's sign (> 0 with the left side low)
   follows from the track's direction.
 
+Both go through :func:`~jaxrace.track.track.make_track`, which checks,
+smooths and clips the outline (:mod:`jaxrace.track.prepare`); its keywords
+(``crossover=True`` for a figure of eight with a bridge, ``smoothing_m``,
+``spacing``, ``raceline``) pass through every loader.
+
 :func:`export_track` writes a track back in the racetrack-database format and
 its race line as ``racelines/<name>.csv`` (``# x_m,y_m`` plus the speed
 profile in extra columns), so other tools can use them.
@@ -149,7 +154,7 @@ def load_track_file(path, **kwargs) -> Track:
 
 
 def get_track(name_or_path: str, **kwargs) -> Track:
-    """A built-in track by name, or a track file by path."""
+    """A built-in track by name, or a track file by path (``kwargs`` go to the file loaders)."""
     from jaxrace.track.builtin import BUILTIN, PROCEDURAL_PREFIX, builtin_track
 
     text = str(name_or_path)

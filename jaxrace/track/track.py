@@ -8,15 +8,15 @@ side of the road is lower, as in the left-hand turns of a counter-clockwise
 oval) and, when it has been computed, the race line as a lateral offset
 ``raceline_ey`` (m, left positive) with its speed profile.
 
-Building (host side, NumPy float64): the input polyline is fitted with a
-periodic cubic spline in chord length, its arc length is integrated densely,
-and the spline is resampled at uniform arc length. Heading and curvature come
-from the spline's derivatives: kappa = (x' y'' - y' x'') / (x'^2 + y'^2)^(3/2).
-
-Validation raises :class:`~jaxrace.errors.JaxraceError` naming the source and
-the bad value: non-finite coordinates, too few points, non-positive widths,
-a self-intersecting centre line, or edges that fold (width beyond the radius
-of curvature).
+Building (host side, NumPy float64, :mod:`jaxrace.track.prepare`): the input
+outline is checked, resampled at uniform arc length with a periodic cubic
+spline (heading and curvature from the spline's derivatives,
+kappa = (x' y'' - y' x'') / (x'^2 + y'^2)^(3/2)), its centre line smoothed and
+its inner width clipped where an edge would fold; what that changed is the
+Track's ``preparation``. Bad input raises :class:`~jaxrace.errors.JaxraceError`
+naming the source and the place: non-finite values, too few points,
+non-positive widths, an implausible size, a centre line that meets itself
+(unless declared as a crossover).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import numpy as np
 from flax import struct
 
 from jaxrace.errors import JaxraceError
-from jaxrace.track.prepare import resample_closed, validate_outline
+from jaxrace.track.prepare import Preparation, prepare_outline
 
 DEFAULT_SPACING_M = 1.0
 
@@ -51,6 +51,8 @@ class Track:
       length: () lap length along the centre line, m.
       ds: () spacing of the points, m.
       name: static name, used in reports.
+      preparation: static record of what construction changed in the input
+        (smoothing, clipped widths, declared crossovers).
     """
 
     xy: jnp.ndarray
@@ -65,6 +67,7 @@ class Track:
     length: jnp.ndarray
     ds: jnp.ndarray
     name: str = struct.field(pytree_node=False, default="track")
+    preparation: Preparation = struct.field(pytree_node=False, default=Preparation())
 
     @property
     def num_points(self) -> int:
@@ -122,6 +125,8 @@ def make_track(
     spacing: float = DEFAULT_SPACING_M,
     raceline: bool = True,
     vehicle=None,
+    smoothing_m: float | None = None,
+    crossover: bool = False,
 ) -> Track:
     """Builds a :class:`Track` from a closed outline (the last point not repeated).
 
@@ -134,6 +139,10 @@ def make_track(
       spacing: resampling step, m.
       raceline: compute the minimum-curvature race line and its speed profile.
       vehicle: VehicleParams for the speed profile (AV-21 defaults if None).
+      smoothing_m: cutoff wavelength of the centre-line smoothing, m (None:
+        twice the input's median point spacing; 0: none).
+      crossover: the centre line may cross itself at a bridge
+        (:mod:`jaxrace.track.prepare` says what a crossover must look like).
     """
     source = source or name
     min_spacing = 0.3  # m
@@ -141,15 +150,8 @@ def make_track(
         raise JaxraceError(f"{source}: spacing must be at least {min_spacing} m, got {spacing!r} (the race step's "
                            "local Frenet search looks 5 points ahead, which must exceed a step at 100 m/s plus "
                            "collision corrections)")
-    xy, w_left, w_right, bank = validate_outline(source, xy, w_left, w_right, bank)
-    p, heading, curvature, wl, wr, bk, length = resample_closed(xy, w_left, w_right, bank, spacing)
-    fold = np.maximum(wl, wr) * np.abs(curvature)
-    if np.any(fold >= 1.0):
-        k = int(np.argmax(fold >= 1.0))
-        raise JaxraceError(
-            f"{source}: the edges fold over at s = {k * length / len(p):.1f} m: radius of curvature "
-            f"{1.0 / max(abs(curvature[k]), 1e-12):.1f} m is smaller than the half width "
-            f"{max(wl[k], wr[k]):.1f} m")
+    p, heading, curvature, wl, wr, bk, length, report = prepare_outline(
+        source, xy, w_left, w_right, bank, spacing=spacing, smoothing_m=smoothing_m, crossover=crossover)
     n = len(p)
     track = Track(
         xy=jnp.asarray(p, jnp.float32),
@@ -164,6 +166,7 @@ def make_track(
         length=jnp.asarray(length, jnp.float32),
         ds=jnp.asarray(length / n, jnp.float32),
         name=name,
+        preparation=report,
     )
     if raceline:
         from jaxrace.track.lines import with_raceline
@@ -175,4 +178,4 @@ def make_track(
 def track_arrays64(track: Track) -> dict[str, np.ndarray]:
     """The track's arrays as float64 NumPy (host-side helpers)."""
     return {f.name: np.asarray(getattr(track, f.name), np.float64)
-            for f in dataclasses.fields(track) if f.name != "name"}
+            for f in dataclasses.fields(track) if f.metadata.get("pytree_node", True)}
