@@ -6,20 +6,18 @@ XLA:CPU allocates an executable's temporary buffer with ``malloc`` each time
 it runs and frees it afterwards. glibc serves blocks that large with
 ``mmap`` and returns them with ``munmap``, so every call faults its pages in
 again, 4 KiB at a time. For the paper-size TPP train step at batch 512 the
-buffer is 854 MB: 209,000 minor page faults and 0.35-0.40 CPU-seconds of
-kernel time per step, about a quarter of the step's CPU time (measured on
-the 2-core development CPU, an AVX2 AMD EPYC, 20 December 2026,
-``python benchmarks/train_throughput.py --models tpp``, fields
-``minflt_per_step`` and ``sys_s_per_step``).
+buffer is hundreds of megabytes, and the page faults took a large share of
+the step's CPU time in the kernel (``python benchmarks/train_throughput.py
+--models tpp`` reports them per step: ``minflt_per_step``,
+``sys_s_per_step``).
 
 glibc 2.35 and later take the tunable ``glibc.malloc.hugetlb=1``: ``malloc``
 then marks its ``mmap`` blocks for transparent huge pages, where the kernel
 offers them on request (``/sys/kernel/mm/transparent_hugepage/enabled`` is
-``madvise``), and the same step faults in about 1,000 pages of 2 MiB: 0.14
-CPU-seconds of kernel time, and 988-995 instead of 717-809 training samples
-per second in alternating runs of the benchmark. The simulator gains too
-(its kernel time was small, so probably by fewer TLB misses): 3.66-4.12 instead of
-2.75-3.07 M car-steps/s at 4096 races x 11 cars; generation does not move.
+``madvise``), and the same buffer is faulted in 2 MiB pages: up to 512
+times fewer faults. Training speeds up, and so does the simulator (its
+kernel time was small, so probably by fewer TLB misses); generation does
+not move (docs/performance.md).
 Tunables are read when a process starts, so :func:`use_huge_pages` starts
 the program again, once, with the tunable added to ``GLIBC_TUNABLES``; the
 ``jaxrace`` command, the ``train/`` scripts and the benchmarks call it
@@ -39,14 +37,10 @@ already given in ``XLA_FLAGS`` (``--xla_force_host_platform_device_count``)
 is left as it is. The simulator benchmark and ``jaxrace generate`` call it
 (where a GPU is the default device it changes nothing they use). Generation
 gains less from the split than the simulator, because the shard writer's
-thread shares the cores with the simulation: on the 2-core development CPU
-a shard's chunk ran 1.3-1.65 x faster on two devices, while the whole 60 h
-run (``python benchmarks/generate.py --hours 60``, alternating with one
-device, 21 December 2026) was faster in seven of eleven pairs and slower in
-four, by the medians of the last five pairs 63.25 against 64.82 s: a gain
-within the host's noise (README, Benchmarks). On 20 December, with the
-writer compressing at zstd level 3 (2.5 s a shard instead of about 1 s),
-two devices had been slower end to end (71.4 against 59.8 s).
+thread shares the cores with the simulation and a fixed split of the worlds
+leaves one core waiting while the writer runs on the other: a shard's chunk
+alone runs clearly faster on one device per core, the whole run only a
+little (docs/performance.md).
 """
 
 from __future__ import annotations

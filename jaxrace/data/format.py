@@ -32,14 +32,15 @@ spacing 6e-8). Each float16 field's description gives its error over its
 usual range. The expert's and the forward controller's commands are float32:
 the learning target is their difference, a small number from two close ones.
 
-Sizes (measured by ``benchmarks/store_throughput.py`` on synthetic racing
-trajectories, every slot a car): 70 bytes per sample raw, about 56.8 bytes with zstd level 1
-(55.4 at level 3), so 60 car-hours (21.6 M samples) take about 1.23 GB. The budget is 1.5 GB: with
-every float field float32 the same data take 1.40 GB, too close to it for
-trajectories that compress worse than the synthetic ones. The generated 60 h
-dataset takes 1.235 GB (56.8 bytes per sample) in version 2, which stores
-each race's own slots; version 1 stored all 11 slots of every race, about
-half of them empty, in 1.209 GB, at three times the compression time.
+Sizes. A sample is 70 bytes raw (:data:`RAW_BYTES_PER_SAMPLE`), and zstd
+takes about a fifth off (float records compress poorly), so 60 car-hours
+(21.6 M samples) fit the dataset budget of 1.5 GB; with every float field float32 the same
+data come too close to it for trajectories that compress worse than the
+benchmark's synthetic ones. ``benchmarks/store_throughput.py`` (synthetic
+trajectories) and ``benchmarks/generate.py`` (the generated dataset) measure
+the bytes per sample; docs/results.md has the figures. Version 1 stored all
+of a shard's car slots in every message, about half of them empty, and
+compressed them at three times the cost.
 """
 
 from __future__ import annotations

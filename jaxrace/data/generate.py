@@ -245,18 +245,15 @@ class Packing:
 
 
 # XLA:CPU compiles the generation programs at backend optimisation level 2
-# (LLVM -O2) instead of its default 3. The 60 h chunk's LLVM code generation
-# took 10.9 s at level 3 and 5.0 s at level 2; its whole compile 16.1-24.2 s
-# (27.8-41.1 CPU-s) against 11.0-18.4 s (18.5-29.3 CPU-s), eight processes of
-# each, alternating (21 December 2026, the 2-core development CPU). The
-# compiled chunk is as fast: its kernels' time over 300 steps (the profiler's
-# per-kernel trace) 1,108 against 1,117 ms at level 3, one kernel 3x slower
-# (an any-reduction, 21 ms) and the rest the same or quicker; whole chunks in
-# one process, alternating, level 2 / level 3 medians of ten pairs 1.067,
-# 1.03 and 1.001 (three processes). Its records differ from level 3's in the
-# last bits (other instruction choices round differently); level 1 gives
-# level 2's bits. The shard set-up program gives the same bits at either
-# level and compiles in 1.99 instead of 2.56 s.
+# (LLVM -O2) instead of its default 3: the chunk's LLVM code generation, the
+# largest part of a cold start's compile, takes about half as long, and the
+# compiled chunk runs as fast (its per-kernel profile, and whole chunks timed
+# alternately at both levels in one process). Its records differ from level
+# 3's in the last bits (other instruction choices round differently; level 1
+# gives level 2's bits). The shard set-up program gives the same bits at
+# either level and compiles a little faster. GPUs keep XLA's defaults
+# (:func:`_compiler_options`). The reasoning, and the flags tried and not
+# kept, are in docs/performance.md.
 CPU_COMPILER_OPTIONS = {"xla_backend_optimization_level": 2}
 
 
@@ -288,8 +285,7 @@ def _shard_arrays(config: GenerateConfig):
     """``(key, track) -> (field sizes, vehicles, friction, initial states, driver key)`` of one shard, jitted.
 
     One compiled call instead of the few hundred small ones that running it
-    op by op dispatches and compiles: the first shard's set-up took 5.4 s
-    op by op and takes 2.6 s so (1.5 s of it this compile; this 2-core CPU).
+    op by op dispatches and compiles (about half the first shard's set-up time).
     """
     r, c = config.races_per_shard, config.max_cars
     sizes = config.field_sizes(r)
@@ -363,8 +359,8 @@ def lane_forward_commands(track, vehicle=None, config: ForwardConfig = ForwardCo
 # (:func:`jaxrace.drivers.expert.race_minor`): the chunk stacks them (T, C,
 # W, ...) so that each step writes them as they are computed. Stacked (T, W, C) like
 # the state fields, every step's write held a transpose that XLA:CPU fused
-# with the forward controller's maths and ran as scalar code (about 15 % of
-# a chunk in a profile).
+# with the forward controller's maths and ran as scalar code (a sizeable
+# share of a chunk in a profile).
 CAR_MAJOR_FIELDS = frozenset({"steer_cmd", "accel_cmd", "fwd_steer", "fwd_accel", "tactic"})
 
 
@@ -584,7 +580,7 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
     # The gain schedule's program compiles in the writer's thread while this
     # one builds the track and its race line; the drivers built below (in
-    # make_chunk_fn) then find it compiled (about 1.4 s at 60 h).
+    # make_chunk_fn) then find it compiled.
     pool.submit(expert_controller)
     track = get_track(config.track)
     num_shards = config.num_shards()
@@ -648,8 +644,8 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
         _wait_for_all_processes("jaxrace-generate-shards")
     manifest = None
     if pid == 0:
-        # This run's shards as their writer hashed them (reading 1.2 GB back
-        # took about 1.6 s); the others' (a resumed run, other processes) read.
+        # This run's shards as their writer hashed them (no second pass over
+        # the files); the others' (a resumed run, other processes) read.
         infos = [written[k] if k in written else store.shard_info(store.shard_path(out, k))
                  for k in range(num_shards)]
         store.write_manifest(out, _config_dict(config), infos, extra={

@@ -35,12 +35,11 @@ Compression: zstd level 1. mcap-python's writer compresses each chunk with
 ``zstandard.compress(data)`` (level 3) and takes no level, so for the
 duration of a write the name ``zstandard`` in its module refers to a
 stand-in whose ``compress`` uses :data:`ZSTD_LEVEL` (:func:`_chunk_level`;
-readers need nothing). On a shard of the 60 h run (370 MB of records, one
-core of the 2-core host of 20 December, AVX2): level 3 147 MB/s, ratio
-2.52; level 1 330 MB/s, ratio 2.45 (2.9 % more bytes); level -1 584 MB/s,
-2.26; LZ4 861 MB/s, 2.02. Level 3's compression was 2.5 s of a 4.0 s write
-there. Float records leave little for any level: the low mantissa bytes are
-noise.
+readers need nothing). Level 3's compression was most of a shard's write
+time; level 1 compresses about twice as fast for a few per cent more bytes
+(level -1 and LZ4 are faster still but make clearly larger files). Float
+records leave little for any level: the low mantissa bytes are noise
+(``benchmarks/store_throughput.py`` measures size and speed).
 zstandard releases the GIL while compressing, as do hashlib, zlib.crc32,
 NumPy casts and file writes (about 80 % of the write time), so
 :func:`write_shard` in a background thread overlaps with JAX work.
@@ -204,11 +203,10 @@ def _stored_cars(rec: dict[str, np.ndarray]) -> np.ndarray:
     active or holds a value other than its field's fill (at least 1).
 
     The later slots are not written and read back as the fills, so nothing is
-    lost. In a generated shard they are the slots beyond each race's field,
-    about half of a shard's (R, T, C) records, which compressed at a third of
-    the speed of the data (a shard of the 60 h run: CRCs and zstd 1.02-1.13 s
-    over all slots, 0.35-0.39 s over the races' own). Checking that they hold
-    only fills costs 0.08 s there: one count of nonzero bytes per field and race.
+    lost. In a shard of races of 1-11 cars in 11 slots they are about half of
+    the (R, T, C) records, and compressing them cost most of the writer's
+    zstd and CRC time. Checking that they hold only fills is cheap: one count
+    of nonzero bytes per field and race.
     """
     active = rec["active"].any(axis=1)  # (R, C)
     num_cars = active.shape[1]

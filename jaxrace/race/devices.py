@@ -13,13 +13,12 @@ On a CPU this is how the cores are best used. XLA:CPU runs one program's
 operations on a thread pool, splitting each large loop between the threads
 and running independent operations side by side, but a race step is a chain
 of a few hundred loops of 45,056 cars (4,096 races x 11), too short to split
-well: the simulator ran 1.07-1.5 x faster on two cores than on one
-(``taskset -c 0``). With the host's cores exposed as devices
+well: on a two-core CPU the simulator ran little faster on both cores than
+on one (``taskset -c 0``). With the host's cores exposed as devices
 (:func:`jaxrace._runtime.use_cpu_cores`) and the races split between them,
-each core runs a program of its own: in one process, alternating runs,
-4,096 races x 11 cars x 50 steps ran at 4.68 against 3.10 M car-steps/s
-(medians of six runs each, two devices against one, 21 December 2026, the
-2-core development CPU).
+each core runs a program of its own, and the same races run much faster
+(``benchmarks/sim_throughput.py --one-device`` times both in one process;
+docs/performance.md).
 
 Within a device, :func:`in_blocks` runs its races in consecutive blocks
 (``lax.map``), each block through the whole function (all its steps), so
@@ -120,16 +119,14 @@ def block_races(num_races: int, num_cars: int, num_devices: int, platform: str |
     the races these arrays outgrow a core's cache, and every stage of the
     step streams them from memory. Run in blocks of
     :data:`PAIR_SLOTS_PER_BLOCK` pair slots (256 races of 11 cars), a
-    block's arrays stay in the core's cache through each stage. Measured on
-    the 2-core development CPU (21 December 2026, 4,096 races x 11 cars x
-    100 steps, medians of 4-6 alternating runs in one process): split over
-    the two cores, 6.30 and 6.37 M car-steps/s in blocks of 256 races
-    against 5.15 and 5.23 M unblocked (blocks of 64, 128, 512 and 1,024:
-    5.59, 6.09, 6.01 and 5.29 M), the same results to the bit; on one
-    device, whose every loop XLA splits between both cores' threads, blocks
-    were no faster (3.51 against 3.60 M); with 4 cars (8 pair slots per
-    race) blocks of 512 and 1,024 races were no faster than a device's
-    2,048, and with 1 car there are no pairs. So blocks are used only on
+    block's arrays stay in the core's cache through each stage. Timed in
+    one process against the unblocked run (``benchmarks/sim_throughput.py
+    --unblocked``), 4,096 races of 11 cars split over two cores ran fastest
+    in blocks of 256 races (smaller and larger blocks were slower), with the
+    same results to the bit; on one device, whose every loop XLA splits
+    between all cores' threads, blocks were no faster; with 4 cars (8 pair
+    slots per race) larger blocks were no faster than a device's whole
+    share, and with 1 car there are no pairs. So blocks are used only on
     CPUs split one device per core (``num_devices`` > 1), with at least two
     blocks of at least the target size per device. On a GPU (``platform``
     not ``"cpu"``) blocks would only serialise the work.
