@@ -65,9 +65,9 @@ class RCPConfig:
         (None: keep every lane). It must be small against the experts' own
         tracking error (about 0.13 m): a sample steering toward a lane 0.3 m
         away, labelled as if the lane were the race line, teaches the wrong
-        feedback. On the `evaluate rcp` data (three seeds, December 2026)
-        0.3 m left the residual 18 % worse than the forward controller in
-        closed loop, 0.1 m and 0.05 m 47-50 % better.
+        feedback: on the `evaluate rcp` data a 0.3 m threshold left the
+        residual tracking worse than the forward controller in closed loop,
+        0.1 m and 0.05 m much better.
       follow_only: keep only samples in the ``follow`` tactic.
       solo_radius_m: keep only samples with no other active car this close, m
         (0: keep all).
@@ -81,9 +81,9 @@ class RCPConfig:
         look-aheads are nearly collinear and the actual steer lags the
         command; without noise the net leans on small differences between
         them, which are exact on the data but run away in closed loop. With
-        max_offset_m = 0.05, noise 0.2 / 0.5 / 1.0 / 2.0 gave closed-loop laps
-        0.13-0.48 % / 0.48 % / 0.54-0.56 % / 0.57 % faster than the forward
-        controller and tracking errors 50 / 51-54 / 48-50 / 43 % lower.
+        max_offset_m = 0.05, more noise (0.2 to 2.0) gave faster closed-loop
+        laps with about the same tracking error up to 1.0 and a little more
+        beyond; 1.0 is the default.
       eval_every, log_every, steps_per_call: training harness settings.
     """
 

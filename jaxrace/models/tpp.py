@@ -71,11 +71,10 @@ _PAST_SCALE = np.array([1 / POSITION_SCALE_M, 1 / POSITION_SCALE_M, 1.0, 1 / SPE
 class PlanConfig:
     """Most-likely-path search (static, hashable).
 
-    The ascent is slow to converge: on the CPU-recipe TPP of the tables
-    (solo validation scenes, 1 s) the most likely path's RMSE was 1.90 m
-    after 50 Adam steps at lr 0.1, 1.81 m after 100 at 0.03, 1.08 m after
-    200, 0.49 m after 400 and 0.51 m after 1000, with the density (and so
-    the NLL) the same; hence 400 steps at 0.03.
+    The ascent is slow to converge: on the CPU-recipe TPP of the tables the
+    most likely path's RMSE kept falling, severalfold, from 50 to 400 Adam
+    steps and no further by 1000, while the density (and so the NLL) stayed
+    the same; hence 400 steps at a learning rate of 0.03.
 
     Attributes:
       num_starts: parallel Adam ascents per scene.
