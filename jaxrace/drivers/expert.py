@@ -443,8 +443,8 @@ def expert_driver(track: Track, vehicle: VehicleParams | None = None, config: Ex
         steer, accel, new_ds = step(params.vehicle, state.cars, (state.s, state.ey, state.epsi), state.active,
                                     ds_, params.group)
         # Computed once: the race step's dynamics and a log of the commands
-        # would each repeat the experts' maths (13 % of a generation chunk's
-        # compiled instructions; the chunk 10-18 % faster so).
+        # would each repeat the experts' maths (XLA:CPU fuses it into every
+        # consumer; docs/performance.md).
         return materialised(Controls(steer=steer, accel=accel), params.track), new_ds
 
     return Driver(init, act, tactic=lambda ds_: ds_.tactic)

@@ -22,8 +22,8 @@
 
 A step whose output exists is skipped (each training resumes where it
 stopped), so a second call only re-evaluates. Presets: ``cpu`` (reduced
-widths and steps; under an hour on a 2-core CPU) and ``full`` (the paper's
-model sizes; for a GPU).
+widths and steps, sized for a CPU) and ``full`` (the paper's model sizes;
+for a GPU).
 """
 
 from __future__ import annotations

@@ -67,7 +67,7 @@ the car or pair axis (11 or 55 long) and the code runs 10-30x below what the
 hardware allows. So ``resolve_collisions`` carries a custom vmap rule: a
 vmapped call runs one batched kernel with the pair arrays race-minor, packs
 the contact slots of all races into ``batch_slots_per_race * num_races``
-shared slots (falling back to K slots per race on a step with more contacts),
+shared slots (a step with more contacts than fit runs them again, page by page),
 skips the solver on a step without any contact and runs only as many
 Gauss-Seidel passes as the busiest race needs. Results equal those of the
 per-race call up to float rounding. Reverse-mode gradients go through the

@@ -43,7 +43,7 @@ def ggv_from_vehicle(params=None) -> GGVLimits:
 
     p = av21() if params is None else params
     f = lambda v: float(np.asarray(v))  # noqa: E731
-    drive0, _, _ = jax.jit(ggv_limits)(p, 1.0)  # (one compile, not one per op: 0.7 s)
+    drive0, _, _ = jax.jit(ggv_limits)(p, 1.0)  # (one compile, not one per op)
     wheelbase = f(p.lf) + f(p.lr)
     top_gear = f(np.asarray(p.gear_ratios)[-1])
     v_rev = f(p.redline_rpm) * 2 * math.pi / 60 * f(p.wheel_radius) / (top_gear * f(p.final_drive))

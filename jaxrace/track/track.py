@@ -122,9 +122,9 @@ def segments_intersect(xy: np.ndarray) -> tuple[int, int] | None:
     Sort and sweep: with the segments sorted by the low end of their x
     range, those whose x ranges overlap segment a's are the ones after it
     that start before its x range ends (one ``searchsorted``), so only those
-    pairs get the y-range and orientation tests (about 3 candidates per
-    segment on a race track, where the boxed all-pairs test took 0.4 s for
-    the built-in oval's 2,462 points).
+    pairs get the y-range and orientation tests (a few candidates per
+    segment on a race track, where an all-pairs test is quadratic in the
+    number of points).
     """
     p = np.asarray(xy, np.float64)
     q = np.roll(p, -1, axis=0)

@@ -77,12 +77,12 @@ brakes and rolling resistance hold a stopped car) and ``|delta| <=
 delta_max``; yaw is wrapped to [-pi, pi] at the end of the step. The road is
 held constant over the step. The scheme and substeps were chosen with
 ``benchmarks/integrator_convergence.py`` (4 s manoeuvres from 80 m/s against
-float64 RK4 with 64 substeps): Heun (RK2), one substep at 10 ms, is within
-4 mm on step steer, slalom, braking in a turn, lane change and a banked turn,
-11 cm on a near-limit weave with 8 deg sideslip, 4.5 cm through two spins,
-speed within 8 mm/s, at about 60 ns per car-step (2 shared CPU cores, 45056
-cars). Euler is 2.8 m off with one substep and still 0.66 m with four (about
-three times Heun's cost); RK4 gets 1 cm at about twice Heun's cost.
+float64 RK4 with 64 substeps; its figures are in docs/results.md): Heun
+(RK2), one substep at 10 ms, stays within millimetres of the reference on
+step steer, slalom, braking in a turn, lane change and a banked turn, and
+within centimetres on a near-limit weave and through spins. Euler is metres
+off with one substep and still decimetres off with four, at more than
+Heun's cost; RK4 is about ten times closer at about twice Heun's cost.
 
 Cost: XLA's CPU ``atan`` and ``sin`` are scalar calls (about 16 and 10 ns
 per element), which alone would blow the budget of about 100 ns per
