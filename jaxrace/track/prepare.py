@@ -31,10 +31,12 @@ each refuses what is really broken with a
    default lambda_c is twice the median spacing of the input points, their
    Nyquist wavelength: anything shorter is interpolation between survey points,
    not road. For the TUMFTM files (5 m spacing) that is 10 m, which moves their
-   centre lines by at most about 0.1 m; TUM's own preparation
-   (``spline_approximation`` in trajectory_planning_helpers, called by
-   ``prep_track`` of global_racetrajectory_optimization) fits a smoothing
-   B-spline of similar strength, about 4 cm rms at its default factor. A
+   centre lines by centimetres (``Preparation.shift_max_m``). TUM's own
+   preparation (``spline_approximation`` in trajectory_planning_helpers,
+   called by ``prep_track`` of global_racetrajectory_optimization) fits a
+   smoothing B-spline of a similar strength: its default factor allows a
+   squared residual of 10 m^2 summed over points 1 m apart, a few centimetres
+   rms on a 5 km track. A
    cutoff at or below twice the output spacing leaves the line as it is (the
    built-in oval, sampled every metre, is not touched). The widths are
    measured again from the smoothed line so that the edges stay where they
@@ -46,8 +48,8 @@ each refuses what is really broken with a
    a bend (the left edge when kappa > 0, the right edge when kappa < 0) it
    runs backwards and folds into a loop, and the Frenet map (s, ey) -> xy,
    whose Jacobian is 1 - kappa ey, stops being one-to-one. The TUMFTM widths
-   come from satellite images, one per point, and at nine hairpins the inner
-   one exceeds the radius of the centre line by up to a few metres. The inner
+   come from satellite images, one per point, and at some hairpins the inner
+   one exceeds the radius of the centre line. The inner
    width is clipped to (1 - FOLD_MARGIN) / kappa_in, kappa_in the larger of
    the spline's curvature at the point and the turn per metre of the two
    segments beside it (the race step's Frenet map and walls work on the
@@ -198,8 +200,8 @@ def _candidate_pairs(p, q, tol):
     Sort and sweep: with the segments sorted by the low end of their x range,
     those whose x ranges overlap segment a's are the ones after it that start
     before its x range ends (one ``searchsorted``), so only those pairs get
-    the y-range test (about 3 candidates per segment on a race track, where
-    the boxed all-pairs test took 0.4 s for the built-in oval's 2,462 points).
+    the y-range test (a few candidates per segment on a race track, where an
+    all-pairs test is quadratic in the number of points).
     """
     n = len(p)
     lo = np.minimum(p, q) - tol
