@@ -15,7 +15,7 @@ from jaxrace.errors import JaxraceError
 from jaxrace.race.collision import CollisionConfig, resolve_collisions
 from jaxrace.race.grid import init_state, race_params
 from jaxrace.race.rollout import constant_driver, rollout
-from jaxrace.track import frenet_local, from_frenet, load_tumftm_csv, make_track
+from jaxrace.track import export_track, frenet_local, from_frenet, load_tumftm_csv, make_track
 from jaxrace.track import prepare
 from jaxrace.track.prepare import FOLD_MARGIN, crossing_sites, segments_intersect
 from jaxrace.vehicle.params import av21
@@ -99,7 +99,7 @@ def test_a_hairpin_tighter_than_the_half_width_loads_with_its_inner_width_clippe
     # Inner side (left in the left-hand hairpin) clipped to (1 - margin) / kappa, no more than
     # the curvature's peak (the spline's 1 / 5.6 m where the arc meets the straights) needs;
     # the outer side kept.
-    assert np.max(kappa * w_left) <= 1.0 - FOLD_MARGIN + 1e-3
+    assert np.max(kappa * w_left) <= 1.0 - FOLD_MARGIN + prepare.FOLD_SLACK + 1e-5
     pin = kappa > 0.9 / HAIRPIN_RADIUS_M
     assert pin.sum() > 10
     assert np.all(w_left[pin] > (1 - FOLD_MARGIN) * 0.9 * HAIRPIN_RADIUS_M)
@@ -142,6 +142,16 @@ def test_frenet_round_trip_across_the_clipped_hairpin():
     s2, ey2, _ = _local(track, xy, heading, jnp.asarray(s, jnp.float32) - 0.5)
     np.testing.assert_allclose(np.asarray(s2), s, atol=0.02)
     np.testing.assert_allclose(np.asarray(ey2), ey, atol=0.02)
+
+
+def test_an_exported_clipped_track_loads_back_unchanged(tmp_path):
+    track = _hairpin()
+    path, _ = export_track(track, tmp_path)
+    back = load_tumftm_csv(path, raceline=False)
+    assert back.preparation.clip_places == 0 and back.preparation.smoothing_m == 0
+    assert back.num_points == track.num_points
+    np.testing.assert_allclose(np.asarray(back.w_left), np.asarray(track.w_left), atol=1e-3)
+    np.testing.assert_allclose(np.asarray(back.xy), np.asarray(track.xy), atol=1e-3)
 
 
 def test_tracks_show_reports_the_clip(tmp_path, capsys):
@@ -407,7 +417,7 @@ def test_every_tumftm_track_loads(shared_tracks, name):
     track = load_tumftm_csv(shared_tracks / "tracks" / f"{name}.csv", raceline=False, crossover=name == "Suzuka")
     kappa = np.asarray(track.curvature, np.float64)
     inner = np.where(kappa > 0, np.asarray(track.w_left), np.asarray(track.w_right))
-    assert np.max(np.abs(kappa) * inner) <= 1.0 - FOLD_MARGIN + 1e-3
+    assert np.max(np.abs(kappa) * inner) <= 1.0 - FOLD_MARGIN + prepare.FOLD_SLACK + 1e-5
     for edge in (track.left_edge(), track.right_edge()):
         assert np.min(_edge_progress(track, edge)) > FOLD_MARGIN - 0.01
     prep = track.preparation

@@ -17,8 +17,8 @@ progress along the lap, a pair whose progress differs by more than
 crosses itself (a bridge, :mod:`jaxrace.track.prepare`) two cars can share an
 x-y position on different levels. Bodies that touch on one level are at most
 a body diagonal d apart, which along the centre line is at most
-d / (1 - kappa ey) <= d / FOLD_MARGIN = 26 m for the AV-21 (track
-preparation keeps the Frenet Jacobian 1 - kappa ey >= 0.2 across the road),
+d / (1 - kappa ey) <= d / 0.195 = 27 m for the AV-21 (track preparation
+keeps the Frenet Jacobian 1 - kappa ey at least 0.195 across the road),
 plus the metre each car moved since its progress was measured, so the 50 m
 default never drops a real contact, and a crossover's branches are at least
 200 m apart. The fractional lap s / L - floor(s / L) of each car is

@@ -53,11 +53,15 @@ each refuses what is really broken with a
    width is clipped to (1 - FOLD_MARGIN) / kappa_in, kappa_in the larger of
    the spline's curvature at the point and the turn per metre of the two
    segments beside it (the race step's Frenet map and walls work on the
-   segments): the Jacobian stays at least FOLD_MARGIN across the road and the
-   inner edge keeps a radius of at least FOLD_MARGIN times the centre line's.
+   segments): the Jacobian stays at least FOLD_MARGIN - FOLD_SLACK across the
+   road and the inner edge keeps a radius of about FOLD_MARGIN times the
+   centre line's.
    The cut fades in and out over ``CLIP_SPREAD_M`` either side (a running
    maximum, then a running mean), so the edge leaves and rejoins its surveyed
-   line gradually instead of in a notch where the curvature peaks. TUM's ``prep_track`` can only refuse such a track (its optional check that
+   line gradually instead of in a notch where the curvature peaks. A width
+   within ``FOLD_SLACK`` of the limit (in kappa w) is left as it is, so a
+   track exported and loaded again is not cut a second time by the rounding
+   of its file. TUM's ``prep_track`` can only refuse such a track (its optional check that
    the normals do not cross within the widths); the clip keeps the road that
    exists. Where the clip leaves less than 3 m of road the bend is too tight
    for a race track and the track is refused.
@@ -98,7 +102,8 @@ MIN_LENGTH_M = 200.0  # shortest closed course accepted (short ovals are about 4
 MAX_LENGTH_M = 100_000.0  # longest (road circuits reach about 25 km, a motorcycle course 61 km)
 MAX_WIDTH_M = 50.0  # farthest an edge may be from the centre line (race tracks: 4-15 m)
 MIN_TOTAL_WIDTH_M = 3.0  # least road from edge to edge (a car is about 2 m wide)
-FOLD_MARGIN = 0.2  # least Jacobian 1 - kappa * ey of the Frenet map across the road
+FOLD_MARGIN = 0.2  # least Jacobian 1 - kappa * ey of the Frenet map across the road ...
+FOLD_SLACK = 5e-3  # ... less this before a width is clipped (a re-loaded export is not cut again)
 CROSSING_MIN_ANGLE_DEG = 30.0  # a declared crossover's branches cross at least this steeply
 CROSSING_MIN_GAP_M = 200.0  # ... and at least this far apart along the track
 TOUCH_TOL_M = 1e-6  # segments closer than this touch (float rounding of the coordinates)
@@ -488,8 +493,8 @@ def clip_inner_widths(source: str, heading, curvature, w_left, w_right, length: 
     right_rate = np.maximum.reduce([-curvature, -turn, -np.roll(turn, 1), np.zeros(n)])
     keep = 1.0 - FOLD_MARGIN
     # Double where: the limit keep / rate is only formed where the rate is large enough to bind.
-    over_l = left_rate * w_left > keep
-    over_r = right_rate * w_right > keep
+    over_l = left_rate * w_left > keep + FOLD_SLACK
+    over_r = right_rate * w_right > keep + FOLD_SLACK
     limit_l = np.where(over_l, keep / np.where(over_l, left_rate, 1.0), np.inf)
     limit_r = np.where(over_r, keep / np.where(over_r, right_rate, 1.0), np.inf)
     half = int(np.ceil(CLIP_SPREAD_M / ds))
