@@ -36,12 +36,11 @@ each refuses what is really broken with a
    called by ``prep_track`` of global_racetrajectory_optimization) fits a
    smoothing B-spline of a similar strength: its default factor allows a
    squared residual of 10 m^2 summed over points 1 m apart, a few centimetres
-   rms on a 5 km track. A
-   cutoff at or below twice the output spacing leaves the line as it is (the
-   built-in oval, sampled every metre, is not touched). The widths are
-   measured again from the smoothed line so that the edges stay where they
-   were: with p_i = q_i + d_i n_i, w_left += d_i and w_right -= d_i (TUM moves
-   its widths the same way).
+   rms on a 5 km track. A cutoff at or below twice the output spacing leaves
+   the line as it is, and the built-in tracks, analytic, are not smoothed. The
+   widths are measured again from the smoothed line so that the edges stay
+   where they were: with p_i = q_i + d_i n_i, w_left += d_i and w_right -= d_i
+   (TUM moves its widths the same way).
 5. Clip the inner width where the edge would fold (:func:`clip_inner_widths`).
    An edge at offset w along the left normal n is the curve c + w n, whose
    tangent is (1 - kappa w) t + w' n: where kappa w >= 1 on the inner side of
@@ -49,20 +48,19 @@ each refuses what is really broken with a
    runs backwards and folds into a loop, and the Frenet map (s, ey) -> xy,
    whose Jacobian is 1 - kappa ey, stops being one-to-one. The TUMFTM widths
    come from satellite images, one per point, and at some hairpins the inner
-   one exceeds the radius of the centre line. The inner
-   width is clipped to (1 - FOLD_MARGIN) / kappa_in, kappa_in the larger of
-   the spline's curvature at the point and the turn per metre of the two
-   segments beside it (the race step's Frenet map and walls work on the
-   segments): the Jacobian stays at least FOLD_MARGIN - FOLD_SLACK across the
-   road and the inner edge keeps a radius of about FOLD_MARGIN times the
-   centre line's.
-   The cut fades in and out over ``CLIP_SPREAD_M`` either side (a running
-   maximum, then a running mean), so the edge leaves and rejoins its surveyed
-   line gradually instead of in a notch where the curvature peaks. A width
-   within ``FOLD_SLACK`` of the limit (in kappa w) is left as it is, so a
-   track exported and loaded again is not cut a second time by the rounding
-   of its file. TUM's ``prep_track`` can only refuse such a track (its optional check that
-   the normals do not cross within the widths); the clip keeps the road that
+   one exceeds the radius of the centre line. The inner width is clipped to
+   (1 - FOLD_MARGIN) / kappa_in, kappa_in the larger of the spline's curvature
+   at the point and the turn per metre of the two segments beside it (the race
+   step's Frenet map and walls work on the segments): the Jacobian stays at
+   least FOLD_MARGIN - FOLD_SLACK across the road and the inner edge keeps a
+   radius of about FOLD_MARGIN times the centre line's. The cut fades in and
+   out over ``CLIP_SPREAD_M`` either side (a running maximum, then a running
+   mean), so the edge leaves and rejoins its surveyed line gradually instead
+   of in a notch where the curvature peaks. A width within ``FOLD_SLACK`` of
+   the limit (in kappa w) is left as it is, so a track exported and loaded
+   again is not cut a second time by the rounding of its file. TUM's
+   ``prep_track`` can only refuse such a track (its optional check that the
+   normals do not cross within the widths); the clip keeps the road that
    exists. Where the clip leaves less than 3 m of road the bend is too tight
    for a race track and the track is refused.
 
@@ -156,7 +154,8 @@ class Preparation:
                          f"(moved at most {self.shift_max_m:.2f} m)")
         if self.clip_places:
             places = "place" if self.clip_places == 1 else "places"
-            parts.append(f"inner width clipped at {self.clip_places} {places}, at most {self.clip_max_m:.1f} m, "
+            cut = f"{self.clip_max_m:.1f}" if self.clip_max_m >= 0.095 else f"{self.clip_max_m:.2f}"
+            parts.append(f"inner width clipped at {self.clip_places} {places}, at most {cut} m, "
                          f"over {self.clip_length_m:.0f} m of track")
         else:
             parts.append("no width clipped")
