@@ -12,7 +12,8 @@ The test itself runs in a cyclic order (car i against car i + k mod C,
 k = 1..C/2: the partner rows are contiguous slices of the cars stacked on
 themselves, with no gather); the prefix counts that assign the slots map it
 back to pair order, so the choice of slots is the same. Given the cars'
-progress along the lap, a pair whose progress differs by more than
+progress along the lap (the race step passes it on a track with a declared
+crossover), a pair whose progress differs by more than
 ``max_progress_gap_m`` (modulo the lap) is never a candidate: on a track that
 crosses itself (a bridge, :mod:`jaxrace.track.prepare`) two cars can share an
 x-y position on different levels. Bodies that touch on one level are at most

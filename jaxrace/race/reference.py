@@ -502,7 +502,7 @@ def reference_race_step(params: RaceParams, state: RaceState, controls: Controls
     vel = np.stack([new["vx"] * c - new["vy"] * sn, new["vx"] * sn + new["vy"] * c], axis=-1)
     new["x"], new["y"], vel, new["r"], contact = resolve_collisions(
         config.collision, new["x"], new["y"], new["yaw"], vel, new["r"], mass, iz, length, width, active,
-        progress=state.s, lap_length=tr.length)
+        **(dict(progress=state.s, lap_length=tr.length) if params.track.preparation.crossings else {}))
     new["vx"] = np.maximum(vel[..., 0] * c + vel[..., 1] * sn, 0.0)
     new["vy"] = -vel[..., 0] * sn + vel[..., 1] * c
     # frenet

@@ -489,10 +489,15 @@ def race_step(params: RaceParams, state: RaceState, controls: Controls,
     stepped, pos, vel = _per_car(functools.partial(_dynamics, config.dt, config.substeps), rows,
                                  veh, cars, controls, road)
     # collisions
-    # (cars on the two levels of a crossover are told apart by their progress)
+    # On a track with a declared crossover, cars on its two levels are told
+    # apart by their progress (a static branch: elsewhere no touching pair is
+    # that far apart, and the broad phase skips the test).
+    levels = {}
+    if params.track.preparation.crossings:
+        levels = dict(progress=state.s, lap_length=params.track.length)
     pos, vel, omega, contact = resolve_collisions(
         config.collision, pos, stepped.yaw, vel, stepped.r, veh.mass, veh.iz, veh.length, veh.width, active,
-        params.group, progress=state.s, lap_length=params.track.length)
+        params.group, **levels)
     stepped = _per_car(_apply_contact, rows, stepped, pos, vel, omega, contact.in_contact)
     # frenet, walls, laps (per car)
     per_car_state = state.replace(contact=None, t=None)

@@ -79,9 +79,9 @@ side), at an angle of at least ``CROSSING_MIN_ANGLE_DEG`` and at least
 other, or a shallow crossing is refused even when declared. The gap in
 progress is what keeps the two levels apart in the simulator: the race step's
 Frenet update searches a few points around each car's previous progress, so a
-car on the bridge stays on its branch, and the collision broad phase ignores
-pairs whose progress differs by more than
-``CollisionConfig.max_progress_gap_m`` (50 m) modulo the lap.
+car on the bridge stays on its branch, and on a track with crossings the
+race step has the collision broad phase ignore pairs whose progress differs
+by more than ``CollisionConfig.max_progress_gap_m`` (50 m) modulo the lap.
 """
 
 from __future__ import annotations
