@@ -53,7 +53,7 @@ def ggv_from_vehicle(params=None) -> GGVLimits:
     v_rev = f(p.redline_rpm) * 2 * math.pi / 60 * f(p.wheel_radius) / (top_gear * f(p.final_drive))
     speeds = np.concatenate([[1.0], np.arange(20.0, v_rev, 0.5)])
 
-    @jax.jit  # one compile, not one per op (0.7 s)
+    @jax.jit  # one compile, not one per op
     def curves(v):
         return ggv_limits(p, v)[0] - drivetrain_drag_force(p, v) / p.mass, engine_brake_force(p, v)
 

@@ -221,7 +221,7 @@ def av21() -> VehicleParams:
         # Driveline spin loss (gearbox churning, bearings, spool): chosen
         # small, no AV-21 figure. 1 N per m/s is 0.02 m/s^2 of the coast-down
         # at 15 m/s and 7 kW (2 % of peak power) at 84 m/s, which costs the
-        # flat-out top speed 0.7 %.
+        # flat-out top speed under 1 % (benchmarks/vehicle_validation.py).
         driveline_drag=f32(1.0),
         # BrianN92's decel limit 13.26 m/s^2 at this mass, as a force so a
         # heavier car brakes less. Close to the tyres' own limit at low speed.
