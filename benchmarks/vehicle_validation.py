@@ -62,7 +62,7 @@ FIT_AY_MPS2 = (0.5, 3.0)
 SPEED_GAIN = 2.0  # 1/s, the speed hold's proportional gain
 STIFFNESS_BOUND_REL = 0.10
 COAST_BOUND_MPS2 = (1.2, 1.8)
-# The real car's coast-down (issue 30: a public log at LVMS and on a road course).
+# The real car's coast-down: a public log of the car at LVMS and on a road course.
 COAST_REAL_MPS2 = {(10.0, 15.0): 1.4, (15.0, 20.0): 1.6}
 TOP_SPEED_BOUND_REL = 0.02
 

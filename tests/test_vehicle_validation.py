@@ -2,7 +2,7 @@
 
 The identified single-track model (:mod:`jaxrace.vehicle.identified`) is
 checked on values worked out by hand in the comments; the default AV-21
-parameters are checked against the figures of issue 30 (cornering stiffness
+parameters are checked against the real car's figures (cornering stiffness
 at static load within 10 % of the identified axles', coast-down at 10-20 m/s
 within 1.2-1.8 m/s^2) and a plausible peak slip angle.
 """

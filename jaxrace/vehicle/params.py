@@ -61,7 +61,7 @@ class VehicleParams:
     ``(num_cars, num_gears)``).
 
     Two groups are set against the car's published identification and logs
-    (issue 30; the reasons and figures are at the values in `av21`):
+    (the reasons and figures are at the values in `av21`):
 
     * Lateral tyres: the cornering stiffness at static load, ``B C mu D
       Fz``, matches the slope of BrianN92's identified per-axle Magic
@@ -112,7 +112,7 @@ class VehicleParams:
     final_drive: jax.Array  # -, final drive ratio. AWSIM 3.0
     driveline_eff: jax.Array  # -, engine-to-wheel efficiency. AV24 block 0.994
     engine_friction_nm: jax.Array  # N m, closed-throttle engine drag at 0 rpm (intercept). coast-down fit 25
-    engine_friction_slope: jax.Array  # N m s/rad, its growth with engine speed. coast-down fit 0.019
+    engine_friction_slope: jax.Array  # N m s/rad, its growth with engine speed. coast-down fit 0.018
     idle_rpm: jax.Array  # rpm, below it the clutch slips and engine drag fades out. chosen 2000
     driveline_drag: jax.Array  # N s/m, driveline spin loss at the wheels per m/s. chosen 1.0
     # --- brakes (racing-facts 3.4, 3.5) ---
@@ -206,13 +206,13 @@ def av21() -> VehicleParams:
         driveline_eff=f32(0.994),  # AV24 block
         # Engine braking: no AV-21 figure is published, so the closed-
         # throttle friction and pumping torque T_0 + T_1 omega is fitted to
-        # the real car's coast-down (issue 30: about 1.4 m/s^2 at 10-15 m/s
-        # and 1.6 at 15-20 m/s, in first gear here), with aero, rolling and
-        # driveline losses counted: 25 N m + 0.018 N m s/rad, i.e. 31-39 N m
-        # from 3000 to 7500 rpm, a friction mean effective pressure
-        # (4 pi T / V_d, V_d = 2.0 l) of 193 kPa at 3000 rpm and 246 kPa at
-        # 7500 rpm, the order of rubbing friction plus closed-throttle
-        # pumping in a spark-ignition engine.
+        # the real car's coast-down (a public log of the car at LVMS and on a
+        # road course: about 1.4 m/s^2 at 10-15 m/s and 1.6 at 15-20 m/s, in
+        # first gear here), with aero, rolling and driveline losses counted:
+        # 25 N m + 0.018 N m s/rad, i.e. 31-39 N m from 3000 to 7500 rpm, a
+        # friction mean effective pressure (4 pi T / V_d, V_d = 2.0 l) of
+        # 193 kPa at 3000 rpm and 246 kPa at 7500 rpm, the order of rubbing
+        # friction plus closed-throttle pumping in a spark-ignition engine.
         engine_friction_nm=f32(25.0),
         engine_friction_slope=f32(0.018),
         # Idle: chosen (no AV-21 figure). 2000 rpm is 7.2 m/s in first gear,
@@ -361,7 +361,7 @@ _RANGES = (
     ("redline_rpm", 100.0, 1e5),
     ("gear_ratios", 1e-3, 100.0),
     ("final_drive", 1e-3, 100.0),
-    ("driveline_eff", 1e-3, 1.0),
+    ("driveline_eff", 1e-3, 1.0),  # engine braking divides by it
     ("engine_friction_nm", 0.0, 1e4),
     ("engine_friction_slope", 0.0, 100.0),
     ("idle_rpm", 1.0, 1e5),
