@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 
-import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
@@ -13,6 +12,7 @@ import pytest
 
 from jaxrace.errors import JaxraceError
 from jaxrace.learn import trainer as T
+from jaxrace.models import checkpoint as C
 
 W_TRUE = np.array([[1.5], [-2.0], [0.5]], np.float32)
 
@@ -85,7 +85,7 @@ def test_resume_after_kill_equals_uninterrupted(tmp_path):
     ref = T.fit(str(tmp_path / "a"), init(), loss_fn, batches, config=CFG, eval_fn=evaluate)
     with pytest.raises(KeyboardInterrupt):
         T.fit(str(tmp_path / "b"), init(), loss_fn, lambda s: batches(s, stop_at=27), config=CFG, eval_fn=evaluate)
-    assert T.Checkpointer(str(tmp_path / "b" / "checkpoints")).latest_step() == 20
+    assert C.Checkpointer(str(tmp_path / "b" / "checkpoints")).latest_step() == 20
     res = T.fit(str(tmp_path / "b"), init(), loss_fn, batches, config=CFG, eval_fn=evaluate)
     for k in ("w", "b"):
         np.testing.assert_array_equal(np.asarray(res.params[k]), np.asarray(ref.params[k]))
@@ -110,23 +110,6 @@ def test_non_finite_loss_is_reported(tmp_path):
     bad = lambda p, b, k: (jnp.log(-1.0 - jnp.sum(p["w"] ** 2)), {})  # noqa: E731
     with pytest.raises(JaxraceError, match="non-finite training loss"):
         T.fit(str(tmp_path / "nan"), init(), bad, batches, config=CFG)
-
-
-def test_params_round_trip_and_mismatch(tmp_path):
-    p = {"w": jnp.arange(6.0).reshape(3, 2), "inner": {"b": jnp.ones(4, jnp.int32)}}
-    T.save_params(str(tmp_path / "w"), p)
-    q = T.load_params(str(tmp_path / "w"), jax.tree.map(jnp.zeros_like, p))
-    np.testing.assert_array_equal(np.asarray(q["w"]), np.asarray(p["w"]))
-    assert q["inner"]["b"].dtype == jnp.int32
-    with pytest.raises(JaxraceError, match="no such checkpoint folder"):
-        T.load_params(str(tmp_path / "missing"), p)
-    with pytest.raises(JaxraceError, match=r"does not match the model \(w: stored \(3, 2\) float32, "
-                                           r"the model has \(5, 5\) float32\)"):
-        T.load_params(str(tmp_path / "w"), {"w": jnp.zeros((5, 5)), "inner": {"b": jnp.ones(4, jnp.int32)}})
-    with pytest.raises(JaxraceError, match=r"does not match the model \(inner/b: .*int32.*float32"):
-        T.load_params(str(tmp_path / "w"), {"w": p["w"], "inner": {"b": jnp.ones(4)}})
-    with pytest.raises(JaxraceError, match=r"model leaves \['v'\] not stored"):
-        T.load_params(str(tmp_path / "w"), {**p, "v": jnp.ones(2)})
 
 
 @pytest.mark.parametrize("kwargs, match", [

@@ -41,6 +41,7 @@ from jaxrace.control.forward import (
 from jaxrace.data.features import DEFAULT_LOOKAHEAD_INDEX
 from jaxrace.errors import JaxraceError
 from jaxrace.models import rcp as M
+from jaxrace.models.checkpoint import load_params, save_params
 from jaxrace.track.frenet import interp_periodic
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import CarState, Controls
@@ -114,8 +115,6 @@ class Policy(NamedTuple):
 
 def save_policy(path: str, policy: Policy, info: dict | None = None) -> None:
     """Writes a policy folder (replacing what is there)."""
-    from jaxrace.learn.trainer import save_params
-
     if policy.model is None and policy.q is None:
         raise JaxraceError("a policy needs a residual model, learned Q/R, or both")
     if (policy.q is None) != (policy.r is None):
@@ -138,8 +137,6 @@ def load_policy(path: str) -> Policy:
     Raises:
       JaxraceError: the folder holds neither.
     """
-    from jaxrace.learn.trainer import load_params
-
     meta_path = os.path.join(path, POLICY_FILE)
     if not os.path.isfile(meta_path):
         if os.path.isfile(os.path.join(path, M.MODEL_FILE)):

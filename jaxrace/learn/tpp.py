@@ -33,7 +33,8 @@ from jaxrace.data.loader import Loader
 from jaxrace.data.store import Dataset, split
 from jaxrace.errors import JaxraceError
 from jaxrace.eval.open_loop import format_table, open_loop_table
-from jaxrace.learn.trainer import FitConfig, FitResult, OptimConfig, fit, load_params, loader_batches, save_params
+from jaxrace.learn.trainer import FitConfig, FitResult, OptimConfig, fit, loader_batches
+from jaxrace.models.checkpoint import load_params, save_params
 from jaxrace.models.mobilenet import MobileNetConfig
 from jaxrace.models.naf import NAFConfig
 from jaxrace.models.planner import ConstantVelocity, horizon_means

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from jaxrace.errors import JaxraceError
+from jaxrace.models.checkpoint import load_params, save_params
 
 NUM_INPUTS = 8  # RCP_INPUTS
 NUM_OUTPUTS = 2  # steer rad, accel m/s^2
@@ -129,8 +130,6 @@ def apply_residual(graphdef, params, stats, inputs):
 
 def save_rcp(path: str, model: ResidualMLP) -> None:
     """Writes ``model`` (config, weights and statistics) to the folder ``path``."""
-    from jaxrace.learn.trainer import save_params
-
     os.makedirs(path, exist_ok=True)
     pure = nnx.to_pure_dict(nnx.state(model))
     save_params(os.path.join(path, WEIGHTS_DIR), pure)
@@ -145,8 +144,6 @@ def load_rcp(path: str) -> ResidualMLP:
     Raises:
       JaxraceError: ``path`` is not an RCP model folder or does not match its config.
     """
-    from jaxrace.learn.trainer import load_params
-
     cfg_path = os.path.join(path, MODEL_FILE)
     if not os.path.isfile(cfg_path):
         raise JaxraceError(f"{path}: not an RCP model folder (no {MODEL_FILE})")

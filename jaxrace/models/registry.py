@@ -29,12 +29,16 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import json
+import os
 from typing import Any, Callable
 
 import jax
 from flax import nnx
 
+from jaxrace.data.features import FeatureConfig
 from jaxrace.errors import JaxraceError
+from jaxrace.models.checkpoint import load_params, save_params
 
 # Built-in planners and the module that registers each (imported on first use).
 BUILTIN_MODULES = {
@@ -232,11 +236,6 @@ def save_planner(path: str, name: str, model) -> None:
       name: its registry name.
       model: the NNX module (with ``config`` and ``feature_config`` or ``features``).
     """
-    import json
-    import os
-
-    from jaxrace.learn.trainer import save_params
-
     spec = planner_spec(name)
     if not isinstance(getattr(model, "config", None), spec.config_type):
         raise JaxraceError(f"model has no {spec.config_type.__name__} config; is it a {name!r} planner?")
@@ -262,12 +261,6 @@ def load_planner(path: str):
     Raises:
       JaxraceError: ``path`` is not a planner folder, or its weights do not match.
     """
-    import json
-    import os
-
-    from jaxrace.data.features import FeatureConfig
-    from jaxrace.learn.trainer import load_params
-
     meta_path = os.path.join(path, PLANNER_FILE)
     if not os.path.isfile(meta_path):
         raise JaxraceError(f"{path}: not a planner folder (no {PLANNER_FILE})")
