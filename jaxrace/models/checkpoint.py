@@ -33,9 +33,6 @@ class Checkpointer:
     """
 
     def __init__(self, directory: str, max_to_keep: int = 2):
-        import orbax.checkpoint as ocp
-
-        self._ocp = ocp
         self.directory = os.path.abspath(directory)
         self.manager = ocp.CheckpointManager(
             self.directory,
@@ -46,12 +43,12 @@ class Checkpointer:
         return self.manager.latest_step()
 
     def save(self, step: int, tree: PyTree) -> None:
-        self.manager.save(int(step), args=self._ocp.args.StandardSave(tree), force=True)
+        self.manager.save(int(step), args=ocp.args.StandardSave(tree), force=True)
         self.manager.wait_until_finished()
 
     def restore(self, step: int, like: PyTree) -> PyTree:
         abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), jnp.asarray(x).dtype), like)
-        return self.manager.restore(int(step), args=self._ocp.args.StandardRestore(abstract))
+        return self.manager.restore(int(step), args=ocp.args.StandardRestore(abstract))
 
     def close(self) -> None:
         self.manager.close()
@@ -59,8 +56,6 @@ class Checkpointer:
 
 def save_params(path: str, params: PyTree) -> None:
     """Write a parameter pytree to the orbax folder ``path`` (replaced if present)."""
-    import orbax.checkpoint as ocp
-
     ckpt = ocp.StandardCheckpointer()
     ckpt.save(os.path.abspath(path), params, force=True)
     ckpt.wait_until_finished()
@@ -73,8 +68,6 @@ def load_params(path: str, like: PyTree) -> PyTree:
     Raises:
       JaxraceError: ``path`` is missing or does not match ``like``.
     """
-    import orbax.checkpoint as ocp
-
     if not os.path.isdir(path):
         raise JaxraceError(f"{path}: no such checkpoint folder")
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), jnp.asarray(x).dtype), like)
