@@ -281,7 +281,8 @@ def _add_replay(sub):
 def _cmd_evaluate_rcp(args) -> int:
     import os
 
-    from jaxrace.eval.rcp_eval import LapConfig, TableConfig, rcp_table, to_markdown
+    from jaxrace.control.laps import LapConfig
+    from jaxrace.eval.rcp_eval import TableConfig, rcp_table, to_markdown
 
     checkpoints = None
     if args.checkpoint:

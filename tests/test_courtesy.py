@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from jaxrace.errors import JaxraceError
+from jaxrace.eval.closed_loop import score_drivers
 from jaxrace.eval.courtesy import (
     RULES,
     CourtesyConfig,
@@ -19,7 +20,6 @@ from jaxrace.eval.courtesy import (
     courtesy_from_records,
     courtesy_score,
     records_from_mapping,
-    score_drivers,
 )
 from jaxrace.track import builtin_track
 from jaxrace.track.frenet import interp_periodic

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 import jaxrace.envs  # noqa: F401  (registers the env)
-from jaxrace.envs.race_env import RaceEnv, RaceEnvConfig, init_history, observation_size, observe, push_history
+from jaxrace.data.history import init_history, push_history
+from jaxrace.envs.race_env import RaceEnv, RaceEnvConfig, observation_size, observe
 from jaxrace.errors import JaxraceError
 from jaxrace.learn.ppo import PPOConfig, device_put_replicated_shim, ppo_driver, train_ppo
 

@@ -1,14 +1,14 @@
-"""The closed-loop lap harness of the RCP table: bookkeeping, trivial controllers, output."""
+"""The closed-loop lap harness of the RCP table: trivial controllers, output."""
 
 from __future__ import annotations
 
 import json
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxrace import cli
+from jaxrace.control.laps import LapConfig
 from jaxrace.drivers.rcp import make_reference
 from jaxrace.errors import JaxraceError
 from jaxrace.eval import rcp_eval as E
@@ -21,28 +21,10 @@ def track():
     return get_track("lvms")
 
 
-def test_lap_bookkeeping_gives_the_exact_lap_time_and_error():
-    """A car covering v dt per step at a constant offset d: T = L / v (interpolated), error = d."""
-    length, v, dt, d = 100.0, 7.3, 0.01, 0.42
-    s0 = jnp.asarray([3.0, 50.0])
-    m = E.init_lap(2)
-    for k in range(2000):
-        t = k * dt
-        s_old, s_new = s0 + v * t, s0 + v * (t + dt)
-        active = jnp.asarray([True, k < 500])  # the second car stops running after 5 s
-        m = E.update_lap(m, length, s0, t, dt, s_old, s_new, jnp.full(2, d), active)
-    assert bool(m.done[0]) and not bool(m.done[1])
-    np.testing.assert_allclose(float(m.lap_time[0]), length / v, rtol=1e-5)
-    assert np.isnan(float(m.lap_time[1]))
-    np.testing.assert_allclose(float(m.err_sum[0] / m.steps[0]), d, rtol=1e-5)
-    assert int(m.steps[0]) == int(np.ceil(length / v / dt))  # steps before the one that completes it
-    assert int(m.steps[1]) == 500
-
-
 @pytest.fixture(scope="module")
 def laps(track):
     ref = make_reference(track, "raceline")
-    cfg = E.LapConfig(num_laps=2, start_ey_m=0.2, seed=3)
+    cfg = LapConfig(num_laps=2, start_ey_m=0.2, seed=3)
     fwd_driver, _ = E.controller_driver(track, None, "raceline")
     return ref, cfg, E.run_laps(track, fwd_driver, ref, cfg), E.run_laps(track, constant_driver(0.0, 0.0), ref, cfg)
 
@@ -80,7 +62,7 @@ def test_table_output(tmp_path):
     text = open(md).read()
     assert text.startswith("| controller |") and "| rcp | lvms | raceline | 0.150 | 29.700 | 8/8 | -50.0 % | -1.00 % |" in text
     with pytest.raises(JaxraceError, match="num_laps"):
-        E.LapConfig(num_laps=0)
+        LapConfig(num_laps=0)
     with pytest.raises(JaxraceError, match="references"):
         E.TableConfig(references=("pitlane",))
 

@@ -3,7 +3,7 @@
 Per driven car slot, every step (0.01 s):
 
 1. the pose history of every car is pushed
-   (:func:`jaxrace.envs.race_env.push_history`);
+   (:func:`jaxrace.data.history.push_history`);
 2. every ``plan_every_steps`` steps the car's
    :class:`~jaxrace.data.features.TPPFeatures` are built from that history,
    the planner returns its ego-frame path (H, 2) and the path becomes a new
@@ -68,9 +68,9 @@ import numpy as np
 from flax import nnx, struct
 
 from jaxrace.control.forward import ForwardConfig, Reference, make_forward_controller, raceline_reference
-from jaxrace.data.features import FeatureConfig, RaceArrays, TPPFeatures, tpp_features
+from jaxrace.data.features import FeatureConfig, TPPFeatures
 from jaxrace.data.format import SAMPLE_RATE_HZ
-from jaxrace.envs.race_env import History, init_history, push_history
+from jaxrace.data.history import History, history_features, init_history, push_history
 from jaxrace.errors import JaxraceError
 from jaxrace.race.rollout import Driver
 from jaxrace.track.frenet import interp_periodic, to_frenet
@@ -376,7 +376,7 @@ class LearnedState:
     """Driver state of the learned driver (per race; K driven cars).
 
     Attributes:
-      history: pose history of every car (:class:`~jaxrace.envs.race_env.History`).
+      history: pose history of every car (:class:`~jaxrace.data.history.History`).
       ref: Reference with (K, N) leaves: each driven car's current planned reference.
       plan: (K, H, 2) the last planned ego-frame paths, m.
       step: () int32 steps acted.
@@ -481,21 +481,14 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
     if policy is not None and policy.model is not None:
         residual = residual_fn(*M.split_model(policy.model))
     rate = float(features.future_rate_hz)
-    num_future, rows = features.num_future, features.past_steps
-    pad = features.future_steps
+    num_future = features.num_future
     car_idx = jnp.asarray(slots, jnp.int32)
     ref0 = raceline_reference(track)
 
     def plan_batch(per, trk):
         hist, car = per
 
-        def feats(h, c):
-            # The extractor also reads the future rows; pad them with the current pose (unused).
-            pose = jnp.concatenate([h.pose, jnp.broadcast_to(h.pose[-1], (pad,) + h.pose.shape[1:])])
-            s = jnp.concatenate([h.s, jnp.broadcast_to(h.s[-1], (pad,) + h.s.shape[1:])])
-            return tpp_features(features, trk, RaceArrays(pose=pose, s=s), rows, c)
-
-        f = jax.vmap(feats)(hist, car)
+        f = jax.vmap(lambda h, c: history_features(features, trk, h, c))(hist, car)
         paths = plan_fn(f).astype(jnp.float32)
 
         def one_ref(h, c, path):

@@ -38,13 +38,18 @@ from brax.envs import register_environment
 from brax.envs.base import Env, State
 from flax import struct
 
-from jaxrace.data.features import FeatureConfig, RaceArrays, tpp_features
+from jaxrace.data.features import FeatureConfig
+from jaxrace.data.history import History, history_features, init_history, push_history
+from jaxrace.drivers.registry import make_driver
 from jaxrace.errors import JaxraceError
+from jaxrace.race.grid import place_ego, race_params, random_pack, rolling_grid
 from jaxrace.race.rollout import Driver
 from jaxrace.race.state import RaceConfig, RaceParams, RaceState
 from jaxrace.race.step import race_step
+from jaxrace.track.builtin import builtin_track
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import Controls
+from jaxrace.vehicle.params import av21
 
 EGO = 0
 STARTS = ("pack", "rolling")
@@ -101,45 +106,9 @@ def observation_size(features: FeatureConfig) -> int:
     return p * 4 + features.num_ahead * len(features.env_channels) + k * p * 4 + k + 1
 
 
-@struct.dataclass
-class History:
-    """The last R = past_steps + 1 poses of every car, oldest first.
-
-    Attributes:
-      pose: (R, C, 5) world x, y (m), yaw (rad), vx (m/s), active (0/1).
-      s: (R, C) progress, m.
-    """
-
-    pose: jnp.ndarray
-    s: jnp.ndarray
-
-
-def _pose(state: RaceState):
-    cars = state.cars
-    return jnp.stack([cars.x, cars.y, cars.yaw, cars.vx, state.active.astype(jnp.float32)], axis=-1)
-
-
-def init_history(features: FeatureConfig, state: RaceState) -> History:
-    """A history holding the current pose at every row."""
-    rows = features.past_steps + 1
-    return History(pose=jnp.broadcast_to(_pose(state), (rows,) + _pose(state).shape),
-                   s=jnp.broadcast_to(state.s, (rows,) + state.s.shape))
-
-
-def push_history(hist: History, state: RaceState) -> History:
-    """Drops the oldest row and appends the current pose."""
-    return History(pose=jnp.concatenate([hist.pose[1:], _pose(state)[None]]),
-                   s=jnp.concatenate([hist.s[1:], state.s[None]]))
-
-
 def observe(features: FeatureConfig, track: Track, hist: History, car=EGO):
     """The flattened TPP features of ``car`` at the newest history row (jit-able)."""
-    # The feature extractor also reads the future rows; pad them with the
-    # current pose (the future path it returns is not used).
-    pad = features.future_steps
-    pose = jnp.concatenate([hist.pose, jnp.broadcast_to(hist.pose[-1], (pad,) + hist.pose.shape[1:])])
-    s = jnp.concatenate([hist.s, jnp.broadcast_to(hist.s[-1], (pad,) + hist.s.shape[1:])])
-    f = tpp_features(features, track, RaceArrays(pose=pose, s=s), features.past_steps, car)
+    f = history_features(features, track, hist, car)
     return jnp.concatenate([f.ego_past.ravel(), f.env.ravel(), f.opponents.ravel(), f.opponents_mask,
                             f.speed[None]]).astype(jnp.float32)
 
@@ -166,11 +135,6 @@ class RaceEnv(Env):
     """A race from the ego's seat; see the module docstring."""
 
     def __init__(self, track: Track | str = "lvms", config: RaceEnvConfig | None = None, **overrides):
-        from jaxrace.drivers.registry import make_driver
-        from jaxrace.race.grid import race_params
-        from jaxrace.track import builtin_track
-        from jaxrace.vehicle.params import av21
-
         config = RaceEnvConfig() if config is None else config
         if overrides:
             config = dataclasses.replace(config, **overrides)
@@ -196,9 +160,6 @@ class RaceEnv(Env):
         return "jaxrace"
 
     def reset(self, rng: jax.Array) -> State:
-        from jaxrace.eval.closed_loop import place_ego
-        from jaxrace.race.grid import random_pack, rolling_grid
-
         cfg = self.config
         k_start, k_slot, k_opp, k_run = jr.split(rng, 4)
         n = cfg.num_cars

@@ -44,6 +44,7 @@ import jax.random as jr
 import numpy as np
 from flax import struct
 
+from jaxrace.drivers.registry import make_driver
 from jaxrace.errors import JaxraceError
 from jaxrace.eval.courtesy import (
     CourtesyConfig,
@@ -51,12 +52,16 @@ from jaxrace.eval.courtesy import (
     CourtesyTally,
     courtesy_score,
     init_courtesy,
+    summarize_courtesy,
     update_courtesy,
 )
 from jaxrace.eval.race_metrics import RaceMetrics, init_metrics, update_metrics
+from jaxrace.eval.races import race_steps
+from jaxrace.race.grid import place_ego, race_batch
 from jaxrace.race.rollout import Driver, mix_drivers, params_axes
 from jaxrace.race.state import RaceConfig, RaceParams, RaceState
 from jaxrace.race.step import race_step
+from jaxrace.track.track import Track
 
 GRID_SLOTS = ("mid", "random", "front", "back")
 
@@ -182,20 +187,8 @@ def _grid_slots(key, config: ClosedLoopConfig, num_races: int):
     return jnp.full((num_races,), fixed, jnp.int32)
 
 
-def place_ego(params: RaceParams, state: RaceState, slot):
-    """Swaps car slot 0 with grid position ``slot`` (one race; the car axis of every leaf)."""
-    c = state.active.shape[0]
-    perm = jnp.arange(c).at[0].set(slot).at[slot].set(0)
-    swap = lambda x: x[perm] if (jnp.ndim(x) >= 1 and x.shape[0] == c) else x  # noqa: E731
-    veh = jax.tree_util.tree_map(swap, params.vehicle)
-    state = jax.tree_util.tree_map(swap, state)
-    return params.replace(vehicle=veh, mu_scale=swap(params.mu_scale)), state
-
-
 def race_setup(track, config: ClosedLoopConfig, num_races: int, seed: int = 0):
     """Batched RaceParams and RaceState with the ego placed, and the ego's grid positions (B,)."""
-    from jaxrace.race.grid import race_batch
-
     k_batch, k_slot = jr.split(jr.PRNGKey(seed), 2)
     params, state = race_batch(k_batch, track, num_races, config.num_cars, config.num_cars, "rolling",
                                randomize=config.randomize, rolling_speed=config.rolling_speed)
@@ -207,8 +200,6 @@ def race_setup(track, config: ClosedLoopConfig, num_races: int, seed: int = 0):
 
 def race_driver(track, ego: Driver | None, config: ClosedLoopConfig) -> Driver:
     """The opponents' driver on every slot but 0, ``ego`` on slot 0 (None: opponents everywhere)."""
-    from jaxrace.drivers.registry import make_driver
-
     opponents = make_driver(config.opponents, track)
     if ego is None:
         return opponents
@@ -250,8 +241,6 @@ def run_closed_loop(track, ego: Driver | None, *, num_races: int = 16, config: C
       positions ``slots`` (B,), ``steps``, ``wall_s``, ``first_chunk_s`` and
       ``latency_ms`` (or None).
     """
-    from jaxrace.eval.races import race_steps
-
     if isinstance(num_races, bool) or not isinstance(num_races, int) or num_races < 1:
         raise JaxraceError(f"num_races must be a positive integer, got {num_races!r}")
     if not track.has_raceline:
@@ -399,3 +388,32 @@ def markdown_table(rows: list[dict], columns=COLUMNS) -> str:
 def json_rows(rows: list[dict], **conditions) -> str:
     """JSON lines of report rows, each with the given conditions (track, device, ...)."""
     return "\n".join(json.dumps({**r, **conditions}) for r in rows)
+
+
+def score_drivers(track: Track, *, driver: str = "expert", num_races: int = 16, num_cars: int = 11, laps: int = 5,
+                  seed: int = 0, config: CourtesyConfig = CourtesyConfig(), race_config: RaceConfig = RaceConfig(),
+                  chunk_steps: int = 1000, num_steps: int | None = None) -> tuple[dict, CourtesyTally]:
+    """Courtesy of a registered driver in every car of a batch of rolling-start races.
+
+    Runs the closed-loop evaluation scan (:func:`run_closed_loop` with no ego), so the tally streams inside the rollout and no records are kept.
+
+    Args:
+      track: the track (with a race line).
+      driver: registry name (``expert``, ``builtin_ai``, ...).
+      num_races, num_cars, laps, seed: the batch.
+      config: courtesy thresholds.
+      race_config: static race settings.
+      chunk_steps: steps per jitted chunk.
+      num_steps: override the race length (default: ``laps`` laps plus a margin).
+
+    Returns:
+      (summary dict of :func:`summarize_courtesy` plus timing, the (B, C) tally).
+    """
+    cl = ClosedLoopConfig(num_cars=num_cars, laps=laps, grid_slot="front", opponents=driver,
+                          chunk_steps=chunk_steps, num_steps=num_steps, race=race_config, courtesy=config)
+    result = run_closed_loop(track, None, num_races=num_races, config=cl, seed=seed)
+    tally = result["carry"].courtesy
+    out = summarize_courtesy(tally, np.ones((num_races, num_cars), bool), config, label=driver)
+    out.update({"track": track.name, "races": num_races, "laps": laps, "steps": result["steps"],
+                "wall_s": round(result["wall_s"], 2)})
+    return out, tally

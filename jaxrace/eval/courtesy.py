@@ -86,7 +86,7 @@ from flax import struct
 
 from jaxrace.errors import JaxraceError
 from jaxrace.eval.race_metrics import attribute_contacts
-from jaxrace.race.state import RaceConfig, RaceState, StepRecord
+from jaxrace.race.state import RaceState, StepRecord
 from jaxrace.track.frenet import interp_periodic, wrap_progress
 from jaxrace.track.track import Track
 
@@ -435,35 +435,3 @@ def summarize_courtesy(tally: CourtesyTally, active, config: CourtesyConfig = Co
     for f in TIME_FIELDS:
         out[f + "_s"] = round(float(getattr(t, f)[sel].sum()), 2)
     return out
-
-
-def score_drivers(track: Track, *, driver: str = "expert", num_races: int = 16, num_cars: int = 11, laps: int = 5,
-                  seed: int = 0, config: CourtesyConfig = CourtesyConfig(), race_config: RaceConfig = RaceConfig(),
-                  chunk_steps: int = 1000, num_steps: int | None = None) -> tuple[dict, CourtesyTally]:
-    """Courtesy of a registered driver in every car of a batch of rolling-start races.
-
-    Runs the closed-loop evaluation scan (:func:`jaxrace.eval.closed_loop.run_closed_loop`
-    with no ego), so the tally streams inside the rollout and no records are kept.
-
-    Args:
-      track: the track (with a race line).
-      driver: registry name (``expert``, ``builtin_ai``, ...).
-      num_races, num_cars, laps, seed: the batch.
-      config: courtesy thresholds.
-      race_config: static race settings.
-      chunk_steps: steps per jitted chunk.
-      num_steps: override the race length (default: ``laps`` laps plus a margin).
-
-    Returns:
-      (summary dict of :func:`summarize_courtesy` plus timing, the (B, C) tally).
-    """
-    from jaxrace.eval.closed_loop import ClosedLoopConfig, run_closed_loop
-
-    cl = ClosedLoopConfig(num_cars=num_cars, laps=laps, grid_slot="front", opponents=driver,
-                          chunk_steps=chunk_steps, num_steps=num_steps, race=race_config, courtesy=config)
-    result = run_closed_loop(track, None, num_races=num_races, config=cl, seed=seed)
-    tally = result["carry"].courtesy
-    out = summarize_courtesy(tally, np.ones((num_races, num_cars), bool), config, label=driver)
-    out.update({"track": track.name, "races": num_races, "laps": laps, "steps": result["steps"],
-                "wall_s": round(result["wall_s"], 2)})
-    return out, tally

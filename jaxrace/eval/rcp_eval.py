@@ -1,18 +1,11 @@
 """Closed-loop laps on a fixed reference: tracking error and lap time per controller.
 
-A batch of B solo laps (one car per race, vmapped) starts from randomised
-states around the reference: at progress s_0 drawn uniformly over the lap,
-lateral offset ey_ref(s_0) + U(-a, a), heading error slope_ref(s_0) +
-U(-e, e) and speed U(v_lo, v_hi) * v_ref(s_0). Each lap runs until the car
-has covered one track length of progress, ``p(t) = s(t) - s_0 >= L``; the lap
-time is interpolated inside the step where that happens,
-
-    T_lap = t_k + dt (L - p_k) / (p_{k+1} - p_k),
-
-and the tracking error is the mean of |ey - ey_ref(s)| over the steps of
-the lap (before the step that completes it). A lap that does not complete
-within the horizon (a spin, a retirement) counts as not finished: it has no
-lap time, and its tracking error is left out of the averages.
+B solo laps start from the random states of :func:`jaxrace.control.laps.start_states`
+around the reference, and :func:`jaxrace.control.laps.update_lap` measures
+each one's lap time and mean tracking error |ey - ey_ref(s)|. A lap that
+does not complete within the horizon (a spin, a retirement) counts as not
+finished: it has no lap time, and its tracking error is left out of the
+averages.
 
 :func:`rcp_table` is the study's Table II, extended: the forward controller
 alone, with the supervised residual, with the fine-tuned residual, with
@@ -37,99 +30,22 @@ import numpy as np
 from flax import struct
 
 from jaxrace.control.forward import ForwardConfig, Reference, make_forward_controller
+from jaxrace.control.laps import LapConfig, init_lap, start_states, update_lap
+from jaxrace.data.generate import GenerateConfig, generate
 from jaxrace.drivers.rcp import REFERENCES, Policy, load_policy, make_reference, policy_driver, residual_fn
 from jaxrace.errors import JaxraceError
+from jaxrace.learn.finetune import ClosedLoop, FinetuneConfig
+from jaxrace.learn.rcp import RCPConfig, train_rcp_on_dataset
 from jaxrace.models.rcp import split_model
-from jaxrace.race.grid import init_state, race_params
 from jaxrace.race.rollout import Driver, params_axes
 from jaxrace.race.state import RaceConfig, RaceParams, RaceState
 from jaxrace.race.step import race_step
 from jaxrace.track.frenet import interp_periodic
+from jaxrace.track.io import get_track
 from jaxrace.track.track import Track
 from jaxrace.vehicle.params import VehicleParams, av21
 
-CONTROLLERS = ("forward", "rcp", "rcp_finetuned", "learned_qr", "rcp_learned_qr")
 TABLE_FILE = "rcp_table"
-
-
-@dataclasses.dataclass(frozen=True)
-class LapConfig:
-    """Closed-loop lap evaluation settings (static).
-
-    Attributes:
-      num_laps: B, laps run in parallel, each from its own start state.
-      start_ey_m: a, half-width of the start offset around the reference, m.
-      start_epsi: e, half-width of the start heading error, rad.
-      start_speed: (v_lo, v_hi) start speed as fractions of the reference speed.
-      horizon_factor: steps simulated = horizon_factor * (reference lap time) / dt.
-      seed: start states.
-      race: race settings (walls on; one car, so no collisions or slipstream).
-    """
-
-    num_laps: int = 8
-    start_ey_m: float = 1.0
-    start_epsi: float = 0.02
-    start_speed: tuple[float, float] = (0.85, 1.0)
-    horizon_factor: float = 1.3
-    seed: int = 0
-    race: RaceConfig = RaceConfig()
-
-    def __post_init__(self):
-        if isinstance(self.num_laps, bool) or not isinstance(self.num_laps, int) or self.num_laps < 1:
-            raise JaxraceError(f"LapConfig.num_laps must be a positive integer, got {self.num_laps!r}")
-        lo, hi = self.start_speed
-        if not 0.0 < lo <= hi:
-            raise JaxraceError(f"LapConfig.start_speed must be 0 < lo <= hi, got {self.start_speed!r}")
-        if not self.horizon_factor > 1.0:
-            raise JaxraceError(f"LapConfig.horizon_factor must be > 1, got {self.horizon_factor!r}")
-        if self.start_ey_m < 0 or self.start_epsi < 0:
-            raise JaxraceError("LapConfig.start_ey_m and start_epsi must be >= 0")
-
-
-@struct.dataclass
-class LapCarry:
-    """Per-lap accumulators (leaves (C,), C = 1 car per race).
-
-    Attributes:
-      err_sum: sum of |ey - ey_ref(s)| over the lap's steps, m.
-      steps: steps counted in the lap.
-      lap_time: lap time once done, s (nan before).
-      done: the lap is complete.
-    """
-
-    err_sum: jnp.ndarray
-    steps: jnp.ndarray
-    lap_time: jnp.ndarray
-    done: jnp.ndarray
-
-
-def init_lap(num_cars: int) -> LapCarry:
-    z = jnp.zeros(num_cars, jnp.float32)
-    return LapCarry(err_sum=z, steps=jnp.zeros(num_cars, jnp.int32), lap_time=jnp.full(num_cars, jnp.nan),
-                    done=jnp.zeros(num_cars, bool))
-
-
-def update_lap(m: LapCarry, length, s0, t, dt, s_old, s_new, err, active) -> LapCarry:
-    """One step of the lap bookkeeping (pure; all (C,) but ``length``, ``t``, ``dt``).
-
-    Args:
-      m: accumulators.
-      length: () lap length L, m.
-      s0: (C,) progress at the start, m.
-      t: () time at the start of the step, s.
-      dt: () step, s.
-      s_old, s_new: (C,) progress before and after the step, m.
-      err: (C,) |ey - ey_ref(s)| before the step, m.
-      active: (C,) the car is running.
-    """
-    counting = ~m.done & active
-    p_old, p_new = s_old - s0, s_new - s0
-    finishing = counting & (p_new >= length)
-    # Guarded division: the progress made this step is positive whenever finishing.
-    frac = (length - p_old) / jnp.where(finishing, jnp.maximum(p_new - p_old, 1e-9), 1.0)
-    lap_time = jnp.where(finishing, t + dt * jnp.clip(frac, 0.0, 1.0), m.lap_time)
-    return LapCarry(err_sum=m.err_sum + jnp.where(counting, err, 0.0),
-                    steps=m.steps + counting.astype(jnp.int32), lap_time=lap_time, done=m.done | finishing)
 
 
 @struct.dataclass
@@ -147,26 +63,6 @@ class LapResult:
     lap_time: jnp.ndarray
     finished: jnp.ndarray
     s0: jnp.ndarray
-
-
-def start_states(key, track: Track, ref: Reference, vehicle: VehicleParams, config: LapConfig):
-    """Batched RaceParams and RaceState (B races of one car) at random starts."""
-    b = config.num_laps
-    k_s, k_ey, k_psi, k_v = jr.split(key, 4)
-    s0 = jr.uniform(k_s, (b,)) * track.length
-    half = 0.5 * vehicle.width + 0.3
-    ey_ref = interp_periodic(track, ref.ey, s0)
-    ey = ey_ref + jr.uniform(k_ey, (b,), minval=-1.0, maxval=1.0) * config.start_ey_m
-    ey = jnp.clip(ey, -(interp_periodic(track, track.w_right, s0) - half), interp_periodic(track, track.w_left, s0) - half)
-    epsi = interp_periodic(track, ref.slope, s0) + jr.uniform(k_psi, (b,), minval=-1.0, maxval=1.0) * config.start_epsi
-    lo, hi = config.start_speed
-    v = jr.uniform(k_v, (b,), minval=lo, maxval=hi) * interp_periodic(track, ref.v, s0)
-    one = race_params(track, vehicle, 1)
-    params = RaceParams(track=track, vehicle=jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), one.vehicle),
-                        mu_scale=jnp.ones((b, 1), jnp.float32))
-    state = jax.vmap(lambda s, e, p, sp: init_state(one, s[None], e[None], sp[None], jnp.ones(1, bool), p[None]))(
-        s0, ey, epsi, v)
-    return params, state
 
 
 def horizon_steps(track: Track, ref: Reference, config: LapConfig) -> int:
@@ -324,8 +220,9 @@ class TableConfig:
         (solo-heavy, long episodes: most samples are then on the race line,
         the ones the residual is trained on; see :mod:`jaxrace.learn.rcp`).
       seed: data, training and start states.
-      rcp: supervised training settings.
-      finetune: closed-loop settings (fine-tuning and Q/R learning, on the race line).
+      rcp: supervised training settings (None: the defaults with ``seed``).
+      finetune: closed-loop settings (fine-tuning and Q/R learning, on the race
+        line; None: the defaults with ``seed``).
       laps: evaluation laps.
       references: the fixed references evaluated.
       closed_loop: run the fine-tuning and Q/R learning (False: table of
@@ -338,16 +235,13 @@ class TableConfig:
     episode_steps: int = 3000
     races_per_shard: int = 64
     seed: int = 0
-    rcp: object = None
-    finetune: object = None
+    rcp: RCPConfig | None = None
+    finetune: FinetuneConfig | None = None
     laps: LapConfig = LapConfig()
     references: tuple[str, ...] = REFERENCES
     closed_loop: bool = True
 
     def __post_init__(self):
-        from jaxrace.learn.finetune import FinetuneConfig
-        from jaxrace.learn.rcp import RCPConfig
-
         if self.rcp is None:
             object.__setattr__(self, "rcp", RCPConfig(seed=self.seed))
         if self.finetune is None:
@@ -374,12 +268,9 @@ def prepare_policies(track_name: str, work_dir: str, config: TableConfig | None 
     ``learned_qr/``, ``rcp_learned_qr/`` (closed-loop runs), each with a
     ``policy/`` folder; a step whose policy exists is skipped.
     """
-    from jaxrace.data.generate import GenerateConfig, generate
-    from jaxrace.learn.rcp import train_rcp_on_dataset
-
     config = TableConfig() if config is None else config
     os.makedirs(work_dir, exist_ok=True)
-    track = _get_track(track_name)
+    track = get_track(track_name)
     policies: dict[str, Policy | None] = {"forward": None}
     t0 = time.perf_counter()
     sup_dir = os.path.join(work_dir, "rcp")
@@ -400,8 +291,6 @@ def prepare_policies(track_name: str, work_dir: str, config: TableConfig | None 
     names = ("rcp_finetuned", "learned_qr", "rcp_learned_qr")
     cached = {n: _cached_policy(os.path.join(work_dir, n)) for n in names}
     if any(p is None for p in cached.values()):
-        from jaxrace.learn.finetune import ClosedLoop
-
         learner = ClosedLoop(track, sup.model, config.finetune)
         if cached["rcp_finetuned"] is None:
             cached["rcp_finetuned"], _ = learner.finetune_residual(
@@ -419,12 +308,6 @@ def prepare_policies(track_name: str, work_dir: str, config: TableConfig | None 
     return policies
 
 
-def _get_track(name: str) -> Track:
-    from jaxrace.track.io import get_track
-
-    return get_track(name)
-
-
 def rcp_table(track_name: str, work_dir: str, config: TableConfig | None = None, *,
               checkpoints: dict[str, str] | None = None, progress: bool = True, log=print) -> list[dict]:
     """The table rows (with changes against the forward controller), saved under ``work_dir``.
@@ -437,7 +320,7 @@ def rcp_table(track_name: str, work_dir: str, config: TableConfig | None = None,
         controller) instead of making the controllers.
     """
     config = TableConfig() if config is None else config
-    track = _get_track(track_name)
+    track = get_track(track_name)
     if checkpoints:
         policies = load_checkpoints(checkpoints)
     else:

@@ -273,7 +273,8 @@ def table3(data_dir: str, work_dir: str, cfg: TablesConfig, *, progress: bool = 
 def table2(work_dir: str, cfg: TablesConfig, *, checkpoints: dict | None = None, progress: bool = True,
            log=print) -> list[dict]:
     """Rows of Table II (:func:`jaxrace.eval.rcp_eval.rcp_table`)."""
-    from jaxrace.eval.rcp_eval import LapConfig, TableConfig, rcp_table
+    from jaxrace.control.laps import LapConfig
+    from jaxrace.eval.rcp_eval import TableConfig, rcp_table
 
     rc = TableConfig(seed=cfg.seed, laps=LapConfig(num_laps=cfg.rcp_laps, seed=cfg.seed))
     return rcp_table(cfg.track, os.path.join(work_dir, "rcp"), rc, checkpoints=checkpoints, progress=progress,

@@ -9,8 +9,8 @@ batched, jitted rollouts of :func:`jaxrace.race.step.race_step`:
   speed band, through the differentiable DARE of the gain schedule
   (:func:`learn_qr`), with or without a (frozen) residual.
 
-Objective. B cars start at random states around the fixed reference (as in
-:mod:`jaxrace.eval.rcp_eval`), run ``warmup`` steps of the current policy
+Objective. B cars start at random states around the fixed reference
+(:func:`jaxrace.control.laps.start_states`), run ``warmup`` steps of the current policy
 without gradient (so the differentiated part starts on-policy), then H steps
 (truncated back-propagation) with
 
@@ -46,9 +46,9 @@ import optax
 from flax import nnx, struct
 
 from jaxrace.control.forward import ForwardConfig, make_forward_controller
+from jaxrace.control.laps import LapConfig, start_states
 from jaxrace.drivers.rcp import Policy, make_reference, policy_controls, residual_fn, save_policy
 from jaxrace.errors import JaxraceError
-from jaxrace.eval.rcp_eval import LapConfig, start_states
 from jaxrace.learn.trainer import MetricsLog, Progress
 from jaxrace.models.rcp import split_model
 from jaxrace.race.rollout import params_axes

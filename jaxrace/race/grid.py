@@ -16,6 +16,8 @@ Positions are given in Frenet coordinates and placed with the track's exact
   speed drawn in [speed_min, speed_max] m/s with +-2 m/s per car (capped at
   90 % of the race line's speed there); this puts drafting, overtaking and
   side-by-side situations into short episodes.
+* :func:`place_ego` swaps car slot 0 (the ego of the closed-loop harness
+  and the RL environment) with a given grid position.
 """
 
 from __future__ import annotations
@@ -24,11 +26,15 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 
+from jaxrace.errors import JaxraceError
 from jaxrace.race.collision import ContactRecord
 from jaxrace.race.state import RaceParams, RaceState
+from jaxrace.race.step import _ranks
 from jaxrace.track.frenet import from_frenet, interp_periodic
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import CarState
+from jaxrace.vehicle.params import av21, broadcast
+from jaxrace.vehicle.params import randomize as jitter
 
 
 def init_state(params: RaceParams, s, ey, speed, active, epsi=None) -> RaceState:
@@ -43,8 +49,6 @@ def init_state(params: RaceParams, s, ey, speed, active, epsi=None) -> RaceState
     cars = CarState(x=xy[:, 0], y=xy[:, 1], yaw=heading + epsi, vx=jnp.asarray(speed, jnp.float32),
                     vy=zeros, r=zeros, steer=zeros, ax=zeros)
     active = jnp.asarray(active, bool)
-    from jaxrace.race.step import _ranks
-
     return RaceState(
         cars=cars, active=active, s=s, ey=ey, epsi=epsi, s_start=s,
         laps=jnp.zeros(c, jnp.int32), last_cross_t=zeros, last_lap_s=zeros,
@@ -121,12 +125,20 @@ def random_pack(key, params: RaceParams, num_cars, max_cars: int, *, gap_min=8.0
 
 def race_params(track: Track, vehicle, max_cars: int, mu_scale=1.0) -> RaceParams:
     """RaceParams with the vehicle broadcast to ``max_cars`` slots unless it already has a car axis."""
-    from jaxrace.vehicle.params import broadcast
-
     if jnp.ndim(vehicle.mass) == 0:
         vehicle = broadcast(vehicle, max_cars)
     return RaceParams(track=track, vehicle=vehicle,
                       mu_scale=jnp.broadcast_to(jnp.asarray(mu_scale, jnp.float32), (max_cars,)))
+
+
+def place_ego(params: RaceParams, state: RaceState, slot):
+    """Swaps car slot 0 with grid position ``slot`` (one race; the car axis of every leaf)."""
+    c = state.active.shape[0]
+    perm = jnp.arange(c).at[0].set(slot).at[slot].set(0)
+    swap = lambda x: x[perm] if (jnp.ndim(x) >= 1 and x.shape[0] == c) else x  # noqa: E731
+    veh = jax.tree_util.tree_map(swap, params.vehicle)
+    state = jax.tree_util.tree_map(swap, state)
+    return params.replace(vehicle=veh, mu_scale=swap(params.mu_scale)), state
 
 
 START_KINDS = ("rolling", "standing", "pack", "solo")
@@ -149,9 +161,6 @@ def race_batch(key, track: Track, num_races: int, num_cars, max_cars: int, start
       mu_range: road friction multiplier range, drawn per race.
       rolling_speed: m/s for rolling starts.
     """
-    from jaxrace.errors import JaxraceError
-    from jaxrace.vehicle.params import av21, broadcast, randomize as jitter
-
     if start not in START_KINDS:
         raise JaxraceError(f"unknown start {start!r}; choose one of {', '.join(START_KINDS)}")
     vehicle = av21() if vehicle is None else vehicle
