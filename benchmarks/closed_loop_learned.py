@@ -25,10 +25,10 @@ import jax
 from jaxrace._cache import enable_compilation_cache
 from jaxrace.control.forward import forward_driver
 from jaxrace.data.features import FeatureConfig
-from jaxrace.drivers.learned import load_planner_checkpoint, planner_driver, planner_function
 from jaxrace.errors import JaxraceError
 from jaxrace.eval.closed_loop import ClosedLoopConfig, json_rows, markdown_table, report_rows, run_closed_loop
 from jaxrace.models.planner import ConstantVelocity
+from jaxrace.policies.learned import load_planner_checkpoint, planner_driver, planner_function
 from jaxrace.track import builtin_track
 
 

@@ -10,7 +10,13 @@ import pytest
 
 from jaxrace.control.forward import forward_driver, raceline_reference
 from jaxrace.data.features import FeatureConfig, RaceArrays, tpp_features
-from jaxrace.drivers.learned import (
+from jaxrace.drivers.registry import make_driver
+from jaxrace.errors import JaxraceError
+from jaxrace.models.baselines import BCConfig
+from jaxrace.models.mobilenet import MobileNetConfig
+from jaxrace.models.planner import ConstantVelocity
+from jaxrace.models.registry import make_planner, save_planner
+from jaxrace.policies.learned import (
     FOLLOW_GAIN,
     FOLLOW_GAP_M,
     FOLLOW_GAP_S,
@@ -22,12 +28,6 @@ from jaxrace.drivers.learned import (
     planner_driver,
     planner_function,
 )
-from jaxrace.drivers.registry import make_driver
-from jaxrace.errors import JaxraceError
-from jaxrace.models.baselines import BCConfig
-from jaxrace.models.mobilenet import MobileNetConfig
-from jaxrace.models.planner import ConstantVelocity
-from jaxrace.models.registry import make_planner, save_planner
 from jaxrace.race.grid import init_state, race_batch, race_params, rolling_grid
 from jaxrace.race.rollout import batched_rollout, params_axes, rollout
 from jaxrace.track import builtin_track

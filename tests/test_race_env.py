@@ -10,9 +10,9 @@ import pytest
 
 import jaxrace.envs  # noqa: F401  (registers the env)
 from jaxrace.data.history import init_history, push_history
-from jaxrace.envs.race_env import RaceEnv, RaceEnvConfig, observation_size, observe
+from jaxrace.envs.race_env import RaceEnv, RaceEnvConfig, observation_size, observe, ppo_driver
 from jaxrace.errors import JaxraceError
-from jaxrace.learn.ppo import PPOConfig, device_put_replicated_shim, ppo_driver, train_ppo
+from jaxrace.learn.ppo import PPOConfig, device_put_replicated_shim, train_ppo
 
 NUM_CARS = 3
 

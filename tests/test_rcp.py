@@ -26,12 +26,12 @@ from jaxrace.control.forward import (
 )
 from jaxrace.control.lqr import build_gain_schedule
 from jaxrace.data import features as Fe
-from jaxrace.drivers import rcp as D
 from jaxrace.drivers.registry import make_driver, names
 from jaxrace.errors import JaxraceError
 from jaxrace.learn import finetune as FT
 from jaxrace.learn import rcp as L
 from jaxrace.models import rcp as M
+from jaxrace.policies import rcp as D
 from jaxrace.race.grid import init_state, race_params
 from jaxrace.race.state import RaceConfig, WallConfig
 from jaxrace.race.step import race_step

@@ -9,9 +9,9 @@ import pytest
 
 from jaxrace import cli
 from jaxrace.control.laps import LapConfig
-from jaxrace.drivers.rcp import make_reference
 from jaxrace.errors import JaxraceError
 from jaxrace.eval import rcp_eval as E
+from jaxrace.policies.rcp import make_reference
 from jaxrace.race.rollout import constant_driver
 from jaxrace.track.io import get_track
 

@@ -18,7 +18,7 @@ from flax import nnx
 
 from jaxrace.data.features import FeatureConfig, TPPFeatures
 from jaxrace.errors import JaxraceError
-from jaxrace.eval.open_loop import evaluate
+from jaxrace.eval.open_loop import evaluate, evaluate_run
 from jaxrace.models.mobilenet import MobileNetConfig
 from jaxrace.models.naf import NAFConfig
 from jaxrace.models.planner import ConstantVelocity, Planner, constant_velocity_path
@@ -196,7 +196,7 @@ def test_tiny_training_run_lowers_validation_nll(tiny_dataset, tmp_path_factory)
     g, p, rest = nnx.split(m0, nnx.Param, ...)
     val = Loader(ds, va, cfg.features, batch_size=64, seed=0, dropout=False, drop_last=False)
     before = L.make_eval_fn(g, rest, val, cfg.val_batches, cfg.features)(p)
-    result = L.train(tiny_dataset, run, cfg, progress=False, log=lambda *a: None)
+    result = L.train(tiny_dataset, run, cfg, progress=False)
     after = [r for r in read_metrics(run) if r["split"] == "val"][-1]
     assert after["step"] == 60 and result.fit.step == 60
     # an untrained flow is a standardised Gaussian around the constant-velocity path (already a fair
@@ -204,7 +204,8 @@ def test_tiny_training_run_lowers_validation_nll(tiny_dataset, tmp_path_factory)
     assert after["loss"] < before["loss"] - 1.0, (before, after)
     assert after["nll_0.5s"] < before["nll_0.5s"] - 0.3, (before, after)
     assert after["nll_0.3s"] < before["nll_0.3s"], (before, after)
-    rows = json.load(open(os.path.join(run, "eval.json")))
+    rows, _ = evaluate_run(tiny_dataset, run, log=lambda *a: None)
+    assert json.load(open(os.path.join(run, "eval.json"))) == rows
     assert {r["model"] for r in rows} == {"tpp", "const_vel"}
     assert all(math.isfinite(r["rmse_0.5s"]) and math.isfinite(r["nll_0.5s"]) for r in rows)
     model, cfg2 = L.load_model(run)

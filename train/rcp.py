@@ -57,7 +57,7 @@ def main(argv=None) -> int:
         if args.finetune or args.qr:
             from jaxrace.data.features import track_from_shared
             from jaxrace.data.store import Dataset
-            from jaxrace.drivers.rcp import Policy
+            from jaxrace.policies.rcp import Policy
             from jaxrace.learn.finetune import ClosedLoop, FinetuneConfig
 
             track = track_from_shared(Dataset(args.data).track(0))

@@ -5,7 +5,8 @@
 
 A rerun with the same settings resumes the run folder. The run folder holds
 config.json, metrics.jsonl, checkpoints/, model/ and the open-loop
-evaluation (eval.json, eval.md). The logic is :func:`jaxrace.learn.tpp.train`.
+evaluation (eval.json, eval.md). The logic is :func:`jaxrace.learn.tpp.train` and
+:func:`jaxrace.eval.open_loop.evaluate_run`.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import sys
 
 from jaxrace._cache import enable_compilation_cache
 from jaxrace.errors import JaxraceError
+from jaxrace.eval.open_loop import evaluate_run
 from jaxrace.learn.tpp import PRESETS, TPPConfig, train
 
 
@@ -57,6 +59,7 @@ def main(argv=None) -> int:
     enable_compilation_cache()
     try:
         train(args.data, args.out, config_from_args(args), progress=not args.quiet)
+        evaluate_run(args.data, args.out)
     except JaxraceError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

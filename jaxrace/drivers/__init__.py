@@ -1,4 +1,4 @@
-"""Drivers: expert heuristics, the forward controller, and a registry for learned ones."""
+"""Drivers: expert heuristics, the forward controller, and the registry of every driver by name."""
 
 from jaxrace.drivers.expert import (
     TACTICS,

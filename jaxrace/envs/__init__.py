@@ -6,6 +6,8 @@ from jaxrace.envs.race_env import (
     RaceEnvConfig,
     observation_size,
     policy_driver,
+    ppo_driver,
 )
 
-__all__ = ["DEFAULT_FEATURES", "RaceEnv", "RaceEnvConfig", "observation_size", "policy_driver"]
+__all__ = ["DEFAULT_FEATURES", "RaceEnv", "RaceEnvConfig", "observation_size", "policy_driver",
+           "ppo_driver"]

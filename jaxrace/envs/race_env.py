@@ -23,7 +23,8 @@ expert opponents (a registry driver) stepped inside :meth:`RaceEnv.step`.
 Registered with brax as ``"jaxrace_race"``:
 ``brax.envs.get_environment("jaxrace_race", num_cars=4)``.
 :func:`policy_driver` wraps a policy (a brax inference function) as a
-:class:`~jaxrace.race.rollout.Driver` for the closed-loop harness.
+:class:`~jaxrace.race.rollout.Driver` for the closed-loop harness, and
+:func:`ppo_driver` a trained PPO policy.
 """
 
 from __future__ import annotations
@@ -227,3 +228,9 @@ def policy_driver(policy: Callable, features: FeatureConfig = DEFAULT_FEATURES, 
         return Controls(steer=zeros.at[ego].set(steer), accel=zeros.at[ego].set(accel)), hist
 
     return Driver(init, act)
+
+
+def ppo_driver(make_policy, params, env_config=None, deterministic: bool = True):
+    """A policy of :func:`jaxrace.learn.ppo.train_ppo` as a :class:`~jaxrace.race.rollout.Driver` (drives slot 0)."""
+    env_config = RaceEnvConfig() if env_config is None else env_config
+    return policy_driver(make_policy(params, deterministic=deterministic), config=env_config)

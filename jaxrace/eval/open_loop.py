@@ -12,11 +12,16 @@ p_in and demonstrated points d_in (ego frame, metres):
 NLL uses the planner's ``log_prob`` (already per point); a planner without a
 density gets NaN. A planner with ``plan_and_log_prob(features)`` (the TPP)
 answers both at once. Metric names are ``f"{metric}_{h:g}s"``, e.g. ``rmse_1.5s``.
+
+:func:`evaluate_run` makes the table of a TPP training run (the TPP beside
+a constant-velocity extrapolation on the run's validation scenes).
 """
 
 from __future__ import annotations
 
+import json
 import math
+import os
 from typing import Any, Callable, Iterable, Mapping
 
 import jax
@@ -24,8 +29,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrace.data.features import TPPFeatures
+from jaxrace.data.loader import Loader
+from jaxrace.data.store import Dataset, split
 from jaxrace.errors import JaxraceError
-from jaxrace.models.planner import Planner
+from jaxrace.learn.tpp import TPPConfig, load_model
+from jaxrace.models.planner import ConstantVelocity, Planner
+from jaxrace.models.tpp import TPP, TPPPlanner
 
 METRICS = ("rmse", "nll", "ade", "fde")
 
@@ -154,3 +163,69 @@ def format_table(rows: list[dict], horizons_s: tuple[float, ...], metrics: tuple
     lines.append("")
     lines.append("samples: " + ", ".join(f"{s} {n[s]}" for s in scenes))
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------
+# The open-loop table of a TPP training run (jaxrace.learn.tpp.train).
+
+EVAL_SCENES = ("solo", "four_player")
+EVAL_JSON, EVAL_MD = "eval.json", "eval.md"
+
+
+def scene_loaders(ds: Dataset, race_ids, cfg: TPPConfig) -> dict[str, Loader]:
+    """Validation loaders of the evaluation scenes that have samples (no dropout, padded last batch)."""
+    out = {}
+    for scene in EVAL_SCENES:
+        try:
+            out[scene] = Loader(ds, race_ids, cfg.features, batch_size=cfg.eval_batch_size, seed=cfg.seed,
+                                kind="tpp", shuffle=True, dropout=False, scene=scene, drop_last=False)
+        except JaxraceError as e:
+            if "no valid samples" not in str(e):
+                raise
+    return out
+
+
+def evaluate_tpp(model: TPP, ds: Dataset, train_ids, val_ids, cfg: TPPConfig, log=print
+                 ) -> tuple[list[dict], str]:
+    """Open-loop rows of the TPP and the constant-velocity baseline on the validation scenes."""
+    fit_loader = Loader(ds, train_ids, cfg.features, batch_size=cfg.eval_batch_size, seed=cfg.seed, kind="tpp",
+                        dropout=False)
+    batches = [b for _, b in zip(range(cfg.standardization_batches), fit_loader.epoch(0))]
+    cv = ConstantVelocity(cfg.features).fit([b.tpp for b in batches], [b.weight for b in batches])
+    loaders = scene_loaders(ds, val_ids, cfg)
+    if not loaders:
+        raise JaxraceError(f"the validation races hold no {' or '.join(EVAL_SCENES)} scene")
+    planners = {"tpp": TPPPlanner(model), "const_vel": cv}
+    scenes = {s: (lambda ld=ld: ld.epoch(0)) for s, ld in loaders.items()}
+    rows = open_loop_table(planners, scenes, max_batches=cfg.eval_batches or None)
+    table = format_table(rows, cfg.features.horizons_s)
+    log(table)
+    return rows, table
+
+
+def evaluate_run(data_dir: str, run_dir: str, *, log=print) -> tuple[list[dict], str]:
+    """The open-loop table of a TPP run folder, written beside it.
+
+    RMSE / NLL / ADE / FDE at every horizon on the solo and four-player
+    validation scenes of the run's own race split, for the TPP and for a
+    constant-velocity extrapolation whose per-point spread is fitted on the
+    training samples; the rows go to ``run_dir/eval.json`` and the Markdown
+    table to ``run_dir/eval.md``.
+
+    Args:
+      data_dir: the dataset folder the run was trained on.
+      run_dir: the run folder (:func:`jaxrace.learn.tpp.train`).
+      log: called with the Markdown table.
+
+    Returns:
+      (rows, table).
+    """
+    model, cfg = load_model(run_dir)
+    ds = Dataset(data_dir)
+    train_ids, val_ids = split(ds, cfg.val_fraction, cfg.split_seed)
+    rows, table = evaluate_tpp(model, ds, train_ids, val_ids, cfg, log=log)
+    with open(os.path.join(run_dir, EVAL_JSON), "w") as f:
+        json.dump(rows, f, indent=2)
+    with open(os.path.join(run_dir, EVAL_MD), "w") as f:
+        f.write(table + "\n")
+    return rows, table

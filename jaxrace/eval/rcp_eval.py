@@ -32,11 +32,11 @@ from flax import struct
 from jaxrace.control.forward import ForwardConfig, Reference, make_forward_controller
 from jaxrace.control.laps import LapConfig, init_lap, start_states, update_lap
 from jaxrace.data.generate import GenerateConfig, generate
-from jaxrace.drivers.rcp import REFERENCES, Policy, load_policy, make_reference, policy_driver, residual_fn
 from jaxrace.errors import JaxraceError
 from jaxrace.learn.finetune import ClosedLoop, FinetuneConfig
 from jaxrace.learn.rcp import RCPConfig, train_rcp_on_dataset
 from jaxrace.models.rcp import split_model
+from jaxrace.policies.rcp import REFERENCES, Policy, load_policy, make_reference, policy_driver, residual_fn
 from jaxrace.race.rollout import Driver, params_axes
 from jaxrace.race.state import RaceConfig, RaceParams, RaceState
 from jaxrace.race.step import race_step

@@ -205,7 +205,7 @@ def table1(data_dir: str, work_dir: str, cfg: TablesConfig, *, progress: bool = 
     tpp_dir = os.path.join(work_dir, "tpp")
     if not os.path.isdir(os.path.join(tpp_dir, "model")):
         log(f"Table I: training the TPP ({tcfg.steps} steps) in {tpp_dir}")
-        L.train(data_dir, tpp_dir, tcfg, progress=progress, log=log)
+        L.train(data_dir, tpp_dir, tcfg, progress=progress)
     model, tcfg = L.load_model(tpp_dir)
     planners = {"tpp": TPPPlanner(model, _plan_config(cfg))}
     ids = {"tpp": checkpoint_identity(tpp_dir)}
@@ -259,7 +259,7 @@ def table3(data_dir: str, work_dir: str, cfg: TablesConfig, *, progress: bool = 
         run = os.path.join(work_dir, "ablation", name)
         if not os.path.isdir(os.path.join(run, "model")):
             log(f"Table III: training {name} ({steps} steps) in {run}")
-            L.train(data_dir, run, _tpp_config(cfg, features=features, steps=steps), progress=progress, log=log)
+            L.train(data_dir, run, _tpp_config(cfg, features=features, steps=steps), progress=progress)
         model, tcfg = L.load_model(run)
         _, val_ids = split(ds, tcfg.val_fraction, tcfg.split_seed)
         scene = _eval_scenes(ds, val_ids, dataclasses.replace(tcfg.features, motion_dropout=0.0),

@@ -47,10 +47,10 @@ from flax import nnx, struct
 
 from jaxrace.control.forward import ForwardConfig, make_forward_controller
 from jaxrace.control.laps import LapConfig, start_states
-from jaxrace.drivers.rcp import Policy, make_reference, policy_controls, residual_fn, save_policy
 from jaxrace.errors import JaxraceError
 from jaxrace.learn.trainer import MetricsLog, Progress
 from jaxrace.models.rcp import split_model
+from jaxrace.policies.rcp import Policy, make_reference, policy_controls, residual_fn, save_policy
 from jaxrace.race.rollout import params_axes
 from jaxrace.race.state import RaceConfig
 from jaxrace.race.step import race_step

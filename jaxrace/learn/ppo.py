@@ -10,9 +10,9 @@ leading axis and places it sharded over those devices (what pmap expects);
 the attribute is removed again afterwards.
 
 :func:`train_ppo` returns brax's ``(make_policy, params, metrics)``;
-:func:`ppo_driver` turns the trained policy into a Driver for the
-closed-loop harness; :func:`save_params` / :func:`load_params` store the
-parameters as flax msgpack bytes (no pickle).
+:func:`jaxrace.envs.race_env.ppo_driver` turns the trained policy into a
+Driver for the closed-loop harness; :func:`save_params` / :func:`load_params`
+store the parameters as flax msgpack bytes (no pickle).
 """
 
 from __future__ import annotations
@@ -26,6 +26,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from brax.training.agents.ppo import networks as ppo_networks
+from brax.training.agents.ppo import train as ppo
+from flax import serialization
 
 from jaxrace.errors import JaxraceError
 
@@ -105,8 +108,6 @@ class PPOConfig:
 
 
 def _networks(config: PPOConfig):
-    from brax.training.agents.ppo import networks as ppo_networks
-
     return functools.partial(ppo_networks.make_ppo_networks, policy_hidden_layer_sizes=config.policy_hidden,
                              value_hidden_layer_sizes=config.value_hidden)
 
@@ -118,8 +119,6 @@ def train_ppo(env, config: PPOConfig = PPOConfig(), progress_fn=None):
       (make_policy, params, metrics): brax's inference-function factory,
       (normaliser, policy, value) parameters and the last metrics dict.
     """
-    from brax.training.agents.ppo import train as ppo
-
     kwargs = dict(
         environment=env, num_timesteps=config.num_timesteps, num_envs=config.num_envs,
         episode_length=config.episode_length, unroll_length=config.unroll_length, batch_size=config.batch_size,
@@ -134,30 +133,13 @@ def train_ppo(env, config: PPOConfig = PPOConfig(), progress_fn=None):
     return make_policy, params, metrics
 
 
-def ppo_driver(make_policy, params, env_config=None, deterministic: bool = True):
-    """The trained policy as a :class:`~jaxrace.race.rollout.Driver` (drives slot 0)."""
-    from jaxrace.envs.race_env import RaceEnvConfig, policy_driver
-
-    env_config = RaceEnvConfig() if env_config is None else env_config
-    return policy_driver(make_policy(params, deterministic=deterministic), config=env_config)
-
-
-def policy_template(env, config: PPOConfig = PPOConfig()):
-    """(make_policy, freshly initialised params) of the networks ``config`` describes (a load target)."""
-    return train_ppo(env, dataclasses.replace(config, num_timesteps=0))[:2]
-
-
 def save_params(path, params) -> None:
     """Writes PPO parameters as flax msgpack bytes."""
-    from flax import serialization
-
     pathlib.Path(path).write_bytes(serialization.to_bytes(jax.device_get(params)))
 
 
 def load_params(path, template):
     """Reads parameters written by :func:`save_params` into the structure of ``template``."""
-    from flax import serialization
-
     p = pathlib.Path(path)
     if not p.is_file():
         raise JaxraceError(f"no PPO parameters at {p}")

@@ -38,10 +38,10 @@ from jaxrace.control.forward import ForwardConfig, make_forward_controller, race
 from jaxrace.control.lqr import gain_at
 from jaxrace.data import features as Fe
 from jaxrace.data.store import Dataset, split
-from jaxrace.drivers.rcp import Policy, rcp_inputs, save_policy
 from jaxrace.errors import JaxraceError
 from jaxrace.learn import trainer as T
 from jaxrace.models.rcp import RCPModelConfig, ResidualMLP, make_rcp_model, split_model
+from jaxrace.policies.rcp import Policy, rcp_inputs, save_policy
 from jaxrace.vehicle.dynamics import CarState
 from jaxrace.vehicle.params import av21, drive_force_limit
 

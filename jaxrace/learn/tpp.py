@@ -1,20 +1,18 @@
-"""Training and evaluation of the trajectory planning policy on a dataset folder.
+"""Training of the trajectory planning policy on a dataset folder.
 
-:func:`train` does the whole recipe and leaves a run folder::
+:func:`train` leaves a run folder::
 
     run/
       config.json, metrics.jsonl, checkpoints/   (jaxrace.learn.trainer.fit)
       model/                                     the trained TPP state (orbax)
-      eval.json                                  open-loop rows (TPP and constant velocity)
-      eval.md                                    the same as a Markdown table
 
 Steps: split the races (:func:`jaxrace.data.split`); measure the target
 standardisation on training batches; train with the step-weighted loss
 (:func:`jaxrace.models.tpp.step_weighted_loss`), motion dropout on the
-training samples (``features.motion_dropout``), validation NLL every epoch;
-then RMSE / NLL / ADE / FDE at every horizon on the solo and four-player
-validation scenes, for the TPP and for a constant-velocity extrapolation
-whose per-point spread is fitted on the training samples.
+training samples (``features.motion_dropout``), validation NLL every epoch.
+The open-loop evaluation of the run (RMSE / NLL / ADE / FDE at every
+horizon on the solo and four-player validation scenes, ``eval.json`` and
+``eval.md`` in the run folder) is :func:`jaxrace.eval.open_loop.evaluate_run`.
 """
 
 from __future__ import annotations
@@ -32,16 +30,20 @@ from jaxrace.data.features import FeatureConfig
 from jaxrace.data.loader import Loader
 from jaxrace.data.store import Dataset, split
 from jaxrace.errors import JaxraceError
-from jaxrace.eval.open_loop import format_table, open_loop_table
 from jaxrace.learn.trainer import FitConfig, FitResult, OptimConfig, fit, loader_batches
-from jaxrace.models.checkpoint import load_params, save_params
+from jaxrace.models.checkpoint import save_params
 from jaxrace.models.mobilenet import MobileNetConfig
 from jaxrace.models.naf import NAFConfig
-from jaxrace.models.planner import ConstantVelocity, horizon_means
-from jaxrace.models.tpp import TPP, PlanConfig, TPPModelConfig, TPPPlanner
-
-EVAL_SCENES = ("solo", "four_player")
-
+from jaxrace.models.planner import horizon_means
+from jaxrace.models.tpp import (
+    RUN_CONFIG_FILE,
+    RUN_MODEL_DIR,
+    TPP,
+    PlanConfig,
+    TPPModelConfig,
+    load_run_model,
+    model_config_from_dict,
+)
 
 @dataclasses.dataclass(frozen=True)
 class TPPConfig:
@@ -196,17 +198,11 @@ def _config_tree(cfg: TPPConfig) -> dict:
 
 def config_from_dict(d: dict) -> TPPConfig:
     """Inverse of ``dataclasses.asdict`` for :class:`TPPConfig` (reads a run's config.json)."""
-    from jaxrace.models.mobilenet import BlockSpec
-
-    m = d["model"]
-    enc = dict(m["encoder"])
-    enc["blocks"] = tuple(BlockSpec(*b) for b in enc["blocks"])
     feats = dict(d["features"])
     feats["horizons_s"] = tuple(feats["horizons_s"])
-    model = TPPModelConfig(encoder=MobileNetConfig(**enc), flow=NAFConfig(**m["flow"]), plan=PlanConfig(**m["plan"]),
-                           relative_to_cv=m.get("relative_to_cv", False))  # runs before the option: False
     rest = {k: v for k, v in d.items() if k not in ("features", "model", "optim")}
-    return TPPConfig(features=FeatureConfig(**feats), model=model, optim=OptimConfig(**d["optim"]), **rest)
+    return TPPConfig(features=FeatureConfig(**feats), model=model_config_from_dict(d["model"]),
+                     optim=OptimConfig(**d["optim"]), **rest)
 
 
 def build_model(cfg: TPPConfig) -> TPP:
@@ -215,15 +211,9 @@ def build_model(cfg: TPPConfig) -> TPP:
 
 def load_model(run_dir: str) -> tuple[TPP, TPPConfig]:
     """The trained TPP of a run folder written by :func:`train`, and its config."""
-    path = os.path.join(run_dir, "config.json")
-    if not os.path.exists(path):
-        raise JaxraceError(f"{run_dir}: no config.json (not a TPP run folder)")
-    with open(path) as f:
-        cfg = config_from_dict(json.load(f)["run"])
-    model = build_model(cfg)
-    state = load_params(os.path.join(run_dir, "model"), nnx.state(model))
-    nnx.update(model, state)
-    return model, cfg
+    model = load_run_model(run_dir)
+    with open(os.path.join(run_dir, RUN_CONFIG_FILE)) as f:
+        return model, config_from_dict(json.load(f)["run"])
 
 
 # ---------------------------------------------------------------------------
@@ -237,51 +227,17 @@ class TrainResult:
     Attributes:
       model: the trained TPP.
       fit: the harness's result (final params, step, logged history).
-      rows: open-loop evaluation rows (:func:`jaxrace.eval.open_loop.open_loop_table`).
-      table: the rows as Markdown.
     """
 
     model: TPP
     fit: FitResult
-    rows: list[dict]
-    table: str
 
 
-def scene_loaders(ds: Dataset, race_ids, cfg: TPPConfig) -> dict[str, Loader]:
-    """Validation loaders of the evaluation scenes that have samples (no dropout, padded last batch)."""
-    out = {}
-    for scene in EVAL_SCENES:
-        try:
-            out[scene] = Loader(ds, race_ids, cfg.features, batch_size=cfg.eval_batch_size, seed=cfg.seed,
-                                kind="tpp", shuffle=True, dropout=False, scene=scene, drop_last=False)
-        except JaxraceError as e:
-            if "no valid samples" not in str(e):
-                raise
-    return out
-
-
-def evaluate(model: TPP, ds: Dataset, train_ids, val_ids, cfg: TPPConfig, log=print) -> tuple[list[dict], str]:
-    """Open-loop rows of the TPP and the constant-velocity baseline on the validation scenes."""
-    fit_loader = Loader(ds, train_ids, cfg.features, batch_size=cfg.eval_batch_size, seed=cfg.seed, kind="tpp",
-                        dropout=False)
-    batches = [b for _, b in zip(range(cfg.standardization_batches), fit_loader.epoch(0))]
-    cv = ConstantVelocity(cfg.features).fit([b.tpp for b in batches], [b.weight for b in batches])
-    loaders = scene_loaders(ds, val_ids, cfg)
-    if not loaders:
-        raise JaxraceError(f"the validation races hold no {' or '.join(EVAL_SCENES)} scene")
-    planners = {"tpp": TPPPlanner(model), "const_vel": cv}
-    scenes = {s: (lambda ld=ld: ld.epoch(0)) for s, ld in loaders.items()}
-    rows = open_loop_table(planners, scenes, max_batches=cfg.eval_batches or None)
-    table = format_table(rows, cfg.features.horizons_s)
-    log(table)
-    return rows, table
-
-
-def train(data_dir: str, run_dir: str, cfg: TPPConfig, *, progress: bool = True, log=print) -> TrainResult:
+def train(data_dir: str, run_dir: str, cfg: TPPConfig, *, progress: bool = True) -> TrainResult:
     """Train a TPP on the dataset folder ``data_dir``; resume ``run_dir`` if it holds this run.
 
     Returns:
-      :class:`TrainResult`; the run folder also holds the model and the evaluation.
+      :class:`TrainResult`; the run folder also holds the model.
 
     Raises:
       JaxraceError: a bad dataset folder, too few samples, a run folder of
@@ -311,10 +267,5 @@ def train(data_dir: str, run_dir: str, cfg: TPPConfig, *, progress: bool = True,
                  config=fit_cfg, eval_fn=make_eval_fn(graphdef, rest, val_loader, cfg.val_batches, cfg.features),
                  run_config=_config_tree(cfg))
     model = nnx.merge(graphdef, result.params, rest)
-    save_params(os.path.join(run_dir, "model"), nnx.state(model))
-    rows, table = evaluate(model, ds, train_ids, val_ids, cfg, log=log)
-    with open(os.path.join(run_dir, "eval.json"), "w") as f:
-        json.dump(rows, f, indent=2)
-    with open(os.path.join(run_dir, "eval.md"), "w") as f:
-        f.write(table + "\n")
-    return TrainResult(model=model, fit=result, rows=rows, table=table)
+    save_params(os.path.join(run_dir, RUN_MODEL_DIR), nnx.state(model))
+    return TrainResult(model=model, fit=result)

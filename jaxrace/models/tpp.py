@@ -46,7 +46,9 @@ scene; the start with the highest final log q wins.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -57,9 +59,11 @@ from flax import nnx
 
 from jaxrace.data.features import FeatureConfig, TPPFeatures
 from jaxrace.errors import JaxraceError
+from jaxrace.models.checkpoint import load_params
 from jaxrace.models.mobilenet import MobileNet1D, MobileNetConfig
 from jaxrace.models.naf import ConditionalNAF, NAFConfig
 from jaxrace.models.planner import constant_velocity_path, horizon_means
+from jaxrace.models.registry import config_from_dict, register_planner
 
 POSITION_SCALE_M = 50.0  # input positions are divided by this
 SPEED_SCALE_MPS = 50.0  # input speeds are divided by this
@@ -376,12 +380,47 @@ class TPPPlanner:
         return self.plan_with_score(features, c)[0], self.log_prob(features, c)
 
 
-def _register():
-    from jaxrace.models.registry import register_planner
+# ---------------------------------------------------------------------------
+# A TPP training run folder (jaxrace.learn.tpp.train): config.json holds the
+# run's settings under "run" (features and model among them), model/ the
+# trained state.
 
-    register_planner("tpp", lambda features, config, seed: TPP(features, config, rngs=nnx.Rngs(seed)),
-                     TPPModelConfig, "1-D MobileNetV3 encoders + conditional NAF (the trajectory planning policy)",
-                     overwrite=True)
+RUN_CONFIG_FILE = "config.json"
+RUN_MODEL_DIR = "model"
 
 
-_register()
+def model_config_from_dict(raw: dict) -> TPPModelConfig:
+    """A :class:`TPPModelConfig` from its ``dataclasses.asdict`` form.
+
+    Runs written before ``relative_to_cv`` existed standardised the target
+    around zero, so a missing key reads as False.
+    """
+    return config_from_dict(TPPModelConfig, {"relative_to_cv": False, **raw})
+
+
+def is_run_folder(path) -> bool:
+    """Whether ``path`` looks like a TPP run folder (``config.json`` and ``model/``)."""
+    return os.path.isfile(os.path.join(path, RUN_CONFIG_FILE)) and os.path.isdir(os.path.join(path, RUN_MODEL_DIR))
+
+
+def load_run_model(run_dir: str) -> TPP:
+    """The trained TPP of a run folder written by :func:`jaxrace.learn.tpp.train`.
+
+    Raises:
+      JaxraceError: no ``config.json``, or a state that does not fit it.
+    """
+    path = os.path.join(run_dir, RUN_CONFIG_FILE)
+    if not os.path.exists(path):
+        raise JaxraceError(f"{run_dir}: no {RUN_CONFIG_FILE} (not a TPP run folder)")
+    with open(path) as f:
+        run = json.load(f)["run"]
+    model = TPP(config_from_dict(FeatureConfig, run["features"]), model_config_from_dict(run["model"]),
+                rngs=nnx.Rngs(0))
+    state = load_params(os.path.join(run_dir, RUN_MODEL_DIR), nnx.state(model))
+    nnx.update(model, state)
+    return model
+
+
+register_planner("tpp", lambda features, config, seed: TPP(features, config, rngs=nnx.Rngs(seed)),
+                 TPPModelConfig, "1-D MobileNetV3 encoders + conditional NAF (the trajectory planning policy)",
+                 overwrite=True)

@@ -10,7 +10,7 @@ Per driven car slot, every step (0.01 s):
    :class:`~jaxrace.control.forward.Reference` (below); between plans the
    last reference is kept;
 3. the forward controller tracks the reference, plus the RCP residual when a
-   policy is given (:func:`jaxrace.drivers.rcp.policy_controls`, its inputs
+   policy is given (:func:`jaxrace.policies.rcp.policy_controls`, its inputs
    taken relative to the planned reference).
 
 Path -> reference (a lane offset from the race line, on the track's points).
@@ -72,11 +72,16 @@ from jaxrace.data.features import FeatureConfig, TPPFeatures
 from jaxrace.data.format import SAMPLE_RATE_HZ
 from jaxrace.data.history import History, history_features, init_history, push_history
 from jaxrace.errors import JaxraceError
+from jaxrace.models import rcp as M
+from jaxrace.models.planner import ConstantVelocity
+from jaxrace.models.registry import PLANNER_FILE, load_planner
+from jaxrace.models.tpp import PlanConfig, TPPPlanner, is_run_folder, load_run_model
+from jaxrace.policies.rcp import Policy, load_policy, policy_controls, residual_fn
 from jaxrace.race.rollout import Driver
 from jaxrace.track.frenet import interp_periodic, to_frenet
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import Controls
-from jaxrace.vehicle.params import VehicleParams, av21
+from jaxrace.vehicle.params import VehicleParams, av21, resistance_accel
 
 SPEEDS = ("plan", "profile")
 BEHIND_M = 50.0  # the reference keeps the car's own offset this far behind the plan's start, m
@@ -103,8 +108,6 @@ def following_accel_cap(params, state, car):
     acceleration at ``FOLLOW_SPEED_GAIN * (v_cap - v_i)`` plus what holds the
     speed against drag and rolling resistance. +inf with no such car.
     """
-    from jaxrace.vehicle.params import resistance_accel
-
     c = state.active.shape[0]
     track_length = params.track.length
     take = lambda x: x[car]  # noqa: E731
@@ -174,23 +177,15 @@ def load_planner_checkpoint(path: str, plan_config=None):
     Raises:
       JaxraceError: ``path`` is neither kind of folder.
     """
-    from jaxrace.models.registry import PLANNER_FILE, load_planner
-
     if not isinstance(path, (str, os.PathLike)) or not os.path.isdir(path):
         raise JaxraceError(f"planner checkpoint {path!r} is not a folder")
     if os.path.isfile(os.path.join(path, PLANNER_FILE)):
         name, model = load_planner(str(path))
         if plan_config is not None and name == "tpp":
-            from jaxrace.models.tpp import TPPPlanner
-
             return name, TPPPlanner(model, plan_config)
         return name, model
-    if os.path.isfile(os.path.join(path, "config.json")) and os.path.isdir(os.path.join(path, "model")):
-        from jaxrace.learn.tpp import load_model
-        from jaxrace.models.tpp import TPPPlanner
-
-        model, _ = load_model(str(path))
-        return "tpp", TPPPlanner(model, plan_config)
+    if is_run_folder(path):
+        return "tpp", TPPPlanner(load_run_model(str(path)), plan_config)
     raise JaxraceError(f"{path}: not a planner folder (no {PLANNER_FILE}) nor a TPP run folder "
                        f"(config.json and model/)")
 
@@ -391,13 +386,11 @@ class LearnedState:
 
 
 def _policy(rcp_policy):
-    from jaxrace.drivers.rcp import Policy, load_policy
-
     if rcp_policy is None or isinstance(rcp_policy, Policy):
         return rcp_policy
     if isinstance(rcp_policy, (str, os.PathLike)):
         return load_policy(str(rcp_policy))
-    raise JaxraceError(f"rcp_policy must be a policy folder path or a jaxrace.drivers.rcp.Policy, got "
+    raise JaxraceError(f"rcp_policy must be a policy folder path or a jaxrace.policies.rcp.Policy, got "
                        f"{type(rcp_policy).__name__}")
 
 
@@ -423,7 +416,7 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
       track: the track (with a race line).
       planner: any planner (see :func:`planner_function`).
       rcp_policy: None (forward controller alone), a policy folder path or a
-        :class:`jaxrace.drivers.rcp.Policy` (residual and/or learned Q/R).
+        :class:`jaxrace.policies.rcp.Policy` (residual and/or learned Q/R).
       plan_every_steps: steps between plans (10: 10 Hz at dt = 0.01 s).
       features: the planner's feature settings (default its own; if given it
         must equal them).
@@ -447,9 +440,6 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
     Raises:
       JaxraceError: a bad option, a track without a race line, or mismatched features.
     """
-    from jaxrace.drivers.rcp import policy_controls, residual_fn
-    from jaxrace.models import rcp as M
-
     if not isinstance(track, Track):
         raise JaxraceError(f"track must be a jaxrace Track, got {type(track).__name__}")
     if not track.has_raceline:
@@ -562,8 +552,6 @@ def learned_from_options(track, vehicle=None, *, planner: str | None = None, rcp
       plan_steps: Adam steps of a TPP's most-likely-path search (None: the model's).
       the rest: :func:`planner_driver`'s keywords (cars, speed, forward_config, edge_margin_m).
     """
-    from jaxrace.models.planner import ConstantVelocity
-
     if planner is None:
         raise JaxraceError("the learned driver needs planner=<planner folder, TPP run folder or 'constant_velocity'>")
     if plan_steps is not None and (isinstance(plan_steps, bool) or not isinstance(plan_steps, int) or plan_steps < 1):
@@ -574,20 +562,7 @@ def learned_from_options(track, vehicle=None, *, planner: str | None = None, rcp
     else:
         plan_config = None
         if plan_steps is not None:
-            from jaxrace.models.tpp import PlanConfig
-
             plan_config = PlanConfig(steps=plan_steps)
         _, model = load_planner_checkpoint(planner, plan_config)
     return planner_driver(track, model, rcp_policy=rcp, plan_every_steps=steps, features=features, vehicle=vehicle,
                           **options)
-
-
-def _register():
-    from jaxrace.drivers.registry import register
-
-    register("learned", learned_from_options,
-             "a trajectory planner (planner=<folder>|'constant_velocity') tracked by the forward controller "
-             "(+ rcp=<policy folder>), plan_every_steps / plan_hz")
-
-
-_register()

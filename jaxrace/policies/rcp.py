@@ -42,6 +42,7 @@ from jaxrace.data.features import DEFAULT_LOOKAHEAD_INDEX
 from jaxrace.errors import JaxraceError
 from jaxrace.models import rcp as M
 from jaxrace.models.checkpoint import load_params, save_params
+from jaxrace.race.rollout import Driver
 from jaxrace.track.frenet import interp_periodic
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import CarState, Controls
@@ -92,8 +93,6 @@ def residual_fn(graphdef, params, stats) -> ResidualFn:
 def policy_driver(track: Track, residual: ResidualFn | None, ctrl: ForwardController,
                   ref: Reference, config: ForwardConfig = ForwardConfig()):
     """A :class:`~jaxrace.race.rollout.Driver` where every car runs :func:`policy_controls`."""
-    from jaxrace.race.rollout import Driver
-
     def init(key, params, state):
         return ()
 
@@ -177,16 +176,3 @@ def rcp_driver(track: Track, vehicle: VehicleParams | None = None, *, checkpoint
     if policy.model is not None:
         res = residual_fn(*M.split_model(policy.model))
     return policy_driver(track, res, ctrl, ref, forward_config)
-
-
-def _registered(track, vehicle=None, **options):
-    return rcp_driver(track, vehicle, **options)
-
-
-def _register():
-    from jaxrace.drivers.registry import register
-
-    register("rcp", _registered, "forward controller + learned residual (needs checkpoint=<policy folder>)")
-
-
-_register()
