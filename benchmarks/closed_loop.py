@@ -16,7 +16,7 @@ import jax
 from jaxrace._cache import enable_compilation_cache
 from jaxrace.drivers import make_driver
 from jaxrace.eval.closed_loop import ClosedLoopConfig, json_rows, markdown_table, report_rows, run_closed_loop
-from jaxrace.track import builtin_track
+from jaxrace.race.tracks import race_track
 
 
 def main(argv=None):
@@ -31,7 +31,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     enable_compilation_cache()
-    track = builtin_track(args.track)
+    track = race_track(args.track)
     slot = int(args.grid_slot) if args.grid_slot.isdigit() else args.grid_slot
     config = ClosedLoopConfig(num_cars=args.cars, laps=args.laps, grid_slot=slot, opponents=args.opponents)
     rows = []

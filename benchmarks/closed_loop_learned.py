@@ -29,7 +29,7 @@ from jaxrace.errors import JaxraceError
 from jaxrace.eval.closed_loop import ClosedLoopConfig, json_rows, markdown_table, report_rows, run_closed_loop
 from jaxrace.models.planner import ConstantVelocity
 from jaxrace.policies.learned import load_planner_checkpoint, planner_driver, planner_function
-from jaxrace.track import builtin_track
+from jaxrace.race.tracks import race_track
 
 
 def _planner_arg(text: str) -> tuple[str, str]:
@@ -59,7 +59,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     enable_compilation_cache()
-    track = builtin_track(args.track)
+    track = race_track(args.track)
     slot = int(args.grid_slot) if args.grid_slot.isdigit() else args.grid_slot
     config = ClosedLoopConfig(num_cars=args.cars, laps=args.laps, grid_slot=slot, opponents=args.opponents)
     plan_config = None

@@ -38,10 +38,10 @@ def main():
     from jaxrace._cache import enable_compilation_cache
     from jaxrace.eval.races import run_races
     from jaxrace.track.frenet import interp_periodic
-    from jaxrace.track.io import get_track
+    from jaxrace.race.tracks import race_track
 
     enable_compilation_cache()
-    track = get_track(args.track)
+    track = race_track(args.track)
     t0 = time.perf_counter()
     summaries, excess = [], []
     done = 0

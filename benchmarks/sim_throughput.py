@@ -61,7 +61,7 @@ from jaxrace.race.devices import block_races, in_blocks, over_devices, put_races
 from jaxrace.race.rollout import params_axes
 from jaxrace.race.state import RaceConfig
 from jaxrace.race.step import race_step
-from jaxrace.track import builtin_track
+from jaxrace.race.tracks import race_track
 from jaxrace.vehicle.dynamics import Controls
 
 FULL_RACES = (64, 256, 1024, 4096, 8192)
@@ -240,7 +240,7 @@ def main():
         configs = list(QUICK)
     else:
         configs = [(b, c) for c in FULL_CARS for b in FULL_RACES]
-    track = builtin_track(args.track)
+    track = race_track(args.track)
     for num_races, num_cars in configs:
         numpy_steps = args.numpy_steps
         if numpy_steps is None:

@@ -18,12 +18,12 @@ from jaxrace.errors import JaxraceError
 
 
 def _cmd_tracks_list(args) -> int:
-    from jaxrace.track.builtin import builtin_track
+    from jaxrace.race.tracks import race_track
 
     names = ["lvms"] + [f"procedural:{k}" for k in range(args.procedural)]
     rows = []
     for name in names:
-        track = builtin_track(name)
+        track = race_track(name)
         rows.append({"name": name, "length_m": round(float(track.length), 1),
                      "lap_time_s": round(track.lap_time_estimate(), 2),
                      "direction": "CCW" if track.direction() > 0 else "CW",
@@ -41,12 +41,12 @@ def _cmd_tracks_list(args) -> int:
 
 
 def _cmd_tracks_show(args) -> int:
-    from jaxrace.track.io import get_track
+    from jaxrace.race.tracks import race_track
     from jaxrace.viz.track_plot import save_track_png
 
     if not args.out.lower().endswith(".png"):
         raise JaxraceError(f"--out must name a .png file, got {args.out!r}")
-    track = get_track(args.track)
+    track = race_track(args.track)
     path = save_track_png(track, args.out)
     print(f"wrote {path} ({track.name}: {float(track.length):.0f} m, "
           f"race line lap {track.lap_time_estimate():.2f} s)")
@@ -54,9 +54,10 @@ def _cmd_tracks_show(args) -> int:
 
 
 def _cmd_tracks_export(args) -> int:
-    from jaxrace.track.io import export_track, get_track
+    from jaxrace.race.tracks import race_track
+    from jaxrace.track.io import export_track
 
-    track = get_track(args.track)
+    track = race_track(args.track)
     track_path, line_path = export_track(track, args.out)
     print(f"wrote {track_path}")
     if line_path is not None:
@@ -105,11 +106,11 @@ def _race_table(out: dict) -> str:
 
 def _cmd_race(args) -> int:
     from jaxrace.eval.races import run_races
-    from jaxrace.track.io import get_track
+    from jaxrace.race.tracks import race_track
 
     if args.png and not args.png.lower().endswith(".png"):
         raise JaxraceError(f"--png must name a .png file, got {args.png!r}")
-    track = get_track(args.track)
+    track = race_track(args.track)
     out, _ = run_races(track, driver=args.driver, num_races=args.races, num_cars=args.cars, laps=args.laps,
                        start=args.start, seed=args.seed, randomize=args.randomize, progress=not args.json)
     if args.png:
@@ -236,9 +237,10 @@ def _add_data(sub):
 
 
 def _cmd_replay(args) -> int:
+    from jaxrace.data.features import track_from_shared
     from jaxrace.data.store import Dataset
     from jaxrace.viz.race_plot import save_race_png
-    from jaxrace.viz.replay import _track_from_shared, write_replay_gif, write_replay_mcap
+    from jaxrace.viz.replay import write_replay_gif, write_replay_mcap
 
     if not (args.out or args.png or args.gif):
         raise JaxraceError("give --out RACE.mcap, --png PATH.png and/or --gif PATH.gif")
@@ -256,7 +258,7 @@ def _cmd_replay(args) -> int:
 
         rec = SimpleNamespace(x=race["x"], y=race["y"], active=race["active"].astype(bool),
                               contact=race["contact"])
-        save_race_png(_track_from_shared(shared), rec, args.png,
+        save_race_png(track_from_shared(shared), rec, args.png,
                       title=f"{args.folder} race {args.race}: {race['x'].shape[0] / 100:.0f} s, x = contact")
         print(f"wrote {args.png}")
     if args.gif:
@@ -382,7 +384,7 @@ def _option_value(text: str):
 def _cmd_evaluate_closed_loop(args) -> int:
     from jaxrace.drivers.registry import make_driver
     from jaxrace.eval.closed_loop import ClosedLoopConfig, json_rows, markdown_table, report_rows, run_closed_loop
-    from jaxrace.track.io import get_track
+    from jaxrace.race.tracks import race_track
 
     options = {}
     for item in args.ego_option:
@@ -393,7 +395,7 @@ def _cmd_evaluate_closed_loop(args) -> int:
     if args.races < 1:
         raise JaxraceError(f"--races must be >= 1, got {args.races}")
     slot = int(args.grid_slot) if args.grid_slot.isdigit() else args.grid_slot
-    track = get_track(args.track)
+    track = race_track(args.track)
     config = ClosedLoopConfig(num_cars=args.cars, laps=args.laps, grid_slot=slot)
     ego = make_driver(args.ego, track, **options)
     result = run_closed_loop(track, ego, num_races=args.races, config=config, seed=args.seed, latency=True)

@@ -54,7 +54,7 @@ def test_tracks_export_round_trips(tmp_path):
     from jaxrace.track import builtin_track, load_tumftm_csv
 
     assert main(["tracks", "export", "lvms", "--out", str(tmp_path)]) == 0
-    back = load_tumftm_csv(tmp_path / "lvms.csv", raceline=False)
+    back = load_tumftm_csv(tmp_path / "lvms.csv")
     assert abs(float(back.length) - float(builtin_track("lvms").length)) < 0.5
     header = (tmp_path / "racelines" / "lvms.csv").read_text().splitlines()[0]
     assert header.startswith("# x_m,y_m")

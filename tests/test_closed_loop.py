@@ -22,12 +22,12 @@ from jaxrace.eval.closed_loop import (
     run_closed_loop,
 )
 from jaxrace.race.grid import race_batch
-from jaxrace.track import builtin_track
+from jaxrace.race.tracks import race_track
 
 
 @functools.lru_cache(maxsize=None)
 def _track():
-    return builtin_track("lvms")
+    return race_track("lvms")
 
 
 @pytest.fixture(scope="module")

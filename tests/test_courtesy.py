@@ -21,7 +21,7 @@ from jaxrace.eval.courtesy import (
     courtesy_score,
     records_from_mapping,
 )
-from jaxrace.track import builtin_track
+from jaxrace.race.tracks import race_track
 from jaxrace.track.frenet import interp_periodic
 
 T, C, DT = 800, 3, 0.01
@@ -32,7 +32,7 @@ CONFIG = CourtesyConfig()
 
 @functools.lru_cache(maxsize=None)
 def _track():
-    return builtin_track("lvms")
+    return race_track("lvms")
 
 
 def _raceline(s):

@@ -17,11 +17,11 @@ PROGRAM = textwrap.dedent("""
     from jaxrace.race.rollout import params_axes
     from jaxrace.race.state import RaceConfig
     from jaxrace.race.step import race_step
-    from jaxrace.track import builtin_track
+    from jaxrace.race.tracks import race_track
     from jaxrace.vehicle.dynamics import Controls
 
     assert jax.local_device_count() == 2
-    params, state = grid.race_batch(jr.PRNGKey(3), builtin_track("lvms"), 6, 4, 4, start="pack")
+    params, state = grid.race_batch(jr.PRNGKey(3), race_track("lvms"), 6, 4, 4, start="pack")
     # Each race's leader brakes hard and the cars behind accelerate into it: contacts.
     controls = Controls(steer=jr.uniform(jr.PRNGKey(4), (6, 4), minval=-0.01, maxval=0.01),
                         accel=jnp.tile(jnp.array([-20.0, 4.0, 4.0, 4.0]), (6, 1)))

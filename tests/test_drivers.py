@@ -15,14 +15,14 @@ from jaxrace.drivers.expert import ExpertConfig, Personality
 from jaxrace.errors import JaxraceError
 from jaxrace.race.grid import init_state, race_params
 from jaxrace.race.rollout import rollout
-from jaxrace.track import builtin_track
+from jaxrace.race.tracks import race_track
 from jaxrace.track.frenet import interp_periodic
 from jaxrace.vehicle.params import av21
 
 
 @functools.lru_cache(maxsize=None)
 def _track(name="lvms"):
-    return builtin_track(name)
+    return race_track(name)
 
 
 def _run(track, driver, state, params, steps, key=0):

@@ -265,10 +265,10 @@ def test_logged_forward_commands_equal_the_forward_controller():
                                          make_forward_controller, raceline_reference)
     from jaxrace.data.generate import lane_forward_commands
     from jaxrace.race.grid import init_state, race_params
-    from jaxrace.track import builtin_track
+    from jaxrace.race.tracks import race_track
     from jaxrace.vehicle.params import av21
 
-    track = builtin_track("lvms")
+    track = race_track("lvms")
     params = race_params(track, av21(), 3)
     state = init_state(params, jnp.array([10.0, 700.0, 2450.0]), jnp.array([1.0, -2.0, 3.0]),
                        jnp.array([60.0, 80.0, 40.0]), jnp.ones(3, bool), epsi=jnp.array([0.02, -0.03, 0.01]))

@@ -16,11 +16,11 @@ from jaxrace.race import grid
 from jaxrace.race.rollout import params_axes
 from jaxrace.race.state import RaceConfig
 from jaxrace.race.step import race_step
-from jaxrace.track import builtin_track
+from jaxrace.race.tracks import race_track
 from jaxrace.vehicle.dynamics import Controls
 from jaxrace.vehicle.params import av21
 
-TRACK = builtin_track("lvms")
+TRACK = race_track("lvms")
 C = 4
 S0 = 1090.0  # m, on the back straight
 PARAMS = grid.race_params(TRACK, av21(), C)

@@ -30,7 +30,7 @@ from jaxrace.policies.learned import (
 )
 from jaxrace.race.grid import init_state, race_batch, race_params, rolling_grid
 from jaxrace.race.rollout import batched_rollout, params_axes, rollout
-from jaxrace.track import builtin_track
+from jaxrace.race.tracks import race_track
 from jaxrace.vehicle.params import av21, resistance_accel
 
 FC = FeatureConfig(past_s=0.1, past_interval_s=0.02, ahead_m=60.0, ahead_step_m=2.0, horizons_s=(0.5,),
@@ -59,7 +59,7 @@ class RaceLinePlanner:
 
 @pytest.fixture(scope="module")
 def track():
-    return builtin_track("lvms")
+    return race_track("lvms")
 
 
 def _solo(track):

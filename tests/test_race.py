@@ -25,11 +25,11 @@ from jaxrace.race.rollout import batched_rollout, params_axes
 from jaxrace.race.slipstream import SlipstreamConfig
 from jaxrace.race.state import RaceConfig, RaceParams, WallConfig
 from jaxrace.race.step import race_step
-from jaxrace.track import builtin_track
+from jaxrace.race.tracks import race_track
 from jaxrace.vehicle.dynamics import Controls
 from jaxrace.vehicle.params import av21, broadcast
 
-TRACK = builtin_track("lvms")
+TRACK = race_track("lvms")
 LENGTH = float(TRACK.length)
 HALF_WIDTH = 7.5  # m, LVMS edges either side of the centre line
 S_STRAIGHT = 1070.0  # m, start of the back straight (s in [1052, 1410] is straight)

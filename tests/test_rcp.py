@@ -35,15 +35,15 @@ from jaxrace.policies import rcp as D
 from jaxrace.race.grid import init_state, race_params
 from jaxrace.race.state import RaceConfig, WallConfig
 from jaxrace.race.step import race_step
+from jaxrace.race.tracks import race_track
 from jaxrace.track.frenet import from_frenet, interp_periodic
-from jaxrace.track.io import get_track
 from jaxrace.vehicle.dynamics import CarState
 from jaxrace.vehicle.params import av21, cornering_stiffness
 
 
 @pytest.fixture(scope="module")
 def track():
-    return get_track("lvms")
+    return race_track("lvms")
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +135,7 @@ def test_model_round_trip_and_errors(tmp_path):
         L.RCPConfig(steer_weight=1.5)
     assert "rcp" in names()
     with pytest.raises(JaxraceError, match="checkpoint"):
-        make_driver("rcp", get_track("lvms"))
+        make_driver("rcp", race_track("lvms"))
 
 
 # ---------------------------------------------------------------------------

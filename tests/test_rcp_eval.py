@@ -13,12 +13,12 @@ from jaxrace.errors import JaxraceError
 from jaxrace.eval import rcp_eval as E
 from jaxrace.policies.rcp import make_reference
 from jaxrace.race.rollout import constant_driver
-from jaxrace.track.io import get_track
+from jaxrace.race.tracks import race_track
 
 
 @pytest.fixture(scope="module")
 def track():
-    return get_track("lvms")
+    return race_track("lvms")
 
 
 @pytest.fixture(scope="module")

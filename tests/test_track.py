@@ -30,13 +30,13 @@ from jaxrace.track.track import segments_intersect
 @functools.lru_cache(maxsize=None)
 def _oval():
     xy, wl, wr, bank, _ = lvms_outline()
-    return make_track(xy, wl, wr, bank, name="lvms-geometry", raceline=False)
+    return make_track(xy, wl, wr, bank, name="lvms-geometry")
 
 
 @functools.lru_cache(maxsize=None)
 def _procedural(seed):
     xy, wl, wr = procedural_outline(seed)
-    return make_track(xy, wl, wr, name=f"p{seed}", raceline=False)
+    return make_track(xy, wl, wr, name=f"p{seed}")
 
 
 # One compiled function per track shape, shared by the tests.
@@ -100,8 +100,8 @@ def test_a_spacing_too_fine_for_the_local_search_is_refused():
                    60 * np.sin(np.linspace(0, 2 * np.pi, 200, endpoint=False))], axis=-1)
     w = np.full(200, 6.0)
     with pytest.raises(JaxraceError, match="spacing must be at least 0.3 m, got 0.1"):
-        make_track(xy, w, w, name="fine", spacing=0.1, raceline=False)
-    assert make_track(xy, w, w, name="ok", spacing=0.3, raceline=False).ds > 0.29
+        make_track(xy, w, w, name="fine", spacing=0.1)
+    assert make_track(xy, w, w, name="ok", spacing=0.3).ds > 0.29
 
 
 def test_to_frenet_falls_back_to_global_search_with_a_wrong_hint():
@@ -176,7 +176,7 @@ def test_unknown_builtin_names_the_choices():
 
 
 def test_tumftm_loader_reads_monza(shared_tracks):
-    track = load_tumftm_csv(shared_tracks / "tracks" / "Monza.csv", raceline=False)
+    track = load_tumftm_csv(shared_tracks / "tracks" / "Monza.csv")
     assert abs(float(track.length) - 5790) < 15
     assert track.direction() == -1  # Monza runs clockwise
     raw = np.loadtxt(shared_tracks / "tracks" / "Monza.csv", delimiter=",", comments="#")
@@ -189,7 +189,7 @@ def test_tumftm_loader_reads_monza(shared_tracks):
 
 
 def test_tumftm_loader_reads_ims(shared_tracks):
-    track = load_tumftm_csv(shared_tracks / "tracks" / "IMS.csv", raceline=False)
+    track = load_tumftm_csv(shared_tracks / "tracks" / "IMS.csv")
     assert abs(float(track.length) - 4022) < 15
     assert track.direction() == 1
     np.testing.assert_array_equal(np.asarray(track.bank), 0.0)
@@ -197,20 +197,20 @@ def test_tumftm_loader_reads_ims(shared_tracks):
 
 def test_tum_trajectory_loader_reads_lvms_with_banking(shared_tracks):
     path = shared_tracks / "tum_sim_vehicle_dynamics" / "traj_ltpl_cl_LVMS_GPS.csv"
-    track = load_tum_trajectory(path, raceline=False)
+    track = load_tum_trajectory(path)
     assert 2450 < float(track.length) < 2495  # geometric centre line 2472 m
     assert track.direction() == 1
     bank = np.rad2deg(np.asarray(track.bank))
     assert np.isclose(bank.max(), 20.0, atol=0.2)
     assert bank.min() > 5.5  # 6 deg back stretch, 9 deg front stretch, all positive on a CCW oval
-    assert load_track_file(path, raceline=False).num_points == track.num_points
+    assert load_track_file(path).num_points == track.num_points
 
 
 def test_export_and_reload_round_trip(tmp_path):
     track = _procedural(2)
     path, line = export_track(track, tmp_path)
     assert line is None  # no race line computed on this one
-    back = load_tumftm_csv(path, raceline=False)
+    back = load_tumftm_csv(path)
     assert abs(float(back.length) - float(track.length)) < 0.05
     s, ey, _ = _global(back, track.xy[::7], jnp.zeros(track.xy[::7].shape[0]))
     assert np.max(np.abs(np.asarray(ey))) < 0.01
@@ -247,7 +247,7 @@ HEADER = "# x_m,y_m,w_tr_right_m,w_tr_left_m\n"
 def test_bad_track_files_name_the_problem(tmp_path, text, pattern):
     path = _write(tmp_path, text)
     with pytest.raises(JaxraceError, match=pattern):
-        load_tumftm_csv(path, raceline=False)
+        load_tumftm_csv(path)
 
 
 def test_missing_file_and_bad_ltpl_header(tmp_path):
@@ -260,7 +260,7 @@ def test_missing_file_and_bad_ltpl_header(tmp_path):
 
 def test_good_small_file_loads(tmp_path):
     path = _write(tmp_path, HEADER + _square_rows(24))
-    track = load_tumftm_csv(path, raceline=False)
+    track = load_tumftm_csv(path)
     np.testing.assert_allclose(float(track.length), 2 * np.pi * 300, rtol=2e-3)
     np.testing.assert_allclose(np.asarray(track.curvature), 1 / 300, rtol=0.02)
 

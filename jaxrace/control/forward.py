@@ -44,11 +44,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from jaxrace.constants import GRAVITY
 from jaxrace.control.lqr import GainSchedule, build_gain_schedule, gain_at
+from jaxrace.race.rollout import Driver
 from jaxrace.track.frenet import interp_periodic
+from jaxrace.track.speed import speed_profile
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import CarState, Controls
-from jaxrace.vehicle.params import VehicleParams, av21, cornering_stiffness, resistance_accel
+from jaxrace.vehicle.params import VehicleParams, av21, cornering_stiffness, ggv_from_vehicle, resistance_accel
 
 RCP_LOOKAHEADS_M = (4.0, 10.0, 15.0, 24.0)
 
@@ -95,9 +98,6 @@ def raceline_reference(track: Track) -> Reference:
 
 def centerline_reference(track: Track, vehicle: VehicleParams | None = None) -> Reference:
     """The centre line with its own forward-backward speed profile."""
-    from jaxrace.track.lines import ggv_from_vehicle
-    from jaxrace.track.speed import speed_profile
-
     kappa = np.asarray(track.curvature, np.float64)
     ds = np.full(track.num_points, float(track.ds))
     profile = speed_profile(kappa, ds, ggv_from_vehicle(vehicle), bank=np.asarray(track.bank, np.float64))
@@ -233,7 +233,7 @@ def grip_budget(vehicle: VehicleParams, vx, ay, bank=0.0, usage=0.95):
     ``ay cos(b) - g sin(b)`` across the road under a normal load
     ``n = g cos(b) + ay sin(b) + F_down / m``, and leave
     ``usage * mu_x n sqrt(1 - (ay_tyre / (usage mu_y n))^2)`` along it, with
-    the front-axle-limited downforce of :func:`jaxrace.track.lines.ggv_from_vehicle`.
+    the front-axle-limited downforce of :func:`jaxrace.vehicle.params.ggv_from_vehicle`.
     Accelerating also unloads the front axle (m ax h / L), which must still
     carry its share ay_tyre lr / L of the lateral force: that caps the drive
     side at ``(n_f lr + down_f L / m - |ay_tyre| lr / (usage mu_y)) / h``.
@@ -250,9 +250,9 @@ def grip_budget_banked(vehicle: VehicleParams, vx, ay, cos_bank, sin_bank, usage
     down = q * jnp.minimum(vehicle.cl_a_front * vehicle.wheelbase / vehicle.lr,
                            vehicle.cl_a_rear * vehicle.wheelbase / vehicle.lf)
     cb, sb = cos_bank, sin_bank
-    g_road = 9.81 * cb + ay * sb
+    g_road = GRAVITY * cb + ay * sb
     g_eff = jnp.maximum(g_road + down / vehicle.mass, 0.1)
-    ay_tyre = ay * cb - 9.81 * sb
+    ay_tyre = ay * cb - GRAVITY * sb
     mu_y = vehicle.mu * jnp.minimum(vehicle.d_f, vehicle.d_r)
     ay_max = usage * mu_y * g_eff
     frac = jnp.clip(jnp.abs(ay_tyre) / ay_max, 0.0, 1.0)
@@ -307,8 +307,6 @@ def forward_driver(track: Track, vehicle: VehicleParams | None = None, config: F
       config: controller tuning.
       reference: ``"raceline"`` or ``"centerline"``.
     """
-    from jaxrace.race.rollout import Driver
-
     if reference not in ("raceline", "centerline"):
         raise ValueError(f"reference must be 'raceline' or 'centerline', got {reference!r}")
     vehicle = av21() if vehicle is None else vehicle

@@ -93,7 +93,7 @@ from jaxrace.race.grid import random_pack
 from jaxrace.race.rollout import params_axes
 from jaxrace.race.state import RaceConfig, RaceParams
 from jaxrace.race.step import race_step
-from jaxrace.track.io import get_track
+from jaxrace.race.tracks import race_track
 from jaxrace.vehicle.params import av21, broadcast, randomize
 
 
@@ -586,7 +586,7 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     # one builds the track and its race line; the drivers built below (in
     # make_chunk_fn) then find it compiled (about 1.4 s at 60 h).
     pool.submit(expert_controller)
-    track = get_track(config.track)
+    track = race_track(config.track)
     num_shards = config.num_shards()
     pid, nproc = jax.process_index(), jax.process_count()
     mine = [k for k in range(num_shards) if k % nproc == pid]

@@ -94,6 +94,7 @@ import jax.random as jr
 import numpy as np
 from flax import struct
 
+from jaxrace.constants import GRAVITY
 from jaxrace.control.forward import (
     ForwardConfig,
     grip_budget_banked,
@@ -101,15 +102,17 @@ from jaxrace.control.forward import (
     raceline_reference,
 )
 from jaxrace.race.collision import sincos
+from jaxrace.race.rollout import Driver
 from jaxrace.race.step import materialised
 from jaxrace.track.frenet import interp_periodic
+from jaxrace.track.raceline import closed_curvature
+from jaxrace.track.speed import speed_profile
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import Controls
-from jaxrace.vehicle.params import VehicleParams, av21, drive_force_limit, resistance_accel
+from jaxrace.vehicle.params import VehicleParams, av21, drive_force_limit, ggv_from_vehicle, resistance_accel
 
 FOLLOW, DRAFT, OVERTAKE_LEFT, OVERTAKE_RIGHT, DEFEND, YIELD, AVOID = range(7)
 TACTICS = ("follow", "draft", "overtake_left", "overtake_right", "defend", "yield", "avoid")
-GRAVITY = 9.81  # m/s^2
 
 
 @struct.dataclass
@@ -379,10 +382,6 @@ def _grip_profile(track: Track, vehicle: VehicleParams, grip_fraction: float):
     a few per cent inside the car's limit, which leaves the margin any real
     driver keeps for the transients the point-mass envelope does not see.
     """
-    from jaxrace.track.lines import ggv_from_vehicle
-    from jaxrace.track.raceline import closed_curvature
-    from jaxrace.track.speed import speed_profile
-
     limits = ggv_from_vehicle(vehicle)
     limits = limits._replace(power_w=1e9, max_drive_accel=60.0, v_max=150.0, mu=limits.mu * grip_fraction,
                              max_brake_accel=limits.max_brake_accel * grip_fraction)
@@ -410,8 +409,6 @@ def expert_driver(track: Track, vehicle: VehicleParams | None = None, config: Ex
       personality: a function ``(key, num_cars) -> Personality`` used by
         ``init`` (default :func:`sample_personality`), or a Personality.
     """
-    from jaxrace.race.rollout import Driver
-
     vehicle = av21() if vehicle is None else vehicle
     ref = raceline_reference(track)
     grip_v, grip_ax = _grip_profile(track, vehicle, config.grip_fraction)

@@ -47,7 +47,7 @@ from jaxrace.race.grid import place_ego, race_params, random_pack, rolling_grid
 from jaxrace.race.rollout import Driver
 from jaxrace.race.state import RaceConfig, RaceParams, RaceState
 from jaxrace.race.step import race_step
-from jaxrace.track.builtin import builtin_track
+from jaxrace.race.tracks import race_track
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import Controls
 from jaxrace.vehicle.params import av21
@@ -139,7 +139,7 @@ class RaceEnv(Env):
         config = RaceEnvConfig() if config is None else config
         if overrides:
             config = dataclasses.replace(config, **overrides)
-        self.track = builtin_track(track) if isinstance(track, str) else track
+        self.track = race_track(track) if isinstance(track, str) else track
         if not self.track.has_raceline:
             raise JaxraceError(f"track {self.track.name!r} has no race line")
         self.config = config

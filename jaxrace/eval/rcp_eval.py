@@ -40,8 +40,8 @@ from jaxrace.policies.rcp import REFERENCES, Policy, load_policy, make_reference
 from jaxrace.race.rollout import Driver, params_axes
 from jaxrace.race.state import RaceConfig, RaceParams, RaceState
 from jaxrace.race.step import race_step
+from jaxrace.race.tracks import race_track
 from jaxrace.track.frenet import interp_periodic
-from jaxrace.track.io import get_track
 from jaxrace.track.track import Track
 from jaxrace.vehicle.params import VehicleParams, av21
 
@@ -270,7 +270,7 @@ def prepare_policies(track_name: str, work_dir: str, config: TableConfig | None 
     """
     config = TableConfig() if config is None else config
     os.makedirs(work_dir, exist_ok=True)
-    track = get_track(track_name)
+    track = race_track(track_name)
     policies: dict[str, Policy | None] = {"forward": None}
     t0 = time.perf_counter()
     sup_dir = os.path.join(work_dir, "rcp")
@@ -320,7 +320,7 @@ def rcp_table(track_name: str, work_dir: str, config: TableConfig | None = None,
         controller) instead of making the controllers.
     """
     config = TableConfig() if config is None else config
-    track = get_track(track_name)
+    track = race_track(track_name)
     if checkpoints:
         policies = load_checkpoints(checkpoints)
     else:

@@ -167,7 +167,7 @@ def _builtin_cached(name: str) -> Track:
 
 
 def builtin_track(name: str) -> Track:
-    """A built-in track by name: ``lvms`` or ``procedural:<seed>`` (cached per process)."""
+    """A built-in track by name: ``lvms`` or ``procedural:<seed>`` (its geometry, cached per process)."""
     if name in BUILTIN:
         return _builtin_cached(name)
     if name.startswith(PROCEDURAL_PREFIX):

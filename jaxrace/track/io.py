@@ -28,6 +28,7 @@ import pathlib
 import numpy as np
 
 from jaxrace.errors import JaxraceError
+from jaxrace.track.builtin import BUILTIN, PROCEDURAL_PREFIX, builtin_track
 from jaxrace.track.track import Track, make_track
 
 TUMFTM_COLUMNS = ("x_m", "y_m", "w_tr_right_m", "w_tr_left_m")
@@ -81,7 +82,7 @@ def _check_widths(path, rows, columns, names):
                 raise JaxraceError(f"{path}:{lineno}: {name} = {values[c]:g} m; widths must be > 0")
 
 
-def load_tumftm_csv(path, *, name: str | None = None, raceline: bool = True, **kwargs) -> Track:
+def load_tumftm_csv(path, *, name: str | None = None, **kwargs) -> Track:
     """Loads a TUMFTM racetrack-database track file."""
     path = pathlib.Path(path)
     lines = _read_lines(path)
@@ -98,10 +99,10 @@ def load_tumftm_csv(path, *, name: str | None = None, raceline: bool = True, **k
     if np.allclose(data[0, :2], data[-1, :2]):
         data = data[:-1]
     return make_track(data[:, :2], data[:, 3], data[:, 2], None, name=name or path.stem,
-                      source=str(path), raceline=raceline, **kwargs)
+                      source=str(path), **kwargs)
 
 
-def load_tum_trajectory(path, *, name: str | None = None, raceline: bool = True, **kwargs) -> Track:
+def load_tum_trajectory(path, *, name: str | None = None, **kwargs) -> Track:
     """Loads a TUM trajectory (LTPL) CSV, with banking."""
     path = pathlib.Path(path)
     lines = _read_lines(path)
@@ -135,7 +136,7 @@ def load_tum_trajectory(path, *, name: str | None = None, raceline: bool = True,
         area = 0.5 * np.sum(centre[:, 0] * np.roll(centre[:, 1], -1) - np.roll(centre[:, 0], -1) * centre[:, 1])
         bank = np.abs(data[:, idx["banking_rad"]]) * (1.0 if area > 0 else -1.0)
     return make_track(centre, half, half.copy(), bank, name=name or path.stem, source=str(path),
-                      raceline=raceline, **kwargs)
+                      **kwargs)
 
 
 def load_track_file(path, **kwargs) -> Track:
@@ -149,9 +150,7 @@ def load_track_file(path, **kwargs) -> Track:
 
 
 def get_track(name_or_path: str, **kwargs) -> Track:
-    """A built-in track by name, or a track file by path."""
-    from jaxrace.track.builtin import BUILTIN, PROCEDURAL_PREFIX, builtin_track
-
+    """A built-in track by name, or a track file by path (its geometry, without a race line)."""
     text = str(name_or_path)
     if text in BUILTIN or text.startswith(PROCEDURAL_PREFIX):
         return builtin_track(text)

@@ -36,9 +36,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from jaxrace.constants import GRAVITY
 from jaxrace.errors import JaxraceError
-
-G = 9.81  # m/s^2
 
 
 class GGVLimits(NamedTuple):
@@ -64,7 +63,7 @@ class GGVLimits(NamedTuple):
     """
 
     mass: float = 800.0
-    g: float = G
+    g: float = GRAVITY
     mu: float = 1.5
     drag_coeff: float = 0.5 * 1.225 * 0.858
     downforce_coeff: float = 0.5 * 1.225 * 1.83

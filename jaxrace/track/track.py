@@ -233,10 +233,11 @@ def make_track(
     name: str = "track",
     source: str | None = None,
     spacing: float = DEFAULT_SPACING_M,
-    raceline: bool = True,
-    vehicle=None,
 ) -> Track:
     """Builds a :class:`Track` from a closed outline (the last point not repeated).
+
+    The race line is left empty (zeros, ``has_raceline`` False): it depends on
+    the car, so :func:`jaxrace.race.tracks.race_track` adds it.
 
     Args:
       xy: (M, 2) centre line, m, in driving order.
@@ -245,8 +246,6 @@ def make_track(
       name: short name for reports.
       source: what to name in error messages (a file path, say); default ``name``.
       spacing: resampling step, m.
-      raceline: compute the minimum-curvature race line and its speed profile.
-      vehicle: VehicleParams for the speed profile (AV-21 defaults if None).
     """
     source = source or name
     min_spacing = 0.3  # m
@@ -264,7 +263,7 @@ def make_track(
             f"{1.0 / max(abs(curvature[k]), 1e-12):.1f} m is smaller than the half width "
             f"{max(wl[k], wr[k]):.1f} m")
     n = len(p)
-    track = Track(
+    return Track(
         xy=jnp.asarray(p, jnp.float32),
         heading=jnp.asarray(heading, jnp.float32),
         curvature=jnp.asarray(curvature, jnp.float32),
@@ -278,11 +277,6 @@ def make_track(
         ds=jnp.asarray(length / n, jnp.float32),
         name=name,
     )
-    if raceline:
-        from jaxrace.track.lines import with_raceline
-
-        track = with_raceline(track, vehicle=vehicle)
-    return track
 
 
 def track_arrays64(track: Track) -> dict[str, np.ndarray]:

@@ -20,7 +20,8 @@ Derived quantities used by planners (all on a flat road, no slipstream):
 * the engine limit at the wheels ``F_eng(v) = max_i s_i(v) min(T_max G_i
   G_fd eta / r_w, P_max eta / v)`` (best gear ``i``, soft rev limiter
   ``s_i``), `drive_force_limit`;
-* the g-g-v limits of `ggv_limits` and the resistance of `resistance_accel`.
+* the g-g-v limits of `ggv_limits` and the resistance of `resistance_accel`;
+* the point-mass g-g-v envelope of the speed profile, `ggv_from_vehicle`.
 """
 
 from __future__ import annotations
@@ -31,9 +32,12 @@ import math
 import jax
 import jax.numpy as jnp
 import jax.random as jr
+import numpy as np
 from flax import struct
 
-GRAVITY = 9.81  # m/s^2
+from jaxrace.constants import GRAVITY
+from jaxrace.track.speed import GGVLimits
+
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0  # (rad/s) per rpm
 REV_LIMITER_BAND_RPM = 100.0  # rpm below redline over which drive fades to 0
 # Bound on the load transfer ratio mu_x * h / L used when the rear traction
@@ -306,8 +310,6 @@ def check_params(params: VehicleParams) -> VehicleParams:
     Returns:
         ``params`` unchanged, so it can wrap an expression.
     """
-    import numpy as np  # host-side only
-
     for name, low, high in _RANGES:
         value = np.asarray(getattr(params, name))
         if not np.all(np.isfinite(value)):
@@ -476,3 +478,34 @@ def resistance_accel(params: VehicleParams, v, drag_scale=1.0):
     v = jnp.asarray(v, jnp.float32)
     drag, df_f, df_r = aero_forces(params, v, drag_scale)
     return (drag + params.c_roll * (params.mass * GRAVITY + df_f + df_r)) / params.mass
+
+
+def ggv_from_vehicle(params=None) -> GGVLimits:
+    """Point-mass g-g-v limits of one car (AV-21 defaults when ``params`` is None).
+
+    The lateral friction is the weaker axle's load-normalised peak
+    (mu * min(d_f, d_r)), and the downforce is what the axle that saturates
+    first sees when the lateral force is shared as yaw balance requires
+    (min(ClA_f L / lr, ClA_r L / lf)): the AV-21 carries 36 % of its
+    downforce but 44 % of its weight on the front, so the front axle limits
+    high-speed cornering; rolling resistance is folded into the drag (its
+    downforce part, c_roll * 0.5 rho ClA v^2) and into the power (its weight
+    part, c_roll m g at top speed); power is at the wheels (times the driveline
+    efficiency); the top speed is the rev limit in top gear; the low-speed
+    drive limit and the brake limit come from the same force laws as the
+    dynamics (:func:`ggv_limits`).
+    """
+    p = av21() if params is None else params
+    f = lambda v: float(np.asarray(v))  # noqa: E731
+    drive0, _, _ = jax.jit(ggv_limits)(p, 1.0)  # (one compile, not one per op: 0.7 s)
+    wheelbase = f(p.lf) + f(p.lr)
+    top_gear = f(np.asarray(p.gear_ratios)[-1])
+    v_rev = f(p.redline_rpm) * 2 * math.pi / 60 * f(p.wheel_radius) / (top_gear * f(p.final_drive))
+    return GGVLimits(
+        mass=f(p.mass), g=GRAVITY, mu=f(p.mu) * min(f(p.d_f), f(p.d_r)),
+        drag_coeff=0.5 * f(p.rho) * (f(p.cd_a) + f(p.c_roll) * (f(p.cl_a_front) + f(p.cl_a_rear))),
+        downforce_coeff=0.5 * f(p.rho) * min(f(p.cl_a_front) * wheelbase / f(p.lr),
+                                             f(p.cl_a_rear) * wheelbase / f(p.lf)),
+        power_w=f(p.max_power_w) * f(p.driveline_eff) - f(p.c_roll) * f(p.mass) * GRAVITY * v_rev,
+        max_drive_accel=f(drive0),
+        max_brake_accel=f(p.max_brake_force) / f(p.mass), v_max=v_rev, p=2.0)

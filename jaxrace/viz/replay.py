@@ -19,8 +19,12 @@ import os
 import pathlib
 
 import numpy as np
+from mcap.writer import Writer
 
+from jaxrace.data.features import track_from_shared
 from jaxrace.errors import JaxraceError
+from jaxrace.vehicle.params import av21
+from jaxrace.viz.track_plot import _mpl, draw_track
 
 _SCENE_SCHEMA = {
     "title": "foxglove.SceneUpdate", "type": "object",
@@ -30,7 +34,6 @@ _TELEMETRY_SCHEMA = {
     "title": "jaxrace.Telemetry", "type": "object",
     "properties": {"t": {"type": "number"}, "cars": {"type": "array", "items": {"type": "object"}}},
 }
-CAR_LENGTH_M, CAR_WIDTH_M = 4.9, 1.8
 
 
 def _time(t_s: float) -> dict:
@@ -59,8 +62,6 @@ def _line(points, color, width=0.3):
 
 def write_replay_mcap(race: dict, shared: dict, path, *, rate_hz: float = 25.0, dt: float = 0.01) -> pathlib.Path:
     """Writes the Foxglove replay of one race (arrays (T, C) as ``Dataset.race`` gives)."""
-    from mcap.writer import Writer
-
     if not 1.0 <= rate_hz <= 100.0:
         raise JaxraceError(f"--rate must be between 1 and 100 Hz, got {rate_hz}")
     path = pathlib.Path(path)
@@ -74,6 +75,8 @@ def write_replay_mcap(race: dict, shared: dict, path, *, rate_hz: float = 25.0, 
     right = xy - np.asarray(shared["w_right"])[:, None] * normal
     line = xy + np.asarray(shared["raceline_ey"])[:, None] * normal
     close = lambda a: np.concatenate([a, a[:1]])  # noqa: E731
+    body = av21()  # the dataset does not record body sizes; every car has the AV-21's (randomize leaves it)
+    size = {"x": float(body.length), "y": float(body.width), "z": 1.0}
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
         w = Writer(f)
@@ -105,7 +108,7 @@ def write_replay_mcap(race: dict, shared: dict, path, *, rate_hz: float = 25.0, 
                     "timestamp": _time(ts), "frame_id": "world", "id": f"car{c}",
                     "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False, "metadata": [],
                     "arrows": [], "spheres": [], "cylinders": [], "lines": [], "triangles": [], "models": [],
-                    "cubes": [{"pose": _pose(x, y, yaw), "size": {"x": CAR_LENGTH_M, "y": CAR_WIDTH_M, "z": 1.0},
+                    "cubes": [{"pose": _pose(x, y, yaw), "size": size,
                                "color": color}],
                     "texts": [{"pose": _pose(x, y, 0.0, 2.5), "billboard": True, "font_size": 14.0,
                                "scale_invariant": True, "color": color,
@@ -129,11 +132,8 @@ def write_replay_gif(race: dict, shared: dict, path, *, rate_hz: float = 10.0, d
     """An animated GIF of one race (matplotlib + Pillow), the cars as dots on the track."""
     from matplotlib.animation import FuncAnimation, PillowWriter
 
-    from jaxrace.track.track import Track
-    from jaxrace.viz.track_plot import _mpl, draw_track
-
     plt = _mpl()
-    track = _track_from_shared(shared)
+    track = track_from_shared(shared)
     step = max(1, int(round(1.0 / (rate_hz * dt))))
     active = race["active"].astype(bool)
     cars = np.flatnonzero(active.any(axis=0))
@@ -156,19 +156,4 @@ def write_replay_gif(race: dict, shared: dict, path, *, rate_hz: float = 10.0, d
     anim.save(tmp, writer=PillowWriter(fps=rate_hz))
     plt.close(fig)
     os.replace(tmp, path)
-    assert isinstance(track, Track)
     return path
-
-
-def _track_from_shared(shared: dict):
-    import jax.numpy as jnp
-
-    from jaxrace.track.track import Track
-
-    f = lambda k: jnp.asarray(np.asarray(shared[k]), jnp.float32)  # noqa: E731
-    n = np.asarray(shared["xy"]).shape[0]
-    length = float(shared["length_m"])
-    return Track(xy=f("xy"), heading=f("heading"), curvature=f("curvature"), w_left=f("w_left"),
-                 w_right=f("w_right"), bank=f("bank"), raceline_ey=f("raceline_ey"), raceline_v=f("raceline_v"),
-                 raceline_ax=jnp.zeros(n, jnp.float32), length=jnp.asarray(length, jnp.float32),
-                 ds=jnp.asarray(length / n, jnp.float32), name=str(shared.get("name", "track")))
