@@ -33,6 +33,7 @@ import subprocess
 import sys
 from typing import Any, Iterable, Mapping, Sequence
 
+import jaxrace
 from jaxrace.errors import JaxraceError
 
 RESULTS_ENV = "JAXRACE_RESULTS_DIR"
@@ -94,8 +95,6 @@ def usable_cores() -> int:
 def conditions(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """The conditions of a measurement made now in this process (see the module docstring)."""
     import jax
-
-    import jaxrace
 
     argv = list(sys.argv if argv is None else argv)
     if argv:

@@ -29,6 +29,7 @@ import jax.random as jr
 import numpy as np
 from flax import struct
 
+from jaxrace.drivers.expert import TACTICS
 from jaxrace.race.rollout import Driver, params_axes
 from jaxrace.race.state import RaceConfig, RaceParams, RaceState
 from jaxrace.race.step import race_step
@@ -212,8 +213,6 @@ def summarize(metrics: RaceMetrics, state: RaceState, dt: float) -> dict:
     contacts = int(m.contacts.sum())
     entries = m.tactic_entries.sum(axis=(0, 1))
     off_line = m.off_line_time.sum(axis=(0, 1))
-    from jaxrace.drivers.expert import TACTICS
-
     per10 = 10.0 / max(laps_total, 1e-9)
     return {
         "races": int(active.shape[0]),

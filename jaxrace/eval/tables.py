@@ -36,8 +36,20 @@ import os
 import time
 from typing import Callable
 
+from jaxrace.control.laps import LapConfig
 from jaxrace.data.features import FeatureConfig
+from jaxrace.data.generate import GenerateConfig, generate
+from jaxrace.data.loader import Loader
+from jaxrace.data.store import Dataset, split
 from jaxrace.errors import JaxraceError
+from jaxrace.eval.open_loop import evaluate, open_loop_table
+from jaxrace.eval.rcp_eval import TableConfig, rcp_table
+from jaxrace.eval.rcp_eval import to_markdown as rcp_md
+from jaxrace.learn import baselines as LB
+from jaxrace.learn import tpp as L
+from jaxrace.models.planner import ConstantVelocity
+from jaxrace.models.registry import jit_planner
+from jaxrace.models.tpp import TPPPlanner
 
 BASELINES = ("bc", "mtp", "csp", "dirl")
 TABLE1_MODELS = BASELINES + ("tpp", "const_vel")
@@ -103,8 +115,6 @@ def _sha256_file(path: str) -> str:
 
 def dataset_identity(data_dir: str) -> dict:
     """Folder, manifest sha256, races and car-hours of a dataset."""
-    from jaxrace.data.store import Dataset
-
     ds = Dataset(data_dir)
     path = os.path.join(data_dir, "manifest.json")
     totals = ds.manifest.get("totals", {})
@@ -131,8 +141,6 @@ def checkpoint_identity(run_dir: str) -> dict:
 
 
 def _tpp_config(cfg: TablesConfig, features: FeatureConfig | None = None, steps: int = 0):
-    from jaxrace.learn import tpp as L
-
     base = L.cpu_recipe() if cfg.preset == "cpu" else L.full_recipe()
     changes = {"seed": cfg.seed}
     if features is not None:
@@ -148,8 +156,6 @@ def _plan_config(cfg: TablesConfig):
 
 
 def _baseline_config(cfg: TablesConfig, name: str, features: FeatureConfig):
-    from jaxrace.learn import baselines as LB
-
     if cfg.preset == "cpu":
         bc = LB.small_config(name, features=features, seed=cfg.seed)
     else:
@@ -161,9 +167,6 @@ def _baseline_config(cfg: TablesConfig, name: str, features: FeatureConfig):
 
 def ensure_dataset(work_dir: str, cfg: TablesConfig, data_dir: str | None, *, progress: bool, log) -> str:
     """``data_dir`` if given (validated), else ``work/data`` (generated once)."""
-    from jaxrace.data.generate import GenerateConfig, generate
-    from jaxrace.data.store import Dataset
-
     if data_dir is not None:
         Dataset(data_dir)  # validates: a clear error for a bad folder
         return data_dir
@@ -176,8 +179,6 @@ def ensure_dataset(work_dir: str, cfg: TablesConfig, data_dir: str | None, *, pr
 
 
 def _eval_scenes(ds, val_ids, features: FeatureConfig, batch_size: int, seed: int, scenes=("solo", "four_player")):
-    from jaxrace.data.loader import Loader
-
     out = {}
     for scene in scenes:
         try:
@@ -193,14 +194,6 @@ def _eval_scenes(ds, val_ids, features: FeatureConfig, batch_size: int, seed: in
 
 def table1(data_dir: str, work_dir: str, cfg: TablesConfig, *, progress: bool = True, log=print) -> tuple[list, dict]:
     """Rows of Table I (one per scene and model) and the checkpoint identities."""
-    from jaxrace.data.store import Dataset, split
-    from jaxrace.eval.open_loop import open_loop_table
-    from jaxrace.learn import baselines as LB
-    from jaxrace.learn import tpp as L
-    from jaxrace.models.planner import ConstantVelocity
-    from jaxrace.models.registry import jit_planner
-    from jaxrace.models.tpp import TPPPlanner
-
     tcfg = _tpp_config(cfg, steps=cfg.tpp_steps)
     tpp_dir = os.path.join(work_dir, "tpp")
     if not os.path.isdir(os.path.join(tpp_dir, "model")):
@@ -244,11 +237,6 @@ def ablation_variants() -> list[tuple[str, float, bool]]:
 
 def table3(data_dir: str, work_dir: str, cfg: TablesConfig, *, progress: bool = True, log=print) -> tuple[list, dict]:
     """Rows of Table III (one per variant) and the checkpoint identities."""
-    from jaxrace.data.store import Dataset, split
-    from jaxrace.eval.open_loop import evaluate
-    from jaxrace.learn import tpp as L
-    from jaxrace.models.tpp import TPPPlanner
-
     ds = Dataset(data_dir)
     rows, ids = [], {}
     for name, dt, rl in ablation_variants():
@@ -273,9 +261,6 @@ def table3(data_dir: str, work_dir: str, cfg: TablesConfig, *, progress: bool = 
 def table2(work_dir: str, cfg: TablesConfig, *, checkpoints: dict | None = None, progress: bool = True,
            log=print) -> list[dict]:
     """Rows of Table II (:func:`jaxrace.eval.rcp_eval.rcp_table`)."""
-    from jaxrace.control.laps import LapConfig
-    from jaxrace.eval.rcp_eval import TableConfig, rcp_table
-
     rc = TableConfig(seed=cfg.seed, laps=LapConfig(num_laps=cfg.rcp_laps, seed=cfg.seed))
     return rcp_table(cfg.track, os.path.join(work_dir, "rcp"), rc, checkpoints=checkpoints, progress=progress,
                      log=log)
@@ -320,8 +305,6 @@ def table3_markdown(rows: list[dict]) -> str:
 
 def to_markdown(result: dict) -> str:
     """All tables made, with their identities, as one Markdown document."""
-    from jaxrace.eval.rcp_eval import to_markdown as rcp_md
-
     parts = [f"dataset: `{result['dataset']['folder']}` (manifest sha256 "
              f"{result['dataset']['manifest_sha256'][:12]}, {result['dataset']['races']} races), "
              f"preset {result['config']['preset']}"]

@@ -31,6 +31,8 @@ import numpy as np
 from flax import nnx
 
 from jaxrace.data.features import FeatureConfig
+from jaxrace.data.loader import Loader
+from jaxrace.data.store import Dataset, split
 from jaxrace.errors import JaxraceError
 from jaxrace.learn import trainer as T
 from jaxrace.models import baselines as B
@@ -241,9 +243,6 @@ def train_baseline(name: str, data_dir: str, out_dir: str, config=None, *, progr
       JaxraceError: unknown name, a config of another baseline, a dataset
         with too few samples, or a run folder with different settings.
     """
-    from jaxrace.data.loader import Loader
-    from jaxrace.data.store import Dataset, split
-
     if name not in TRAIN_CONFIGS:
         raise JaxraceError(f"unknown baseline {name!r}; choose one of {sorted(TRAIN_CONFIGS)}")
     cfg = TRAIN_CONFIGS[name]() if config is None else config

@@ -22,6 +22,7 @@ import math
 
 import numpy as np
 
+from jaxrace.vehicle.dynamics import DEFAULT_SCHEME, DEFAULT_SUBSTEPS  # the defaults only
 from jaxrace.vehicle.params import (
     GRAVITY,
     MAX_TRANSFER_RATIO,
@@ -31,7 +32,6 @@ from jaxrace.vehicle.params import (
 )
 
 STATE_FIELDS = ("x", "y", "yaw", "vx", "vy", "r", "steer", "ax")
-CONTROL_FIELDS = ("steer", "accel")
 ROAD_FIELDS = ("bank", "epsi", "mu_scale", "drag_scale", "downforce_scale")
 FLAT_ROAD = np.array([0.0, 0.0, 1.0, 1.0, 1.0])
 
@@ -212,16 +212,14 @@ def reference_step_batch(params, state, controls, road=None, dt=0.01, substeps=N
         controls: (N, 2) or (2,) array.
         road: (N, 5) / (5,) array, a `Road`, or None (flat).
         dt: step (s).
-        substeps: substeps per step (default: dynamics.DEFAULT_SUBSTEPS).
-        scheme: integration scheme (default: dynamics.DEFAULT_SCHEME).
+        substeps: substeps per step (default: the model's DEFAULT_SUBSTEPS).
+        scheme: integration scheme (default: the model's DEFAULT_SCHEME).
 
     Returns:
         New state, float64, the shape of ``state``.
     """
-    from jaxrace.vehicle import dynamics  # defaults only; avoids an import cycle
-
-    substeps = dynamics.DEFAULT_SUBSTEPS if substeps is None else substeps
-    scheme = dynamics.DEFAULT_SCHEME if scheme is None else scheme
+    substeps = DEFAULT_SUBSTEPS if substeps is None else substeps
+    scheme = DEFAULT_SCHEME if scheme is None else scheme
     p = params if isinstance(params, dict) and all(
         isinstance(v, np.ndarray) and v.dtype == np.float64 for v in params.values()
     ) else params_to_numpy(params)
@@ -252,8 +250,3 @@ def reference_step(params, state, controls, road=None, dt=0.01, substeps=None, s
 def state_to_array(state) -> np.ndarray:
     """A `CarState` (any leading shape) as a float64 array (..., 8)."""
     return np.stack([np.asarray(getattr(state, k), np.float64) for k in STATE_FIELDS], -1)
-
-
-def controls_to_array(controls) -> np.ndarray:
-    """`Controls` as a float64 array (..., 2)."""
-    return np.stack([np.asarray(getattr(controls, k), np.float64) for k in CONTROL_FIELDS], -1)
