@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import jax.random as jr
 from flax import struct
 
+from jaxrace.config import integer, number
 from jaxrace.control.forward import Reference
 from jaxrace.errors import JaxraceError
 from jaxrace.race.grid import init_state, race_params
@@ -57,13 +58,11 @@ class LapConfig:
     race: RaceConfig = RaceConfig()
 
     def __post_init__(self):
-        if isinstance(self.num_laps, bool) or not isinstance(self.num_laps, int) or self.num_laps < 1:
-            raise JaxraceError(f"LapConfig.num_laps must be a positive integer, got {self.num_laps!r}")
+        integer("LapConfig.num_laps", self.num_laps)
         lo, hi = self.start_speed
         if not 0.0 < lo <= hi:
             raise JaxraceError(f"LapConfig.start_speed must be 0 < lo <= hi, got {self.start_speed!r}")
-        if not self.horizon_factor > 1.0:
-            raise JaxraceError(f"LapConfig.horizon_factor must be > 1, got {self.horizon_factor!r}")
+        number("LapConfig.horizon_factor", self.horizon_factor, 1.0, low_open=True)
         if self.start_ey_m < 0 or self.start_epsi < 0:
             raise JaxraceError("LapConfig.start_ey_m and start_epsi must be >= 0")
 

@@ -58,6 +58,7 @@ import jax.random as jr
 import numpy as np
 from flax import struct
 
+from jaxrace.config import flag, integer, number
 from jaxrace.control.forward import RCP_LOOKAHEADS_M, ForwardConfig
 from jaxrace.data.format import SAMPLE_RATE_HZ
 from jaxrace.errors import JaxraceError
@@ -142,10 +143,7 @@ class FeatureConfig:
                                f"= {step} m, got {self.ahead_m!r}")
         set_("ahead_step_m", step)
         set_("ahead_m", ahead)
-        k = self.num_opponents
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
-            raise JaxraceError(f"FeatureConfig.num_opponents must be an integer >= 1, got {k!r}")
-        set_("num_opponents", int(k))
+        set_("num_opponents", integer("FeatureConfig.num_opponents", self.num_opponents, what="an integer >= 1"))
         rng = _real("opponent_range_m", self.opponent_range_m)
         if not rng > 0:
             raise JaxraceError(f"FeatureConfig.opponent_range_m must be positive, got {self.opponent_range_m!r}")
@@ -171,13 +169,9 @@ class FeatureConfig:
         if any(b <= a for a, b in zip(hs, hs[1:])):
             raise JaxraceError(f"FeatureConfig.horizons_s must be increasing, got {hs!r}")
         set_("horizons_s", hs)
-        p = self.motion_dropout
-        if isinstance(p, bool) or not isinstance(p, (int, float, np.floating)) or not 0.0 <= p <= 1.0:
-            raise JaxraceError(f"FeatureConfig.motion_dropout must be a probability in [0, 1], got {p!r}")
-        set_("motion_dropout", float(p))
-        if not isinstance(self.use_raceline, (bool, np.bool_)):
-            raise JaxraceError(f"FeatureConfig.use_raceline must be True or False, got {self.use_raceline!r}")
-        set_("use_raceline", bool(self.use_raceline))
+        set_("motion_dropout", number("FeatureConfig.motion_dropout", self.motion_dropout, 0.0, 1.0,
+                                      what="a probability in [0, 1]"))
+        set_("use_raceline", flag("FeatureConfig.use_raceline", self.use_raceline))
 
     # Derived sizes (all static).
 
@@ -478,8 +472,7 @@ def solo_mask(race, radius_m: float = SOLO_RADIUS_M) -> np.ndarray:
 def four_player_mask(race, radius_m: float = FOUR_PLAYER_RADIUS_M, min_others: int = 3) -> np.ndarray:
     """(T, C) bool: an active car with at least ``min_others`` other active cars within
     ``radius_m`` (the study's four-player scenes: four cars within 50 m)."""
-    if isinstance(min_others, bool) or not isinstance(min_others, (int, np.integer)) or min_others < 1:
-        raise JaxraceError(f"min_others must be an integer >= 1, got {min_others!r}")
+    integer("min_others", min_others, what="an integer >= 1")
     return _active(race) & (neighbour_count(race, radius_m) >= min_others)
 
 

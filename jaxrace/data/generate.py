@@ -67,6 +67,7 @@ import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 
+from jaxrace.config import integer, number
 from jaxrace.control.forward import (
     RCP_LOOKAHEADS_M,
     ForwardConfig,
@@ -116,14 +117,11 @@ class GenerateConfig:
     speed_range: tuple[float, float] = (45.0, 80.0)
 
     def validate(self):
-        if not self.hours > 0:
-            raise JaxraceError(f"--hours must be positive, got {self.hours}")
-        if not 1 <= self.max_cars <= 32:
-            raise JaxraceError(f"--cars must be between 1 and 32, got {self.max_cars}")
+        number("--hours", self.hours, 0, low_open=True, what="positive")
+        integer("--cars", self.max_cars, 1, 32, what="between 1 and 32")
         if self.races_per_shard < 1 or self.episode_steps < 10:
             raise JaxraceError("races per shard must be >= 1 and episode steps >= 10")
-        if not 0.0 <= self.solo_fraction <= 1.0:
-            raise JaxraceError(f"solo fraction must be in [0, 1], got {self.solo_fraction}")
+        number("solo fraction", self.solo_fraction, 0.0, 1.0)
 
     @property
     def expected_cars(self) -> float:

@@ -32,6 +32,7 @@ import jax.random as jr
 import numpy as np
 from flax import struct
 
+from jaxrace.config import integer
 from jaxrace.data import features as Fe
 from jaxrace.data.store import Dataset
 from jaxrace.errors import JaxraceError
@@ -97,10 +98,8 @@ class Loader:
             raise JaxraceError(f"config must be a FeatureConfig, got {type(config).__name__}")
         if kind not in Fe.KINDS:
             raise JaxraceError(f"kind must be one of {Fe.KINDS}, got {kind!r}")
-        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
-            raise JaxraceError(f"batch_size must be a positive integer, got {batch_size!r}")
-        if isinstance(prefetch, bool) or not isinstance(prefetch, (int, np.integer)) or prefetch < 0:
-            raise JaxraceError(f"prefetch must be an integer >= 0, got {prefetch!r}")
+        integer("batch_size", batch_size)
+        integer("prefetch", prefetch, 0)
         if scene is not None and scene not in Fe.SCENES:
             raise JaxraceError(f"unknown scene {scene!r}; choose one of {sorted(Fe.SCENES)}")
         ids = np.asarray(race_ids, dtype=np.int64).reshape(-1)
@@ -227,8 +226,7 @@ class Loader:
         Batch i is the same whatever ``start`` is (a resumed run skips the
         batches it already trained on without computing them).
         """
-        if isinstance(start, bool) or not isinstance(start, (int, np.integer)) or start < 0:
-            raise JaxraceError(f"start must be an integer >= 0, got {start!r}")
+        integer("start", start, 0)
         order = self.order(epoch)
         b = self.batch_size
         num = len(self)

@@ -39,6 +39,7 @@ from brax.envs import register_environment
 from brax.envs.base import Env, State
 from flax import struct
 
+from jaxrace.config import instance, integer, number, one_of
 from jaxrace.data.features import FeatureConfig
 from jaxrace.data.history import History, history_features, init_history, push_history
 from jaxrace.drivers.registry import make_driver
@@ -90,15 +91,11 @@ class RaceEnvConfig:
     race: RaceConfig = RaceConfig()
 
     def __post_init__(self):
-        if isinstance(self.num_cars, bool) or not isinstance(self.num_cars, int) or not 1 <= self.num_cars <= 32:
-            raise JaxraceError(f"RaceEnvConfig.num_cars must be an integer in 1..32, got {self.num_cars!r}")
-        if self.start not in STARTS:
-            raise JaxraceError(f"RaceEnvConfig.start must be one of {', '.join(STARTS)}, got {self.start!r}")
-        if not isinstance(self.features, FeatureConfig):
-            raise JaxraceError(f"RaceEnvConfig.features must be a FeatureConfig, got {type(self.features).__name__}")
+        integer("RaceEnvConfig.num_cars", self.num_cars, 1, 32)
+        one_of("RaceEnvConfig.start", self.start, STARTS)
+        instance("RaceEnvConfig.features", self.features, FeatureConfig)
         for name in ("max_accel", "max_brake"):
-            if not getattr(self, name) > 0:
-                raise JaxraceError(f"RaceEnvConfig.{name} must be positive, got {getattr(self, name)!r}")
+            number(f"RaceEnvConfig.{name}", getattr(self, name), 0, low_open=True, what="positive")
 
 
 def observation_size(features: FeatureConfig) -> int:

@@ -44,6 +44,7 @@ import jax.random as jr
 import numpy as np
 from flax import struct
 
+from jaxrace.config import integer, one_of
 from jaxrace.drivers.registry import make_driver
 from jaxrace.errors import JaxraceError
 from jaxrace.eval.courtesy import (
@@ -96,22 +97,16 @@ class ClosedLoopConfig:
     courtesy: CourtesyConfig = CourtesyConfig()
 
     def __post_init__(self):
-        if isinstance(self.num_cars, bool) or not isinstance(self.num_cars, int) or not 1 <= self.num_cars <= 32:
-            raise JaxraceError(f"ClosedLoopConfig.num_cars must be an integer in 1..32, got {self.num_cars!r}")
-        if isinstance(self.laps, bool) or not isinstance(self.laps, int) or self.laps < 1:
-            raise JaxraceError(f"ClosedLoopConfig.laps must be an integer >= 1, got {self.laps!r}")
-        slot = self.grid_slot
-        if isinstance(slot, str):
-            if slot not in GRID_SLOTS:
-                raise JaxraceError(f"ClosedLoopConfig.grid_slot must be one of {', '.join(GRID_SLOTS)} or an "
-                                   f"integer, got {slot!r}")
-        elif isinstance(slot, bool) or not isinstance(slot, int) or not 0 <= slot < self.num_cars:
-            raise JaxraceError(f"ClosedLoopConfig.grid_slot must be a grid position in 0..{self.num_cars - 1}, "
-                               f"got {slot!r}")
-        if not isinstance(self.chunk_steps, int) or self.chunk_steps < 1:
-            raise JaxraceError(f"ClosedLoopConfig.chunk_steps must be a positive integer, got {self.chunk_steps!r}")
-        if self.num_steps is not None and (not isinstance(self.num_steps, int) or self.num_steps < 1):
-            raise JaxraceError(f"ClosedLoopConfig.num_steps must be a positive integer or None, got {self.num_steps!r}")
+        integer("ClosedLoopConfig.num_cars", self.num_cars, 1, 32)
+        integer("ClosedLoopConfig.laps", self.laps, what="an integer >= 1")
+        if isinstance(self.grid_slot, str):
+            one_of("ClosedLoopConfig.grid_slot", self.grid_slot, GRID_SLOTS,
+                   what=f"one of {', '.join(GRID_SLOTS)} or an integer")
+        else:
+            integer("ClosedLoopConfig.grid_slot", self.grid_slot, 0, self.num_cars - 1,
+                    what=f"a grid position in 0..{self.num_cars - 1}")
+        integer("ClosedLoopConfig.chunk_steps", self.chunk_steps)
+        integer("ClosedLoopConfig.num_steps", self.num_steps, none=True)
 
 
 @struct.dataclass
@@ -241,8 +236,7 @@ def run_closed_loop(track, ego: Driver | None, *, num_races: int = 16, config: C
       positions ``slots`` (B,), ``steps``, ``wall_s``, ``first_chunk_s`` and
       ``latency_ms`` (or None).
     """
-    if isinstance(num_races, bool) or not isinstance(num_races, int) or num_races < 1:
-        raise JaxraceError(f"num_races must be a positive integer, got {num_races!r}")
+    integer("num_races", num_races)
     if not track.has_raceline:
         raise JaxraceError(f"track {track.name!r} has no race line")
     if ego is not None and not isinstance(ego, Driver):

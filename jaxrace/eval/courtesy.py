@@ -76,7 +76,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from typing import Any, Mapping
 
 import jax
@@ -84,6 +83,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from jaxrace.config import number
 from jaxrace.errors import JaxraceError
 from jaxrace.eval.race_metrics import attribute_contacts
 from jaxrace.race.state import RaceState, StepRecord
@@ -95,10 +95,8 @@ DEFAULT_POINTS = (5.0, 2.0, 2.0, 2.0, 3.0)  # per event, in RULES order
 
 
 def _positive(name, value, allow_zero=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not math.isfinite(
-            value) or value < 0 or (value == 0 and not allow_zero):
-        need = "non-negative" if allow_zero else "positive"
-        raise JaxraceError(f"CourtesyConfig.{name} must be a finite {need} number, got {value!r}")
+    number(f"CourtesyConfig.{name}", value, 0, low_open=not allow_zero,
+           what=f"a finite {'non-negative' if allow_zero else 'positive'} number")
 
 
 @dataclasses.dataclass(frozen=True)

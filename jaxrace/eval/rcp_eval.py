@@ -29,6 +29,7 @@ import jax.random as jr
 import numpy as np
 from flax import struct
 
+from jaxrace.config import number
 from jaxrace.control.forward import ForwardConfig, Reference, make_forward_controller
 from jaxrace.control.laps import LapConfig, init_lap, start_states, update_lap
 from jaxrace.data.generate import GenerateConfig, generate
@@ -249,8 +250,7 @@ class TableConfig:
         bad = [r for r in self.references if r not in REFERENCES]
         if bad or not self.references:
             raise JaxraceError(f"references must be a non-empty subset of {REFERENCES}, got {self.references!r}")
-        if not self.hours > 0:
-            raise JaxraceError(f"hours must be positive, got {self.hours!r}")
+        number("hours", self.hours, 0, low_open=True, what="positive")
 
 
 def _cached_policy(folder: str) -> Policy | None:

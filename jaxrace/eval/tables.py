@@ -36,6 +36,7 @@ import os
 import time
 from typing import Callable
 
+from jaxrace.config import integer, number, one_of
 from jaxrace.control.laps import LapConfig
 from jaxrace.data.features import FeatureConfig
 from jaxrace.data.generate import GenerateConfig, generate
@@ -86,19 +87,14 @@ class TablesConfig:
     rcp_laps: int = 8
 
     def __post_init__(self):
-        if self.preset not in PRESETS:
-            raise JaxraceError(f"preset must be one of {PRESETS}, got {self.preset!r}")
-        if not (isinstance(self.hours, (int, float)) and math.isfinite(self.hours) and self.hours > 0):
-            raise JaxraceError(f"hours must be a positive number, got {self.hours!r}")
+        one_of("preset", self.preset, PRESETS, what=f"one of {PRESETS}")
+        number("hours", self.hours, 0, low_open=True, what="a positive number")
         for name in ("tpp_steps", "baseline_steps", "ablation_steps", "eval_batches", "seed"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise JaxraceError(f"{name} must be an integer >= 0, got {v!r}")
+            integer(name, getattr(self, name), 0)
         bad = [t for t in self.tables if t not in (1, 2, 3)]
         if bad or not self.tables:
             raise JaxraceError(f"tables must be a non-empty subset of (1, 2, 3), got {self.tables!r}")
-        if isinstance(self.rcp_laps, bool) or not isinstance(self.rcp_laps, int) or self.rcp_laps < 1:
-            raise JaxraceError(f"rcp_laps must be a positive integer, got {self.rcp_laps!r}")
+        integer("rcp_laps", self.rcp_laps)
 
 
 # ---------------------------------------------------------------------------

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from jaxrace.config import instance, integer, number
 from jaxrace.data.features import FeatureConfig
 from jaxrace.data.loader import Loader
 from jaxrace.data.store import Dataset, split
@@ -71,26 +72,15 @@ class _TrainCommon:
     steps_per_call: int = 1
 
     def __post_init__(self):
-        if not isinstance(self.features, FeatureConfig):
-            raise JaxraceError(f"{type(self).__name__}.features must be a FeatureConfig, "
-                               f"got {type(self.features).__name__}")
-        if not isinstance(self.optim, T.OptimConfig):
-            raise JaxraceError(f"{type(self).__name__}.optim must be an OptimConfig, got {type(self.optim).__name__}")
+        owner = type(self).__name__
+        instance(f"{owner}.features", self.features, FeatureConfig)
+        instance(f"{owner}.optim", self.optim, T.OptimConfig)
         for name in ("batch_size", "steps", "log_every", "steps_per_call"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise JaxraceError(f"{type(self).__name__}.{name} must be a positive integer, got {v!r}")
+            integer(f"{owner}.{name}", getattr(self, name))
         for name in ("seed", "val_batches", "eval_every"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise JaxraceError(f"{type(self).__name__}.{name} must be an integer >= 0, got {v!r}")
-        v = self.val_fraction
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v < 1.0:
-            raise JaxraceError(f"{type(self).__name__}.val_fraction must be in [0, 1), got {v!r}")
-        want = MODEL_CONFIGS[type(self)]
-        if not isinstance(self.model, want):
-            raise JaxraceError(f"{type(self).__name__}.model must be a {want.__name__}, got "
-                               f"{type(self.model).__name__}")
+            integer(f"{owner}.{name}", getattr(self, name), 0)
+        number(f"{owner}.val_fraction", self.val_fraction, 0.0, 1.0, high_open=True)
+        instance(f"{owner}.model", self.model, MODEL_CONFIGS[type(self)])
 
 
 @dataclasses.dataclass(frozen=True)

@@ -45,6 +45,7 @@ import numpy as np
 import optax
 from flax import nnx, struct
 
+from jaxrace.config import integer, number
 from jaxrace.control.forward import ForwardConfig, make_forward_controller
 from jaxrace.control.laps import LapConfig, start_states
 from jaxrace.errors import JaxraceError
@@ -92,14 +93,10 @@ class ObjectiveConfig:
 
     def __post_init__(self):
         for name in ("num_rollouts", "horizon"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise JaxraceError(f"ObjectiveConfig.{name} must be a positive integer, got {v!r}")
-        if isinstance(self.warmup, bool) or not isinstance(self.warmup, int) or self.warmup < 0:
-            raise JaxraceError(f"ObjectiveConfig.warmup must be an integer >= 0, got {self.warmup!r}")
+            integer(f"ObjectiveConfig.{name}", getattr(self, name))
+        integer("ObjectiveConfig.warmup", self.warmup, 0)
         for name in ("track_weight", "smooth_weight", "progress_weight"):
-            if not getattr(self, name) >= 0:
-                raise JaxraceError(f"ObjectiveConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+            number(f"ObjectiveConfig.{name}", getattr(self, name), 0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,8 +125,7 @@ class FinetuneConfig:
     log_every: int = 5
 
     def __post_init__(self):
-        if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 1:
-            raise JaxraceError(f"FinetuneConfig.steps must be a positive integer, got {self.steps!r}")
+        integer("FinetuneConfig.steps", self.steps)
         if not self.lr > 0 or not self.qr_lr > 0 or not self.clip_norm > 0:
             raise JaxraceError("FinetuneConfig.lr, qr_lr and clip_norm must be positive")
         edges = tuple(float(e) for e in self.band_edges_mps)

@@ -30,6 +30,7 @@ from brax.training.agents.ppo import networks as ppo_networks
 from brax.training.agents.ppo import train as ppo
 from flax import serialization
 
+from jaxrace.config import integer
 from jaxrace.errors import JaxraceError
 
 
@@ -99,9 +100,8 @@ class PPOConfig:
     def __post_init__(self):
         for name in ("num_timesteps", "num_envs", "episode_length", "unroll_length", "batch_size", "num_minibatches",
                      "num_updates_per_batch", "num_eval_envs"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "num_timesteps" else 1):
-                raise JaxraceError(f"PPOConfig.{name} must be a positive integer, got {v!r}")
+            integer(f"PPOConfig.{name}", getattr(self, name), 0 if name == "num_timesteps" else 1,
+                    what="a positive integer")
         if (self.batch_size * self.num_minibatches) % self.num_envs:
             raise JaxraceError(f"PPOConfig: batch_size * num_minibatches = {self.batch_size * self.num_minibatches} "
                                f"must be a multiple of num_envs = {self.num_envs}")

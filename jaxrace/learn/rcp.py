@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx, struct
 
+from jaxrace.config import integer, number
 from jaxrace.control.forward import ForwardConfig, make_forward_controller, raceline_reference
 from jaxrace.control.lqr import gain_at
 from jaxrace.data import features as Fe
@@ -107,21 +108,13 @@ class RCPConfig:
     steps_per_call: int = 10
 
     def __post_init__(self):
-        lam = self.steer_weight
-        if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not 0.0 <= lam <= 1.0:
-            raise JaxraceError(f"RCPConfig.steer_weight (lambda) must be in [0, 1], got {lam!r}")
+        number("RCPConfig.steer_weight (lambda)", self.steer_weight, 0.0, 1.0)
         for name in ("batch_size", "steps", "steps_per_call", "log_every"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise JaxraceError(f"RCPConfig.{name} must be a positive integer, got {v!r}")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise JaxraceError(f"RCPConfig.val_fraction must be in [0, 1), got {self.val_fraction!r}")
-        if self.max_offset_m is not None and not self.max_offset_m > 0:
-            raise JaxraceError(f"RCPConfig.max_offset_m must be positive or None, got {self.max_offset_m!r}")
-        if not self.input_noise >= 0:
-            raise JaxraceError(f"RCPConfig.input_noise must be >= 0, got {self.input_noise!r}")
-        if not self.solo_radius_m >= 0:
-            raise JaxraceError(f"RCPConfig.solo_radius_m must be >= 0, got {self.solo_radius_m!r}")
+            integer(f"RCPConfig.{name}", getattr(self, name))
+        number("RCPConfig.val_fraction", self.val_fraction, 0.0, 1.0, high_open=True)
+        number("RCPConfig.max_offset_m", self.max_offset_m, 0, low_open=True, none=True, what="positive or None")
+        number("RCPConfig.input_noise", self.input_noise, 0)
+        number("RCPConfig.solo_radius_m", self.solo_radius_m, 0)
 
 
 @struct.dataclass

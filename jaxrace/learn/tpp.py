@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from jaxrace.config import instance, integer, number
 from jaxrace.data.features import FeatureConfig
 from jaxrace.data.loader import Loader
 from jaxrace.data.store import Dataset, split
@@ -84,21 +85,14 @@ class TPPConfig:
     standardization_batches: int = 16
 
     def __post_init__(self):
-        if not isinstance(self.features, FeatureConfig):
-            raise JaxraceError(f"TPPConfig.features must be a FeatureConfig, got {type(self.features).__name__}")
-        if not isinstance(self.model, TPPModelConfig):
-            raise JaxraceError(f"TPPConfig.model must be a TPPModelConfig, got {type(self.model).__name__}")
+        instance("TPPConfig.features", self.features, FeatureConfig)
+        instance("TPPConfig.model", self.model, TPPModelConfig)
         for name in ("steps", "batch_size", "steps_per_call", "log_every", "val_batches", "eval_batch_size",
                      "standardization_batches"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise JaxraceError(f"TPPConfig.{name} must be a positive integer, got {v!r}")
+            integer(f"TPPConfig.{name}", getattr(self, name))
         for name in ("seed", "split_seed", "eval_every", "eval_batches"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise JaxraceError(f"TPPConfig.{name} must be an integer >= 0, got {v!r}")
-        if not 0.0 < self.val_fraction < 1.0:
-            raise JaxraceError(f"TPPConfig.val_fraction must be in (0, 1), got {self.val_fraction!r}")
+            integer(f"TPPConfig.{name}", getattr(self, name), 0)
+        number("TPPConfig.val_fraction", self.val_fraction, 0.0, 1.0, low_open=True, high_open=True)
 
 
 def cpu_recipe() -> TPPConfig:

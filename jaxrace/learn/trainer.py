@@ -37,6 +37,7 @@ import jax.random as jr
 import numpy as np
 import optax
 
+from jaxrace.config import integer, number
 from jaxrace.errors import JaxraceError
 from jaxrace.models.checkpoint import Checkpointer
 
@@ -71,13 +72,10 @@ class OptimConfig:
 
     def __post_init__(self):
         for name in ("lr", "weight_decay", "clip_norm", "end_lr_ratio"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
-                raise JaxraceError(f"OptimConfig.{name} must be a finite number >= 0, got {v!r}")
+            number(f"OptimConfig.{name}", getattr(self, name), 0, what="a finite number >= 0")
         if self.lr == 0:
             raise JaxraceError("OptimConfig.lr must be > 0")
-        if not isinstance(self.warmup_steps, int) or self.warmup_steps < 0:
-            raise JaxraceError(f"OptimConfig.warmup_steps must be an integer >= 0, got {self.warmup_steps!r}")
+        integer("OptimConfig.warmup_steps", self.warmup_steps, 0)
 
 
 def learning_rate(config: OptimConfig, total_steps: int) -> optax.Schedule:
@@ -261,13 +259,9 @@ class FitConfig:
 
     def __post_init__(self):
         for name in ("steps", "log_every", "steps_per_call", "max_to_keep"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise JaxraceError(f"FitConfig.{name} must be a positive integer, got {v!r}")
+            integer(f"FitConfig.{name}", getattr(self, name))
         for name in ("eval_every", "checkpoint_every", "seed"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise JaxraceError(f"FitConfig.{name} must be an integer >= 0, got {v!r}")
+            integer(f"FitConfig.{name}", getattr(self, name), 0)
 
 
 @dataclasses.dataclass

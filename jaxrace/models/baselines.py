@@ -86,6 +86,7 @@ import numpy as np
 from flax import nnx
 
 from jaxrace.data.features import FeatureConfig, TPPFeatures
+from jaxrace.config import instance, int_tuple, integer, number, one_of
 from jaxrace.errors import JaxraceError
 from jaxrace.models.mobilenet import MobileNet1D, MobileNetConfig
 from jaxrace.models.planner import constant_velocity_path
@@ -106,23 +107,8 @@ SMALL_ENCODER = MobileNetConfig(width=0.5, num_blocks=3, head_channels=64, out_f
 # Shared pieces.
 
 
-def _positive_int(owner: str, name: str, v) -> None:
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-        raise JaxraceError(f"{owner}.{name} must be a positive integer, got {v!r}")
-
-
 def _positive_real(owner: str, name: str, v, allow_zero: bool = False) -> None:
-    ok = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and math.isfinite(v)
-    if not ok or v < 0 or (v == 0 and not allow_zero):
-        raise JaxraceError(f"{owner}.{name} must be a finite number {'>=' if allow_zero else '>'} 0, got {v!r}")
-
-
-def _int_tuple(owner: str, name: str, v, allow_empty: bool = False) -> tuple[int, ...]:
-    if not isinstance(v, (list, tuple)) or (not v and not allow_empty):
-        raise JaxraceError(f"{owner}.{name} must be a tuple of positive integers, got {v!r}")
-    for x in v:
-        _positive_int(owner, name, x)
-    return tuple(int(x) for x in v)
+    number(f"{owner}.{name}", v, 0, low_open=not allow_zero, what=f"a finite number {'>=' if allow_zero else '>'} 0")
 
 
 def _encoder_config(owner: str, v) -> MobileNetConfig:
@@ -131,9 +117,7 @@ def _encoder_config(owner: str, v) -> MobileNetConfig:
             v = MobileNetConfig(**v)
         except TypeError as e:
             raise JaxraceError(f"{owner}.encoder: {e}") from e
-    if not isinstance(v, MobileNetConfig):
-        raise JaxraceError(f"{owner}.encoder must be a MobileNetConfig, got {type(v).__name__}")
-    return v
+    return instance(f"{owner}.encoder", v, MobileNetConfig)
 
 
 def check_features(config: FeatureConfig, f: TPPFeatures) -> int:
@@ -302,7 +286,7 @@ class BCConfig:
 
     def __post_init__(self):
         object.__setattr__(self, "encoder", _encoder_config("BCConfig", self.encoder))
-        object.__setattr__(self, "hidden", _int_tuple("BCConfig", "hidden", self.hidden, allow_empty=True))
+        object.__setattr__(self, "hidden", int_tuple("BCConfig.hidden", self.hidden, empty=True))
 
 
 class BCPlanner(nnx.Module):
@@ -361,8 +345,8 @@ class MTPConfig:
 
     def __post_init__(self):
         object.__setattr__(self, "encoder", _encoder_config("MTPConfig", self.encoder))
-        object.__setattr__(self, "hidden", _int_tuple("MTPConfig", "hidden", self.hidden, allow_empty=True))
-        _positive_int("MTPConfig", "num_modes", self.num_modes)
+        object.__setattr__(self, "hidden", int_tuple("MTPConfig.hidden", self.hidden, empty=True))
+        integer("MTPConfig.num_modes", self.num_modes)
         _positive_real("MTPConfig", "class_weight", self.class_weight, allow_zero=True)
         _positive_real("MTPConfig", "min_sigma_m", self.min_sigma_m)
 
@@ -494,8 +478,8 @@ class CSPConfig:
 
     def __post_init__(self):
         for name in ("embed", "encoder_hidden", "decoder_hidden", "dyn_embed", "env_hidden"):
-            _positive_int("CSPConfig", name, getattr(self, name))
-        grid = _int_tuple("CSPConfig", "social_grid", self.social_grid)
+            integer(f"CSPConfig.{name}", getattr(self, name))
+        grid = int_tuple("CSPConfig.social_grid", self.social_grid)
         if len(grid) != 2 or grid[0] < 4 or grid[1] < 3:
             raise JaxraceError(f"CSPConfig.social_grid must be (nx >= 4, ny >= 3) cells, got {self.social_grid!r}")
         object.__setattr__(self, "social_grid", grid)
@@ -505,7 +489,7 @@ class CSPConfig:
         for v in rng:
             _positive_real("CSPConfig", "social_range_m", v)
         object.__setattr__(self, "social_range_m", tuple(float(v) for v in rng))
-        ch = _int_tuple("CSPConfig", "conv_channels", self.conv_channels)
+        ch = int_tuple("CSPConfig.conv_channels", self.conv_channels)
         if len(ch) != 2:
             raise JaxraceError(f"CSPConfig.conv_channels must be two channel counts, got {self.conv_channels!r}")
         object.__setattr__(self, "conv_channels", ch)
@@ -805,13 +789,10 @@ class DIRLConfig:
             object.__setattr__(self, name, (lo, hi))
         _positive_real("DIRLConfig", "max_speed_mps", self.max_speed_mps)
         _positive_real("DIRLConfig", "max_lateral_mps", self.max_lateral_mps, allow_zero=True)
-        _positive_int("DIRLConfig", "context", self.context)
-        _positive_int("DIRLConfig", "hidden", self.hidden)
-        e = self.eps
-        if isinstance(e, bool) or not isinstance(e, (int, float)) or not 0.0 <= e < 1.0:
-            raise JaxraceError(f"DIRLConfig.eps must be in [0, 1), got {e!r}")
-        if self.plan_mode not in PLAN_MODES:
-            raise JaxraceError(f"DIRLConfig.plan_mode must be one of {PLAN_MODES}, got {self.plan_mode!r}")
+        integer("DIRLConfig.context", self.context)
+        integer("DIRLConfig.hidden", self.hidden)
+        number("DIRLConfig.eps", self.eps, 0.0, 1.0, high_open=True)
+        one_of("DIRLConfig.plan_mode", self.plan_mode, PLAN_MODES, what=f"one of {PLAN_MODES}")
 
     def grid(self, features: FeatureConfig) -> GridSpec:
         """The grid and move set for the future step of ``features`` (1 / future_rate_hz s)."""

@@ -46,13 +46,13 @@ defaults are the paper's table.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from jaxrace.config import integer, number, one_of
 from jaxrace.errors import JaxraceError
 
 
@@ -147,24 +147,16 @@ class MobileNetConfig:
         if not blocks:
             raise JaxraceError("MobileNetConfig.blocks must list at least one block")
         for i, b in enumerate(blocks):
-            if b.act not in ACTIVATIONS:
-                raise JaxraceError(f"MobileNetConfig.blocks[{i}].act must be one of {ACTIVATIONS}, got {b.act!r}")
+            one_of(f"MobileNetConfig.blocks[{i}].act", b.act, ACTIVATIONS, what=f"one of {ACTIVATIONS}")
             for name in ("kernel", "expansion", "out", "stride"):
-                v = getattr(b, name)
-                if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                    raise JaxraceError(f"MobileNetConfig.blocks[{i}].{name} must be a positive integer, got {v!r}")
+                integer(f"MobileNetConfig.blocks[{i}].{name}", getattr(b, name))
         object.__setattr__(self, "blocks", blocks)
         for name in ("stem_channels", "stem_kernel", "stem_stride", "head_channels", "out_features",
                      "min_length", "divisor"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise JaxraceError(f"MobileNetConfig.{name} must be a positive integer, got {v!r}")
-        w = self.width
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w <= 0:
-            raise JaxraceError(f"MobileNetConfig.width must be a positive number, got {w!r}")
-        n = self.num_blocks
-        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= len(blocks)):
-            raise JaxraceError(f"MobileNetConfig.num_blocks must be None or 1..{len(blocks)}, got {n!r}")
+            integer(f"MobileNetConfig.{name}", getattr(self, name))
+        number("MobileNetConfig.width", self.width, 0, low_open=True, what="a positive number")
+        integer("MobileNetConfig.num_blocks", self.num_blocks, 1, len(blocks), none=True,
+                what=f"None or 1..{len(blocks)}")
 
     def channels(self, c: int) -> int:
         """A table channel count scaled by ``width``."""
@@ -282,8 +274,7 @@ class MobileNet1D(nnx.Module):
     def __init__(self, in_channels: int, length: int, config: MobileNetConfig = MobileNetConfig(), *,
                  rngs: nnx.Rngs):
         for name, v in (("in_channels", in_channels), ("length", length)):
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise JaxraceError(f"MobileNet1D {name} must be a positive integer, got {v!r}")
+            integer(f"MobileNet1D {name}", v)
         self.in_channels = in_channels
         self.length = length
         self.config = config

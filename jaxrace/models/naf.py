@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from jaxrace.config import integer, number
 from jaxrace.errors import JaxraceError
 
 LOG_2PI = math.log(2.0 * math.pi)
@@ -76,13 +77,9 @@ class NAFConfig:
 
     def __post_init__(self):
         for name in ("num_layers", "hidden", "num_hidden_layers", "num_units", "bisection_steps"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise JaxraceError(f"NAFConfig.{name} must be a positive integer, got {v!r}")
+            integer(f"NAFConfig.{name}", getattr(self, name))
         for name in ("init_scale", "bisection_range"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise JaxraceError(f"NAFConfig.{name} must be a positive number, got {v!r}")
+            number(f"NAFConfig.{name}", getattr(self, name), 0, low_open=True, what="a positive number")
 
 
 def made_degrees(dim: int, hidden: int) -> tuple[np.ndarray, np.ndarray]:
@@ -181,8 +178,7 @@ class ConditionalNAF(nnx.Module):
 
     def __init__(self, dim: int, context_features: int, config: NAFConfig = NAFConfig(), *, rngs: nnx.Rngs):
         for name, v in (("dim", dim), ("context_features", context_features)):
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise JaxraceError(f"ConditionalNAF {name} must be a positive integer, got {v!r}")
+            integer(f"ConditionalNAF {name}", v)
         self.dim = dim
         self.context_features = context_features
         self.config = config

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from jaxrace.config import int_tuple, one_of
 from jaxrace.errors import JaxraceError
 from jaxrace.models.checkpoint import load_params, save_params
 
@@ -58,13 +59,9 @@ class RCPModelConfig:
     zero_init_output: bool = True
 
     def __post_init__(self):
-        hidden = tuple(self.hidden) if isinstance(self.hidden, (list, tuple)) else self.hidden
-        if not isinstance(hidden, tuple) or not hidden or any(
-                isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in hidden):
-            raise JaxraceError(f"RCPModelConfig.hidden must be a non-empty tuple of positive ints, got {self.hidden!r}")
-        object.__setattr__(self, "hidden", hidden)
-        if self.activation not in ACTIVATIONS:
-            raise JaxraceError(f"RCPModelConfig.activation must be one of {ACTIVATIONS}, got {self.activation!r}")
+        object.__setattr__(self, "hidden", int_tuple("RCPModelConfig.hidden", self.hidden,
+                                                     what="a non-empty tuple of positive ints"))
+        one_of("RCPModelConfig.activation", self.activation, ACTIVATIONS, what=f"one of {ACTIVATIONS}")
 
 
 class Normalization(nnx.Variable):

@@ -36,6 +36,7 @@ from typing import Any, Callable
 import jax
 from flax import nnx
 
+from jaxrace.config import integer
 from jaxrace.data.features import FeatureConfig
 from jaxrace.errors import JaxraceError
 from jaxrace.models.checkpoint import load_params, save_params
@@ -142,8 +143,7 @@ def make_planner(name: str, feature_config, config=None, seed: int = 0):
         config = spec.config_type()
     if not isinstance(config, spec.config_type):
         raise JaxraceError(f"planner {name!r} takes a {spec.config_type.__name__}, got {type(config).__name__}")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise JaxraceError(f"seed must be an integer >= 0, got {seed!r}")
+    integer("seed", seed, 0)
     return spec.make(feature_config, config, seed)
 
 

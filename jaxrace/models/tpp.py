@@ -47,7 +47,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 
 import jax
@@ -58,6 +57,7 @@ import optax
 from flax import nnx
 
 from jaxrace.data.features import FeatureConfig, TPPFeatures
+from jaxrace.config import flag, instance, integer, number
 from jaxrace.errors import JaxraceError
 from jaxrace.models.checkpoint import load_params
 from jaxrace.models.mobilenet import MobileNet1D, MobileNetConfig
@@ -97,13 +97,9 @@ class PlanConfig:
 
     def __post_init__(self):
         for name in ("num_starts", "steps"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise JaxraceError(f"PlanConfig.{name} must be a positive integer, got {v!r}")
+            integer(f"PlanConfig.{name}", getattr(self, name))
         for name in ("lr", "init_scale"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise JaxraceError(f"PlanConfig.{name} must be a finite number >= 0, got {v!r}")
+            number(f"PlanConfig.{name}", getattr(self, name), 0, what="a finite number >= 0")
         if self.lr == 0:
             raise JaxraceError("PlanConfig.lr must be > 0")
 
@@ -127,11 +123,8 @@ class TPPModelConfig:
 
     def __post_init__(self):
         for name, cls in (("encoder", MobileNetConfig), ("flow", NAFConfig), ("plan", PlanConfig)):
-            if not isinstance(getattr(self, name), cls):
-                raise JaxraceError(f"TPPModelConfig.{name} must be a {cls.__name__}, "
-                                   f"got {type(getattr(self, name)).__name__}")
-        if not isinstance(self.relative_to_cv, bool):
-            raise JaxraceError(f"TPPModelConfig.relative_to_cv must be a bool, got {self.relative_to_cv!r}")
+            instance(f"TPPModelConfig.{name}", getattr(self, name), cls)
+        flag("TPPModelConfig.relative_to_cv", self.relative_to_cv, what="a bool")
 
 
 class Standardization(nnx.Variable):

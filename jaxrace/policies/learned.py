@@ -67,6 +67,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx, struct
 
+from jaxrace.config import integer, number
 from jaxrace.control.forward import ForwardConfig, Reference, make_forward_controller, raceline_reference
 from jaxrace.data.features import FeatureConfig, TPPFeatures
 from jaxrace.data.format import SAMPLE_RATE_HZ
@@ -448,10 +449,7 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
     if features is not None and features != own:
         raise JaxraceError(f"features {features} differ from the planner's feature_config {own}")
     features = own
-    if isinstance(plan_every_steps, bool) or not isinstance(plan_every_steps, (int, np.integer)) \
-            or plan_every_steps < 1:
-        raise JaxraceError(f"plan_every_steps must be an integer >= 1, got {plan_every_steps!r}")
-    plan_every_steps = int(plan_every_steps)
+    plan_every_steps = integer("plan_every_steps", plan_every_steps, what="an integer >= 1")
     if speed not in SPEEDS:
         raise JaxraceError(f"speed must be one of {', '.join(SPEEDS)}, got {speed!r}")
     if not isinstance(edge_margin_m, (int, float)) or isinstance(edge_margin_m, bool) or edge_margin_m < 0:
@@ -531,8 +529,7 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
 def _plan_steps(plan_every_steps, plan_hz) -> int:
     if plan_hz is None:
         return plan_every_steps
-    if isinstance(plan_hz, bool) or not isinstance(plan_hz, (int, float)) or not plan_hz > 0:
-        raise JaxraceError(f"plan_hz must be a positive number, got {plan_hz!r}")
+    number("plan_hz", plan_hz, 0, low_open=True, what="a positive number")
     steps = SAMPLE_RATE_HZ / float(plan_hz)
     if abs(steps - round(steps)) > 1e-6 or round(steps) < 1:
         raise JaxraceError(f"plan_hz must divide {SAMPLE_RATE_HZ:g} Hz (a whole number of steps), got {plan_hz!r}")
@@ -554,8 +551,7 @@ def learned_from_options(track, vehicle=None, *, planner: str | None = None, rcp
     """
     if planner is None:
         raise JaxraceError("the learned driver needs planner=<planner folder, TPP run folder or 'constant_velocity'>")
-    if plan_steps is not None and (isinstance(plan_steps, bool) or not isinstance(plan_steps, int) or plan_steps < 1):
-        raise JaxraceError(f"plan_steps must be an integer >= 1, got {plan_steps!r}")
+    integer("plan_steps", plan_steps, none=True, what="an integer >= 1")
     steps = _plan_steps(plan_every_steps, plan_hz)
     if planner == "constant_velocity":
         model = ConstantVelocity(FeatureConfig() if features is None else features)

@@ -85,6 +85,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from jaxrace.config import integer, number
+
 
 @dataclasses.dataclass(frozen=True)
 class CollisionConfig:
@@ -126,28 +128,14 @@ class CollisionConfig:
     batch_slots_per_race: float = 0.25
 
     def __post_init__(self):
-        if not 0.0 <= self.restitution <= 1.0:
-            raise ValueError(f"restitution must be in [0, 1], got {self.restitution!r}")
-        if self.friction < 0.0:
-            raise ValueError(f"friction must be >= 0, got {self.friction!r}")
+        number("restitution", self.restitution, 0.0, 1.0)
+        number("friction", self.friction, 0.0)
         for name in ("iterations", "position_iterations", "max_contacts"):
-            value = getattr(self, name)
-            if int(value) != value or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        if not 0.0 < self.correction_fraction <= 1.0:
-            raise ValueError(
-                f"correction_fraction must be in (0, 1], got {self.correction_fraction!r}"
-            )
-        if abs(self.separation_m) > 0.1:
-            raise ValueError(f"separation_m must be within +-0.1 m, got {self.separation_m!r}")
-        if self.axis_speed_floor_mps <= 0.0:
-            raise ValueError(
-                f"axis_speed_floor_mps must be > 0, got {self.axis_speed_floor_mps!r}"
-            )
-        if not self.batch_slots_per_race > 0.0:
-            raise ValueError(
-                f"batch_slots_per_race must be > 0, got {self.batch_slots_per_race!r}"
-            )
+            integer(name, getattr(self, name), what="an integer >= 1")
+        number("correction_fraction", self.correction_fraction, 0.0, 1.0, low_open=True)
+        number("separation_m", self.separation_m, -0.1, 0.1, what="within +-0.1 m")
+        number("axis_speed_floor_mps", self.axis_speed_floor_mps, 0.0, low_open=True)
+        number("batch_slots_per_race", self.batch_slots_per_race, 0.0, low_open=True)
 
 
 @struct.dataclass

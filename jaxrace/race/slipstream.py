@@ -71,6 +71,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrace.config import number
+from jaxrace.errors import JaxraceError
 from jaxrace.race.collision import batched_over_races, sincos
 
 
@@ -115,26 +117,18 @@ class SlipstreamConfig:
 
     def __post_init__(self):
         for name in ("max_reduction", "leader_gain", "follower_downforce_loss"):
-            value = getattr(self, name)
-            if not 0.0 <= value < 1.0:
-                raise ValueError(f"{name} must be in [0, 1), got {value!r}")
+            number(name, getattr(self, name), 0.0, 1.0, high_open=True)
         for name in ("decay_m", "lateral_width_m", "lateral_cutoff_m", "leader_decay_m"):
-            value = getattr(self, name)
-            if not value > 0.0:
-                raise ValueError(f"{name} must be > 0, got {value!r}")
+            number(name, getattr(self, name), 0.0, low_open=True)
         if not 0.0 <= self.gap_offset_m < self.range_m:
-            raise ValueError(
+            raise JaxraceError(
                 f"need 0 <= gap_offset_m < range_m, got gap_offset_m={self.gap_offset_m!r}, "
                 f"range_m={self.range_m!r}"
             )
-        if self.lateral_spread < 0.0:
-            raise ValueError(f"lateral_spread must be >= 0, got {self.lateral_spread!r}")
-        if self.min_speed < 0.0:
-            raise ValueError(f"min_speed must be >= 0, got {self.min_speed!r}")
-        if not 0.0 < self.max_heading_diff < math.pi / 2:
-            raise ValueError(
-                f"max_heading_diff must be in (0, pi/2) rad, got {self.max_heading_diff!r}"
-            )
+        number("lateral_spread", self.lateral_spread, 0.0)
+        number("min_speed", self.min_speed, 0.0)
+        number("max_heading_diff", self.max_heading_diff, 0.0, math.pi / 2, low_open=True, high_open=True,
+               what="in (0, pi/2) rad")
 
 
 def _leader_power(config: SlipstreamConfig) -> int:

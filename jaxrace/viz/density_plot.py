@@ -22,6 +22,7 @@ import jax.random as jr
 import numpy as np
 from flax import nnx
 
+from jaxrace.config import integer
 from jaxrace.data.features import TPPFeatures
 from jaxrace.errors import JaxraceError
 from jaxrace.viz.track_plot import _mpl, save_figure
@@ -67,8 +68,7 @@ def save_density_png(model, features: TPPFeatures, path, *, index: int = 0, num_
     Returns:
       the path written.
     """
-    if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
-        raise JaxraceError(f"num_samples must be a positive integer, got {num_samples!r}")
+    integer("num_samples", num_samples)
     f = _scene(features, index)
     plan, samples = predicted_paths(model, f, num_samples, seed)
     demo = np.asarray(f.future[0])
