@@ -68,7 +68,6 @@ from jaxrace.track.track import Track
 PAST_INTERVALS_S = (0.01, 0.02, 0.05)  # the original study's ablation
 PAST_CHANNELS = ("x", "y", "yaw", "vx")  # m, m, rad (relative to the ego's yaw), m/s
 ENV_CHANNELS = ("raceline_x", "raceline_y", "left_x", "left_y", "right_x", "right_y")  # m, ego frame
-POSE_CHANNELS = ("x", "y", "yaw", "vx", "active")  # RaceArrays.pose, world frame
 RCP_CHANNELS = ("ey", "steer", "fwd_steer_4", "fwd_steer_10", "fwd_steer_15", "fwd_steer_24",
                 "fwd_accel", "steer_cmd", "accel_cmd")  # RaceArrays.rcp
 RCP_INPUTS = ("cross_track", "speed", "steer", "fwd_steer_4", "fwd_steer_10", "fwd_steer_15",

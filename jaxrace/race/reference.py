@@ -542,18 +542,3 @@ def reference_race_step(params: RaceParams, state: RaceState, controls: Controls
         wall=wall_hit, drag_scale=drag_scale, active=active, tactic=np.full(shape, -1, np.int32),
     )
     return new_state, record
-
-
-def reference_rollout(params: RaceParams, state: RaceState, controls, num_steps: int,
-                      config: RaceConfig = RaceConfig()):
-    """``num_steps`` reference steps with fixed Controls, or ``controls(step, state) -> Controls``.
-
-    Returns:
-      (final state, list of StepRecords).
-    """
-    records = []
-    for k in range(num_steps):
-        u = controls(k, state) if callable(controls) else controls
-        state, rec = reference_race_step(params, state, u, config)
-        records.append(rec)
-    return state, records

@@ -104,14 +104,6 @@ class Track:
         return 1 if area > 0 else -1
 
 
-@dataclasses.dataclass(frozen=True)
-class TrackSource:
-    """What a track was made from (for messages and metadata)."""
-
-    name: str
-    origin: str  # "builtin:lvms", a file path, "procedural:<seed>"
-
-
 def _closed(points: np.ndarray) -> np.ndarray:
     return np.concatenate([points, points[:1]], axis=0)
 
