@@ -37,8 +37,8 @@ def main():
 
     from jaxrace._cache import enable_compilation_cache
     from jaxrace.eval.races import run_races
-    from jaxrace.track.frenet import interp_periodic
     from jaxrace.race.tracks import race_track
+    from jaxrace.track.frenet import interp_periodic
 
     enable_compilation_cache()
     track = race_track(args.track)
