@@ -172,9 +172,9 @@ def field_help(cls: type) -> dict[str, str]:
     return out
 
 
-def _field(cls: type, path: str) -> tuple[type, dataclasses.Field, Any]:
-    """(owning class, field, default instance value) of a dotted field path of ``cls``."""
-    owner, default = cls, None
+def _field(cls: type, path: str) -> tuple[type, dataclasses.Field]:
+    """(owning class, field) of a dotted field path of ``cls`` (nested configs through their defaults)."""
+    owner = cls
     parts = path.split(".")
     for k, name in enumerate(parts):
         fields = {f.name: f for f in dataclasses.fields(owner)}
@@ -182,9 +182,8 @@ def _field(cls: type, path: str) -> tuple[type, dataclasses.Field, Any]:
             raise JaxraceError(f"{owner.__name__} has no field {name!r} (option path {path!r})")
         f = fields[name]
         if k == len(parts) - 1:
-            return owner, f, default
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        owner = type(default)
+            return owner, f
+        owner = type(f.default if f.default is not dataclasses.MISSING else f.default_factory())
 
 
 def _annotation(owner: type, f: dataclasses.Field):
@@ -233,7 +232,7 @@ def add_options(parser: argparse.ArgumentParser, cls: type, options: Mapping[str
     options = dict(options) if isinstance(options, Mapping) else {p.split(".")[-1]: p for p in options}
     base = cls() if base is None and show_defaults else base
     for option, path in options.items():
-        owner, f, _ = _field(cls, path)
+        owner, f = _field(cls, path)
         kind, is_flag = _parser_for(_annotation(owner, f))
         text = field_help(owner).get(f.name, "").split(". ")[0].rstrip(".")
         if show_defaults:
