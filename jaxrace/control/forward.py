@@ -47,6 +47,7 @@ from flax import struct
 from jaxrace.constants import GRAVITY
 from jaxrace.control.lqr import GainSchedule, build_gain_schedule, gain_at
 from jaxrace.race.rollout import Driver
+from jaxrace.race.tracks import require_raceline
 from jaxrace.track.frenet import interp_periodic
 from jaxrace.track.speed import speed_profile
 from jaxrace.track.track import Track
@@ -91,8 +92,7 @@ def make_reference(track: Track, ey, v, ax) -> Reference:
 
 def raceline_reference(track: Track) -> Reference:
     """The track's race line with its speed profile."""
-    if not track.has_raceline:
-        raise ValueError(f"track {track.name!r} has no race line")
+    require_raceline(track)
     return make_reference(track, track.raceline_ey, track.raceline_v, track.raceline_ax)
 
 

@@ -43,12 +43,11 @@ from jaxrace.config import instance, integer, number, one_of
 from jaxrace.data.features import FeatureConfig
 from jaxrace.data.history import History, history_features, init_history, push_history
 from jaxrace.drivers.registry import make_driver
-from jaxrace.errors import JaxraceError
 from jaxrace.race.grid import place_ego, race_params, random_pack, rolling_grid
 from jaxrace.race.rollout import Driver
 from jaxrace.race.state import RaceConfig, RaceParams, RaceState
 from jaxrace.race.step import race_step
-from jaxrace.race.tracks import race_track
+from jaxrace.race.tracks import race_track, require_raceline
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import Controls
 from jaxrace.vehicle.params import av21
@@ -137,8 +136,7 @@ class RaceEnv(Env):
         if overrides:
             config = dataclasses.replace(config, **overrides)
         self.track = race_track(track) if isinstance(track, str) else track
-        if not self.track.has_raceline:
-            raise JaxraceError(f"track {self.track.name!r} has no race line")
+        require_raceline(self.track)
         self.config = config
         self.params: RaceParams = race_params(self.track, av21(), config.num_cars)
         self.opponents: Driver = make_driver(config.opponents, self.track)

@@ -62,6 +62,7 @@ from jaxrace.race.grid import place_ego, race_batch
 from jaxrace.race.rollout import Driver, mix_drivers, params_axes
 from jaxrace.race.state import RaceConfig, RaceParams, RaceState
 from jaxrace.race.step import race_step
+from jaxrace.race.tracks import require_raceline
 from jaxrace.track.track import Track
 
 GRID_SLOTS = ("mid", "random", "front", "back")
@@ -237,8 +238,7 @@ def run_closed_loop(track, ego: Driver | None, *, num_races: int = 16, config: C
       ``latency_ms`` (or None).
     """
     integer("num_races", num_races)
-    if not track.has_raceline:
-        raise JaxraceError(f"track {track.name!r} has no race line")
+    require_raceline(track)
     if ego is not None and not isinstance(ego, Driver):
         raise JaxraceError(f"ego must be a jaxrace Driver (init, act), got {type(ego).__name__}")
     params, state, slots = race_setup(track, config, num_races, seed)

@@ -20,6 +20,7 @@ from jaxrace.errors import JaxraceError
 from jaxrace.eval.race_metrics import batched_metrics_rollout, summarize
 from jaxrace.race.grid import race_batch
 from jaxrace.race.state import RaceConfig
+from jaxrace.race.tracks import require_raceline
 
 START_MARGIN_S = 8.0  # time allowed beyond laps x lap-time estimate
 
@@ -40,8 +41,7 @@ def run_races(track, *, driver: str = "expert", num_races: int = 256, num_cars: 
         raise JaxraceError(f"--cars must be between 1 and 32, got {num_cars}")
     if laps < 1:
         raise JaxraceError(f"--laps must be at least 1, got {laps}")
-    if not track.has_raceline:
-        raise JaxraceError(f"track {track.name!r} has no race line")
+    require_raceline(track)
     num_steps = race_steps(track, laps, config.dt)
     chunk = min(chunk_steps, num_steps)
     num_chunks = math.ceil(num_steps / chunk)

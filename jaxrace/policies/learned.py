@@ -79,6 +79,7 @@ from jaxrace.models.registry import PLANNER_FILE, load_planner
 from jaxrace.models.tpp import PlanConfig, TPPPlanner, is_run_folder, load_run_model
 from jaxrace.policies.rcp import Policy, load_policy, policy_controls, residual_fn
 from jaxrace.race.rollout import Driver
+from jaxrace.race.tracks import require_raceline
 from jaxrace.track.frenet import interp_periodic, to_frenet
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import Controls
@@ -443,8 +444,7 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
     """
     if not isinstance(track, Track):
         raise JaxraceError(f"track must be a jaxrace Track, got {type(track).__name__}")
-    if not track.has_raceline:
-        raise JaxraceError(f"track {track.name!r} has no race line")
+    require_raceline(track)
     plan_fn, own = planner_function(planner)
     if features is not None and features != own:
         raise JaxraceError(f"features {features} differ from the planner's feature_config {own}")

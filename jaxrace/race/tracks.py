@@ -18,6 +18,7 @@ import os
 
 import numpy as np
 
+from jaxrace.errors import JaxraceError
 from jaxrace.track.builtin import BUILTIN, PROCEDURAL_PREFIX
 from jaxrace.track.io import get_track
 from jaxrace.track.lines import RACELINE_MARGIN_M, with_raceline
@@ -61,3 +62,10 @@ def race_track(track: Track | str | os.PathLike, vehicle: VehicleParams | None =
     if builtin and vehicle is None and margin == RACELINE_MARGIN_M and not load_options:
         return _builtin_race_track(get_track(text).name)
     return _with_raceline(get_track(text, **load_options), av21() if vehicle is None else vehicle, margin)
+
+
+def require_raceline(track: Track) -> Track:
+    """``track`` if it has a race line, else a JaxraceError that says how to add one."""
+    if not track.has_raceline:
+        raise JaxraceError(f"track {track.name!r} has no race line (jaxrace.race.tracks.race_track adds one)")
+    return track
