@@ -45,7 +45,8 @@ def race_track(track: Track | str | os.PathLike, vehicle: VehicleParams | None =
         (:func:`jaxrace.track.io.get_track`).
       vehicle: the car the line is for (AV-21 defaults).
       margin: kept between the car's side and each edge, m.
-      load_options: passed to the file loader (``name``, ``spacing``).
+      load_options: passed to the file loader (``name``, ``spacing``,
+        ``crossover``, ``smoothing_m``).
 
     Returns:
       the track with ``raceline_ey``, ``raceline_v`` and ``raceline_ax``.
@@ -59,7 +60,7 @@ def race_track(track: Track | str | os.PathLike, vehicle: VehicleParams | None =
         return _with_raceline(track, av21() if vehicle is None else vehicle, margin)
     text = os.fspath(track)
     builtin = text in BUILTIN or text.startswith(PROCEDURAL_PREFIX)
-    if builtin and vehicle is None and margin == RACELINE_MARGIN_M and not load_options:
+    if builtin and vehicle is None and margin == RACELINE_MARGIN_M:  # (the loader options concern files only)
         return _builtin_race_track(get_track(text).name)
     return _with_raceline(get_track(text, **load_options), av21() if vehicle is None else vehicle, margin)
 
