@@ -15,7 +15,8 @@ import jax
 
 from jaxrace._cache import enable_compilation_cache
 from jaxrace.drivers import make_driver
-from jaxrace.eval.closed_loop import ClosedLoopConfig, json_rows, markdown_table, report_rows, run_closed_loop
+from jaxrace.eval.closed_loop import ClosedLoopConfig, markdown_table, report_rows, run_closed_loop
+from jaxrace.results import Rows, add_save_option, run_program
 from jaxrace.track import builtin_track
 
 
@@ -29,7 +30,9 @@ def main(argv=None):
     ap.add_argument("--grid-slot", default="mid")
     ap.add_argument("--ego", nargs="+", default=["expert", "forward"], help="registered driver names")
     ap.add_argument("--seed", type=int, default=0)
+    add_save_option(ap, "closed_loop")
     args = ap.parse_args(argv)
+    results = Rows("closed_loop", args.save)
     enable_compilation_cache()
     track = builtin_track(args.track)
     slot = int(args.grid_slot) if args.grid_slot.isdigit() else args.grid_slot
@@ -42,7 +45,7 @@ def main(argv=None):
         cond = {"track": args.track, "laps": args.laps, "cars": args.cars, "grid_slot": args.grid_slot,
                 "steps": result["steps"], "wall_s": round(result["wall_s"], 2),
                 "first_chunk_s": round(result["first_chunk_s"], 2), "device": jax.devices()[0].platform}
-        print(json_rows(out, **cond), flush=True)
+        results.emit(*({**r, **cond} for r in out))
         rows += out
     print(markdown_table(rows), file=sys.stderr)
 
@@ -51,4 +54,4 @@ if __name__ == "__main__":
     from jaxrace._runtime import use_huge_pages
 
     use_huge_pages()  # (starts the program again once; jaxrace._runtime)
-    main()
+    sys.exit(run_program(main))

@@ -27,8 +27,9 @@ from jaxrace.control.forward import forward_driver
 from jaxrace.data.features import FeatureConfig
 from jaxrace.drivers.learned import load_planner_checkpoint, planner_driver, planner_function
 from jaxrace.errors import JaxraceError
-from jaxrace.eval.closed_loop import ClosedLoopConfig, json_rows, markdown_table, report_rows, run_closed_loop
+from jaxrace.eval.closed_loop import ClosedLoopConfig, markdown_table, report_rows, run_closed_loop
 from jaxrace.models.planner import ConstantVelocity
+from jaxrace.results import Rows, add_save_option, run_program
 from jaxrace.track import builtin_track
 
 
@@ -57,7 +58,9 @@ def main(argv=None):
                     help="cap the learned driver's acceleration by the experts' following-distance rule")
     ap.add_argument("--no-references", action="store_true", help="skip the constant-velocity and forward rows")
     ap.add_argument("--seed", type=int, default=0)
+    add_save_option(ap, "closed_loop_learned")
     args = ap.parse_args(argv)
+    results = Rows("closed_loop_learned", args.save)
     enable_compilation_cache()
     track = builtin_track(args.track)
     slot = int(args.grid_slot) if args.grid_slot.isdigit() else args.grid_slot
@@ -96,7 +99,7 @@ def main(argv=None):
                 "wall_s": round(result["wall_s"], 2),
                 "first_chunk_s": round(result["first_chunk_s"], 2), "total_s": round(time.perf_counter() - t0, 2),
                 "device": jax.devices()[0].platform}
-        print(json_rows(out, **cond), flush=True)
+        results.emit(*({**r, **cond} for r in out))
         rows += out
     print(markdown_table(rows))
     print("\nquality bar (learned driver): clean_finish_rate >= 0.99 (finished, no contact caused) and "
@@ -112,4 +115,4 @@ if __name__ == "__main__":
     from jaxrace._runtime import use_huge_pages
 
     use_huge_pages()  # (starts the program again once; jaxrace._runtime)
-    main()
+    sys.exit(run_program(main))

@@ -22,6 +22,8 @@ import subprocess
 import sys
 import time
 
+from jaxrace.results import Rows, add_save_option, run_program
+
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -33,7 +35,9 @@ def main():
     parser.add_argument("--warm-cache", action="store_true", help="allow the persistent compilation cache")
     parser.add_argument("--cpu-devices", type=int, default=None,
                         help="JAX CPU devices for the command (default: one per core; 1: no split)")
+    add_save_option(parser, "generate")
     args = parser.parse_args()
+    results = Rows("generate", args.save)
     out = pathlib.Path(args.out)
     shutil.rmtree(out, ignore_errors=True)
     env = dict(os.environ)
@@ -51,7 +55,7 @@ def main():
     size = sum(p.stat().st_size for p in out.iterdir())
     import jax
 
-    print(json.dumps({
+    results.emit({
         "benchmark": "generate", "hours_requested": args.hours, "seconds": round(seconds, 2),
         "glibc_tunables": env.get("GLIBC_TUNABLES", ""),  # (huge pages: jaxrace._runtime)
         "bytes": size, "samples": totals["samples"], "car_hours": round(totals["car_hours"], 3),
@@ -59,7 +63,7 @@ def main():
         "shards": totals["shards"], "devices": manifest["extra"]["devices_per_process"],
         "races_per_shard": args.races_per_shard, "episode_steps": args.episode_steps,
         "cold_cache": not args.warm_cache, "device": jax.devices()[0].platform, "cpu_count": os.cpu_count(),
-        "machine": platform.machine()}))
+        "machine": platform.machine()})
     if not args.keep:
         shutil.rmtree(out, ignore_errors=True)
 
@@ -68,4 +72,4 @@ if __name__ == "__main__":
     from jaxrace._runtime import use_huge_pages
 
     use_huge_pages()  # (starts the program again once; jaxrace._runtime)
-    main()
+    sys.exit(run_program(main))

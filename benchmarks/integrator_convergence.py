@@ -27,15 +27,16 @@ Usage: python benchmarks/integrator_convergence.py [--batch 45056] [--quick]
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
+import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrace.results import Rows, add_save_option, run_program
 from jaxrace.vehicle import dynamics as D
 from jaxrace.vehicle import params as P
 from jaxrace.vehicle import reference as R
@@ -205,7 +206,9 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", type=int, default=45056)
     ap.add_argument("--quick", action="store_true", help="fewer candidates, no timing")
+    add_save_option(ap, "integrator_convergence")
     args = ap.parse_args()
+    results = Rows("integrator_convergence", args.save)  # (saved together at the end)
 
     params = P.av21()
     steps = int(round(DURATION_S / DT))
@@ -213,13 +216,13 @@ def main():
     truth = run_reference(params, controls, road, REF_SUBSTEPS, "rk4")
     half = run_reference(params, controls, road, REF_SUBSTEPS // 2, "rk4")
     ref_pos, ref_spd, _ = errors(half, truth)
-    print(json.dumps({
+    results.print({
         "reference": f"numpy float64 rk4 x{REF_SUBSTEPS}",
         "self_check_vs_half_substeps_pos_err_m": float(ref_pos[:NUM_WITHIN_LIMIT].max()),
         "self_check_beyond_limit_pos_err_m": float(ref_pos[NUM_WITHIN_LIMIT:].max()),
         "manoeuvres": names,
         "within_limit": names[:NUM_WITHIN_LIMIT],
-    }), flush=True)
+    })
     device = jax.devices()[0].device_kind
     cands = CANDIDATES[:4] if args.quick else CANDIDATES
     records = []
@@ -264,12 +267,12 @@ def main():
             )
     for rec in records:
         rec["device"] = device
-        print(json.dumps(rec), flush=True)
-    print(json.dumps({"chosen": {"scheme": D.DEFAULT_SCHEME, "substeps": D.DEFAULT_SUBSTEPS}}))
+    results.print(*records)
+    results.emit({"chosen": {"scheme": D.DEFAULT_SCHEME, "substeps": D.DEFAULT_SUBSTEPS}})
 
 
 if __name__ == "__main__":
     from jaxrace._runtime import use_huge_pages
 
     use_huge_pages()  # (starts the program again once; jaxrace._runtime)
-    main()
+    sys.exit(run_program(main))

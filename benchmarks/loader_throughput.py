@@ -21,8 +21,8 @@ Usage:
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
+import sys
 import tempfile
 import time
 
@@ -31,6 +31,7 @@ import jax
 from jaxrace.data import Dataset, split
 from jaxrace.data.features import PAST_INTERVALS_S, FeatureConfig
 from jaxrace.data.loader import Loader
+from jaxrace.results import Rows, add_save_option, run_program
 
 TARGET_SAMPLES_PER_S = 50_000
 
@@ -80,7 +81,9 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per configuration (median reported)")
     ap.add_argument("--dropout", type=float, default=0.1, help="motion dropout probability")
     ap.add_argument("--kinds", default="tpp,both", help="comma-separated loader kinds")
+    add_save_option(ap, "loader_throughput")
     args = ap.parse_args(argv)
+    out = Rows("loader_throughput", args.save)
     ds = _dataset(args.data)
     train, _ = split(ds)
     results = []
@@ -89,15 +92,15 @@ def main(argv=None):
             config = FeatureConfig(past_interval_s=interval, motion_dropout=args.dropout)
             r = run(ds, train, config, kind, args.batch, args.batches, args.repeats)
             results.append(r)
-            print(json.dumps(r), flush=True)
+            out.emit(r)
     low = min(r["samples_per_s"] for r in results if r["kind"] == "tpp") if any(
         r["kind"] == "tpp" for r in results) else min(r["samples_per_s"] for r in results)
-    print(json.dumps({"bench": "loader_summary", "min_tpp_samples_per_s": low,
-                      "target_samples_per_s": TARGET_SAMPLES_PER_S, "ok": low >= TARGET_SAMPLES_PER_S}))
+    out.emit({"bench": "loader_summary", "min_tpp_samples_per_s": low,
+              "target_samples_per_s": TARGET_SAMPLES_PER_S, "ok": low >= TARGET_SAMPLES_PER_S})
 
 
 if __name__ == "__main__":
     from jaxrace._runtime import use_huge_pages
 
     use_huge_pages()  # (starts the program again once; jaxrace._runtime)
-    main()
+    sys.exit(run_program(main))

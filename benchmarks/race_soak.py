@@ -14,12 +14,14 @@ every batch, and the time spent touching a wall).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
+import sys
 import time
 
 import numpy as np
+
+from jaxrace.results import Rows, add_save_option, run_program
 
 
 def main():
@@ -31,7 +33,9 @@ def main():
     parser.add_argument("--track", default="lvms")
     parser.add_argument("--driver", default="expert")
     parser.add_argument("--seed", type=int, default=0)
+    add_save_option(parser, "race_soak")
     args = parser.parse_args()
+    results = Rows("race_soak", args.save)
 
     import jax
 
@@ -65,7 +69,7 @@ def main():
     car_hours = total("car_hours")
     laps = total("laps_completed")
     contacts = total("contacts")
-    print(json.dumps({
+    results.emit({
         "benchmark": "race_soak", "track": args.track, "driver": args.driver, "races": done, "cars": args.cars,
         "laps": args.laps, "batches": len(summaries), "car_hours": round(car_hours, 3),
         "laps_completed": laps,
@@ -84,11 +88,11 @@ def main():
         "non_finite": total("non_finite"),
         "wall_s": round(wall, 1), "device": jax.devices()[0].platform, "cpu_count": os.cpu_count(),
         "machine": platform.machine(),
-    }))
+    })
 
 
 if __name__ == "__main__":
     from jaxrace._runtime import use_huge_pages
 
     use_huge_pages()  # (starts the program again once; jaxrace._runtime)
-    main()
+    sys.exit(run_program(main))

@@ -46,9 +46,9 @@ Usage:
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
+import sys
 import time
 
 import jax
@@ -61,6 +61,7 @@ from jaxrace.race.devices import block_races, in_blocks, over_devices, put_races
 from jaxrace.race.rollout import params_axes
 from jaxrace.race.state import RaceConfig
 from jaxrace.race.step import race_step
+from jaxrace.results import Rows, add_save_option, run_program
 from jaxrace.track import builtin_track
 from jaxrace.vehicle.dynamics import Controls
 
@@ -219,6 +220,7 @@ def main():
                     help="also time the same split without blocks, alternating with the main runs")
     ap.add_argument("--one-device", action="store_true",
                     help="also time the same races on one device, alternating with the split runs")
+    add_save_option(ap, "sim_throughput")
     args = ap.parse_args()
     if (args.races is None) != (args.cars is None):
         ap.error("--races and --cars go together")
@@ -240,6 +242,7 @@ def main():
         configs = list(QUICK)
     else:
         configs = [(b, c) for c in FULL_CARS for b in FULL_RACES]
+    results = Rows("sim_throughput", args.save)
     track = builtin_track(args.track)
     for num_races, num_cars in configs:
         numpy_steps = args.numpy_steps
@@ -251,7 +254,7 @@ def main():
                           unblocked=args.unblocked)
         except ValueError as e:
             ap.error(str(e))
-        print(json.dumps(rec), flush=True)
+        results.emit(rec)
 
 
 if __name__ == "__main__":
@@ -259,4 +262,4 @@ if __name__ == "__main__":
 
     use_huge_pages()  # (starts the program again once; jaxrace._runtime)
     use_cpu_cores()  # one device per core (jaxrace._runtime)
-    main()
+    sys.exit(run_program(main))

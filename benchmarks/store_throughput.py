@@ -26,10 +26,10 @@ Usage: python benchmarks/store_throughput.py [--races 512] [--steps 1000] [--car
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import pathlib
 import shutil
+import sys
 import tempfile
 import threading
 import time
@@ -39,6 +39,7 @@ import zstandard
 
 from jaxrace.data import format as F
 from jaxrace.data import store as S
+from jaxrace.results import Rows, add_save_option, run_program
 
 DT = 0.01
 SAMPLES_60H = 60 * F.SAMPLES_PER_CAR_HOUR
@@ -153,8 +154,8 @@ def raw_bytes(records) -> int:
     return sum(a.size * F.CAR_FIELDS[n].np_dtype.itemsize for n, a in records.items())
 
 
-def bench_levels(records, num_races=32, rounds=3):
-    """zstd levels 1-3 on the same CarSteps payloads (best of `rounds`, round robin)."""
+def bench_levels(records, num_races=32, rounds=3) -> list[dict]:
+    """zstd levels 1-3 on the same CarSteps payloads (best of `rounds`, round robin): one row per level."""
     payloads = []
     for k in range(min(num_races, records["x"].shape[0])):
         race = {n: np.asarray(a[k], F.CAR_FIELDS[n].np_dtype) for n, a in records.items()}
@@ -167,15 +168,13 @@ def bench_levels(records, num_races=32, rounds=3):
             t = time.perf_counter()
             size[lvl] = sum(len(zstandard.compress(p, lvl)) for p in payloads)
             best[lvl] = min(best[lvl], time.perf_counter() - t)
-    for lvl in best:
-        print(json.dumps({"bench": "zstd_level", "level": lvl, "ratio": round(total / size[lvl], 4),
-                          "bytes_per_sample": round(size[lvl] / (total / F.RAW_BYTES_PER_SAMPLE), 2),
-                          "MBps": round(total / best[lvl] / 1e6, 1),
-                          "used_by_writer": lvl == S.ZSTD_LEVEL}), flush=True)
+    return [{"bench": "zstd_level", "level": lvl, "ratio": round(total / size[lvl], 4),
+             "bytes_per_sample": round(size[lvl] / (total / F.RAW_BYTES_PER_SAMPLE), 2),
+             "MBps": round(total / best[lvl] / 1e6, 1), "used_by_writer": lvl == S.ZSTD_LEVEL} for lvl in best]
 
 
-def bench_thread_with_jax(records, shared, meta, folder, seconds=3.0):
-    """Writer in a background thread while the main thread runs jitted JAX work."""
+def bench_thread_with_jax(records, shared, meta, folder, seconds=3.0) -> dict:
+    """Writer in a background thread while the main thread runs jitted JAX work: one row."""
     import jax
     import jax.numpy as jnp
 
@@ -211,12 +210,12 @@ def bench_thread_with_jax(records, shared, meta, folder, seconds=3.0):
     th.start()
     with_writer = jax_rate(lambda n, dt: not th.is_alive())
     th.join()
-    print(json.dumps({"bench": "write_in_thread", "samples": int(records["x"].size),
-                      "write_s_alone": round(write_alone, 3), "write_s_with_jax": round(done["s"], 3),
-                      "write_thread_cpu_s_with_jax": round(done["cpu_s"], 3),
-                      "jax_iters_per_s_alone": round(alone, 1),
-                      "jax_iters_per_s_with_writer": round(with_writer, 1),
-                      "device": str(jax.devices()[0]), "cpu_count": os.cpu_count()}), flush=True)
+    return {"bench": "write_in_thread", "samples": int(records["x"].size),
+            "write_s_alone": round(write_alone, 3), "write_s_with_jax": round(done["s"], 3),
+            "write_thread_cpu_s_with_jax": round(done["cpu_s"], 3),
+            "jax_iters_per_s_alone": round(alone, 1),
+            "jax_iters_per_s_with_writer": round(with_writer, 1),
+            "device": str(jax.devices()[0]), "cpu_count": os.cpu_count()}
 
 
 def main():
@@ -228,7 +227,9 @@ def main():
     parser.add_argument("--quick", action="store_true", help="64 races")
     parser.add_argument("--no-jax", action="store_true", help="skip the background-thread run")
     parser.add_argument("--dir", default=None, help="folder to write (default: a temporary one)")
+    add_save_option(parser, "store_throughput")
     args = parser.parse_args()
+    results = Rows("store_throughput", args.save)  # (the rows of one run, saved together at the end)
     num_races = 64 if args.quick else args.races
 
     t = time.perf_counter()
@@ -244,7 +245,7 @@ def main():
         write_s = time.perf_counter() - t
         S.write_manifest(folder, {"bench": "store_throughput", "races": num_races}, [info])
         per_sample = info.bytes / info.samples
-        print(json.dumps({
+        results.print({
             "bench": "store_write", "races": num_races, "steps": args.steps, "cars": args.cars,
             "samples": info.samples, "raw_bytes_per_sample": round(raw / info.samples, 2),
             "bytes_per_sample": round(per_sample, 2), "file_bytes": info.bytes,
@@ -255,7 +256,7 @@ def main():
             "projected_60h_GB": round(per_sample * SAMPLES_60H / 1e9, 3),
             "projected_60h_write_s": round(SAMPLES_60H / (info.samples / write_s), 1),
             "synth_s": round(gen_s, 1), "cpu_count": os.cpu_count(),
-        }), flush=True)
+        })
         del info
 
         t = time.perf_counter()
@@ -272,17 +273,19 @@ def main():
         ds.race(num_races // 2 + 1)
         race_cached = time.perf_counter() - t
         del ds
-        print(json.dumps({
+        results.print({
             "bench": "store_read", "samples": n, "car_slot_steps": slots, "read_s": round(read_s, 3),
             "read_raw_MBps": round(raw / read_s / 1e6, 1), "read_file_MBps": round(file_bytes / read_s / 1e6, 1),
             "read_samples_per_s": round(n / read_s), "race_first_s": round(race_first, 3),
             "race_cached_s": round(race_cached, 5),
-        }), flush=True)
+        })
 
-        bench_levels(records)
+        results.print(*bench_levels(records))
         if not args.no_jax:
             sub = min(num_races, 128)
-            bench_thread_with_jax({k: v[:sub] for k, v in records.items()}, shared, meta[:sub], folder)
+            results.print(bench_thread_with_jax({k: v[:sub] for k, v in records.items()}, shared, meta[:sub],
+                                                folder))
+        results.save()
     finally:
         if args.dir is None:
             shutil.rmtree(folder, ignore_errors=True)
@@ -292,4 +295,4 @@ if __name__ == "__main__":
     from jaxrace._runtime import use_huge_pages
 
     use_huge_pages()  # (starts the program again once; jaxrace._runtime)
-    main()
+    sys.exit(run_program(main))

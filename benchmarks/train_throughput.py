@@ -45,7 +45,6 @@ Usage:
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import resource
 import statistics
@@ -65,6 +64,7 @@ from jaxrace.learn.tpp import cpu_recipe, full_recipe, make_loss_fn
 from jaxrace.learn.trainer import OptimConfig, make_optimizer
 from jaxrace.models.naf import ConditionalNAF, NAFConfig
 from jaxrace.models.tpp import TPP, TPPPlanner
+from jaxrace.results import Rows, add_save_option, run_program
 
 MODELS = ("tpp", "naf", "flowjax_bnaf", "flowjax_maf", "plan")
 FLOWJAX_MODELS = ("flowjax_bnaf", "flowjax_maf")
@@ -288,6 +288,7 @@ def main(argv=None) -> int:
     p.add_argument("--tpp-preset", choices=("full", "cpu"), default="full",
                    help="TPP and NAF sizes: the paper's (full) or the CPU recipe's")
     p.add_argument("--plan-batch", type=int, default=64, help="scenes per batched planning call (default 64)")
+    add_save_option(p, "train_throughput")
     args = p.parse_args(argv)
     for name in ("batch", "steps", "repeats", "plan_batch"):
         if getattr(args, name) < 1:
@@ -299,6 +300,7 @@ def main(argv=None) -> int:
         except ImportError:
             print('error: flowjax is not installed (pip install -e ".[bench]")', file=sys.stderr)
             return 2
+    results = Rows("train_throughput", args.save)
     features = FeatureConfig()
     model = None
     naf_params = None
@@ -319,10 +321,9 @@ def main(argv=None) -> int:
             if model is None:
                 cfg = {"full": full_recipe, "cpu": cpu_recipe}[args.tpp_preset]()
                 model = TPP(features, cfg.model, rngs=nnx.Rngs(0))
-            for rec in bench_plan(model, args.plan_batch, args.repeats):
-                print(json.dumps(rec), flush=True)
+            results.emit(*bench_plan(model, args.plan_batch, args.repeats))
             continue
-        print(json.dumps(rec), flush=True)
+        results.emit(rec)
     return 0
 
 
@@ -330,4 +331,4 @@ if __name__ == "__main__":
     from jaxrace._runtime import use_huge_pages
 
     use_huge_pages()  # (starts the program again once; jaxrace._runtime)
-    sys.exit(main())
+    sys.exit(run_program(main))
