@@ -15,6 +15,19 @@ import os
 import sys
 
 from jaxrace.errors import JaxraceError
+from jaxrace.results import add_save_option, check_writable, save
+
+
+def _add_save(parser, name: str) -> None:
+    """``--save``: the command's rows also go to ``benchmarks/results/<name>.jsonl`` (:mod:`jaxrace.results`)."""
+    add_save_option(parser, name)
+    parser.set_defaults(results_name=name)
+
+
+def _save(args, rows) -> None:
+    """Appends the command's rows to its results file when ``--save`` was given (checked in :func:`main`)."""
+    if getattr(args, "save", False):
+        save(args.results_name, rows, argv=args.command_line)
 
 
 def _cmd_tracks_list(args) -> int:
@@ -120,6 +133,7 @@ def _cmd_race(args) -> int:
         print(_race_table(out))
         if args.png:
             print(f"wrote {args.png}")
+    _save(args, [out])
     return 0
 
 
@@ -158,6 +172,7 @@ def _add_race(sub):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--png", help="also save a picture of one race here")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    _add_save(p, "race")
     p.set_defaults(func=_cmd_race)
 
 
@@ -300,6 +315,7 @@ def _cmd_evaluate_rcp(args) -> int:
     log = (lambda *a, **k: print(*a, file=sys.stderr, **k)) if not args.quiet else (lambda *a, **k: None)
     rows = rcp_table(args.track, work, config, checkpoints=checkpoints, progress=not args.quiet, log=log)
     print(json.dumps(rows, indent=1) if args.json else to_markdown(rows))
+    _save(args, rows)
     log(f"saved {os.path.join(work, 'rcp_table.json')} and .md")
     return 0
 
@@ -320,6 +336,7 @@ def _add_evaluate(sub) -> None:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--json", action="store_true", help="print the rows as JSON instead of markdown")
     r.add_argument("--quiet", action="store_true", help="no progress output")
+    _add_save(r, "rcp_table")
     r.set_defaults(func=_cmd_evaluate_rcp)
 
     t = esub.add_parser("tables", help="the original study's Tables I-III from a dataset and trained models "
@@ -338,6 +355,7 @@ def _add_evaluate(sub) -> None:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--json", action="store_true", help="print the result as JSON instead of markdown")
     t.add_argument("--quiet", action="store_true", help="no progress output")
+    _add_save(t, "tables")
     t.set_defaults(func=_cmd_evaluate_tables)
     c = esub.add_parser("closed-loop", help="an ego driver racing ten expert opponents: positions, overtakes, "
                                             "contacts, off-track time, courtesy")
@@ -352,6 +370,7 @@ def _add_evaluate(sub) -> None:
     c.add_argument("--grid-slot", default="mid", help="mid (default), random, front, back or a number")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--json", action="store_true", help="print JSON lines instead of markdown")
+    _add_save(c, "closed_loop")
     c.set_defaults(func=_cmd_evaluate_closed_loop)
 
 
@@ -365,8 +384,17 @@ def _cmd_evaluate_tables(args) -> int:
     log = (lambda *a, **k: None) if args.quiet else (lambda *a, **k: print(*a, file=sys.stderr, **k))
     result = make_tables(args.work, cfg, data_dir=args.data, progress=not args.quiet, log=log)
     print(json.dumps(result, indent=1, default=str) if args.json else to_markdown(result))
+    _save(args, _tables_rows(result))
     log(f"saved {os.path.join(args.work, 'tables.json')} and tables.md ({result['seconds']:.0f} s)")
     return 0
+
+
+def _tables_rows(result: dict) -> list[dict]:
+    """One results row per table row: its table, the preset, the dataset's identity and the run's seconds."""
+    ident = {"preset": result["config"]["preset"], "hours": result["config"]["hours"],
+             "dataset_sha256": result["dataset"]["manifest_sha256"], "dataset_races": result["dataset"]["races"],
+             "seconds": result["seconds"]}
+    return [{"table": name, **row, **ident} for name in ("table1", "table2", "table3") for row in result.get(name, ())]
 
 
 def _option_value(text: str):
@@ -397,8 +425,9 @@ def _cmd_evaluate_closed_loop(args) -> int:
     ego = make_driver(args.ego, track, **options)
     result = run_closed_loop(track, ego, num_races=args.races, config=config, seed=args.seed, latency=True)
     rows = report_rows(result, ego_label=args.ego)
-    print(json_rows(rows, track=track.name, races=args.races, laps=args.laps, cars=args.cars)
-          if args.json else markdown_table(rows))
+    context = {"track": track.name, "races": args.races, "laps": args.laps, "cars": args.cars}
+    print(json_rows(rows, **context) if args.json else markdown_table(rows))
+    _save(args, [{**r, **context} for r in rows])
     return 0
 
 
@@ -429,9 +458,12 @@ def main(argv=None) -> int:
         use_huge_pages()  # (starts the program again once where it helps)
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.command_line = ["jaxrace", *(sys.argv[1:] if argv is None else argv)]
     from jaxrace._cache import enable_compilation_cache
 
     try:
+        if getattr(args, "save", False):  # (a broken results folder fails now, not after the work)
+            check_writable(args.results_name)
         enable_compilation_cache()
         return int(args.func(args) or 0)
     except JaxraceError as exc:
