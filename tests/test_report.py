@@ -1,0 +1,215 @@
+"""benchmarks/report.py: the committed results page and README block are what the results files make,
+the tables on a small synthetic results folder, and the README's test command is the one CI runs."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import pathlib
+import re
+import shlex
+import sys
+
+import pytest
+
+from jaxrace.errors import JaxraceError
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def report():
+    spec = importlib.util.spec_from_file_location("jaxrace_report", ROOT / "benchmarks" / "report.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # (its dataclasses look their module up while it loads)
+    spec.loader.exec_module(module)
+    yield module
+    sys.modules.pop(spec.name, None)
+
+
+# ---------------------------------------------------------------------------
+# The committed files cannot drift from the results files.
+
+
+def test_the_committed_results_page_and_readme_block_are_what_the_report_makes(report):
+    files = report.outputs(ROOT / "benchmarks" / "results", ROOT / "docs" / "results.md", ROOT / "README.md")
+    for path, text in files.items():
+        assert path.read_text() == text, f"{path.relative_to(ROOT)} differs: run python benchmarks/report.py"
+
+
+def test_check_names_the_file_that_differs(report, tmp_path, capsys):
+    results, docs, readme = _synthetic(tmp_path)
+    args = ["--results", str(results), "--docs", str(docs), "--readme", str(readme)]
+    assert report.main(args) == 0
+    assert report.main(args + ["--check"]) == 0
+    docs.write_text(docs.read_text().replace("6.00", "6.50"))
+    capsys.readouterr()
+    assert report.main(args + ["--check"]) == 1
+    err = capsys.readouterr().err
+    assert str(docs) in err and str(readme) not in err
+    assert report.main(args) == 0 and report.main(args + ["--check"]) == 0
+
+
+# ---------------------------------------------------------------------------
+# The tables, on a synthetic results folder.
+
+CPU_A = {"device_kind": "cpu", "cpu": "Test CPU A", "cores": 2, "backend": "cpu", "jax": "0.10.2",
+         "device_count": 2, "date": "2031-04-05T06:07:08+00:00", "commit": "0123456789abcdef0123456789abcdef01234567",
+         "dirty": False, "version": "0.1.0", "python": "3.11.7"}
+CPU_B = {**CPU_A, "cpu": "Test CPU B", "cores": 8}
+SIM_COMMAND = "python benchmarks/sim_throughput.py --races 4096 --cars 11 --save"
+
+
+def _row(bench, cond, command, **fields):
+    return {"bench": bench, **fields, "conditions": {**cond, "command": command}}
+
+
+def _write(folder: pathlib.Path, name: str, rows):
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / f"{name}.jsonl", "a") as f:
+        for row in rows:
+            f.write(json.dumps(row) + "\n")
+
+
+def _synthetic(tmp_path):
+    results = tmp_path / "results"
+    sim = dict(steps=200, devices=2, block=256, ratio=30.0, compile_s=12.0)
+    _write(results, "sim_throughput", [
+        _row("sim_throughput", CPU_A, SIM_COMMAND, races=4096, cars=11, car_steps_per_s=4.0e6, **sim),
+        _row("sim_throughput", CPU_A, "python benchmarks/sim_throughput.py --quick --save", races=64, cars=1,
+             car_steps_per_s=2.0e6, **sim),
+        _row("sim_throughput", CPU_B, SIM_COMMAND, races=4096, cars=11, car_steps_per_s=9.0e6, **sim),
+        _row("sim_throughput", CPU_A, SIM_COMMAND, races=4096, cars=11, car_steps_per_s=6.0e6, **sim),
+    ])
+    _write(results, "generate", [_row("generate", CPU_A, "python benchmarks/generate.py --hours 60 --save",
+                                      hours_requested=60.0, seconds=75.0, bytes=1.2e9, devices=2,
+                                      races_per_shard=512, episode_steps=1000, cold_cache=True)])
+    _write(results, "new_bench", [
+        _row("new_bench", CPU_A, "python benchmarks/new_bench.py", mode="a", x=1.5, ok=True),
+        _row("new_bench", CPU_A, "python benchmarks/new_bench.py", mode="b", x=3, ok=True),
+        _row("new_bench", CPU_A, "python benchmarks/new_bench.py", mode="a", x=2.5, ok=True, nested={"y": 1}),
+    ])
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# demo\n\nintro\n\n{report_markers()}\n\nafter\n")
+    return results, tmp_path / "docs" / "results.md", readme
+
+
+def report_markers():
+    return "<!-- results:begin -->\nstale text\n<!-- results:end -->"
+
+
+def _section(markdown: str, name: str) -> str:
+    start = markdown.index(f"\n## {name}\n")
+    end = markdown.find("\n## ", start + 1)
+    return markdown[start:end if end > 0 else None]
+
+
+def _table_rows(section: str) -> list[list[str]]:
+    return [[c.strip() for c in line.strip("|").split("|")] for line in section.splitlines()
+            if line.startswith("| ") and not line.startswith("|---")]
+
+
+def test_latest_result_per_configuration_and_the_spread_of_repeats_on_one_machine(report, tmp_path):
+    results, docs, readme = _synthetic(tmp_path)
+    files = report.outputs(results, docs, readme)
+    sim = _section(files[docs], "sim_throughput")
+    on_a, on_b = sim.split("On 2 x cpu")[1:3]  # one table per machine, each with its conditions
+    assert "CPU Test CPU A, 2 cores" in on_a and "JAX 0.10.2" in on_a and "CPU Test CPU B, 8 cores" in on_b
+    header, *body = _table_rows(on_a)
+    assert header[:2] == ["races", "cars"] and header[-1] == "M car-steps/s: spread (min-max, n)"
+    by_config = {(r[0], r[1]): r for r in body}
+    assert set(by_config) == {("4096", "11"), ("64", "1")}
+    big = by_config[("4096", "11")]
+    assert big[header.index("M car-steps/s")] == "6.00"  # the latest, not the best or the first
+    assert big[-1] == "4.00-6.00 (n = 2)"  # the other machine's 9.00 is not a repeat of this one
+    assert by_config[("64", "1")][-1] == ""
+    (only_b,) = _table_rows(on_b)[1:]
+    assert only_b[header.index("M car-steps/s")] == "9.00" and "spread" not in on_b
+    assert f"`{SIM_COMMAND}`" in on_a and "--quick --save`" in on_a
+
+
+def test_a_results_file_without_a_spec_gets_a_generic_table(report, tmp_path):
+    results, docs, readme = _synthetic(tmp_path)
+    section = _section(report.outputs(results, docs, readme)[docs], "new_bench")
+    header, *body = _table_rows(section)
+    assert header == ["mode", "ok", "x"]
+    assert body == [["a", "yes", "2.5"], ["b", "yes", "3"]]
+
+
+def test_targets_say_how_far_the_latest_figure_is_from_the_bar(report, tmp_path):
+    results, docs, readme = _synthetic(tmp_path)
+    targets = _section(report.outputs(results, docs, readme)[docs], "Targets")
+    rows = {r[0]: r for r in _table_rows(targets)[1:]}
+    sim = rows["simulator at 4096 races x 11 cars"]
+    # the 8-core machine's 9.0 M is the better figure, but each configuration is checked on each machine
+    # and the worst latest one is shown: 6.0 M on the 2-core machine
+    assert sim[2:5] == ["6.00 M car-steps/s (30.0 x NumPy)", "+1.00 M car-steps/s (1.20 x)",
+                        "met (2 of 2 configurations)"]
+    gen = rows["60 car-hours generated, cold start"]
+    assert gen[2:5] == ["75.0 s", "+15.0 s (1.25 x)", "not met"]
+    assert rows["60 car-hours dataset size"][4] == "met"
+    assert rows["TPP training, paper-size model, batch 512"][2] == "no result yet"
+
+
+def test_the_markdown_carries_no_dates_commits_or_hosts(report, tmp_path):
+    results, docs, readme = _synthetic(tmp_path)
+    for text in report.outputs(results, docs, readme).values():
+        assert "2031" not in text and "0123456789abcdef" not in text
+        assert not re.search(r"\b\d{1,2}:\d{2}\b", text)
+
+
+def test_the_readme_block_is_rewritten_between_the_markers_only(report, tmp_path):
+    results, docs, readme = _synthetic(tmp_path)
+    text = report.outputs(results, docs, readme)[readme]
+    head, block = text.split("<!-- results:begin -->\n")
+    block, tail = block.split("\n<!-- results:end -->")
+    assert head == "# demo\n\nintro\n\n" and tail == "\n\nafter\n"
+    assert "stale text" not in block
+    sim = next(line for line in block.splitlines() if "sim_throughput" in line)
+    assert "6.00 M car-steps/s, 30.0 x the NumPy reference" in sim and f"`{SIM_COMMAND}`" in sim
+    assert "(docs/results.md#sim_throughput)" in sim
+    gen = next(line for line in block.splitlines() if "#generate" in line)
+    assert "75.0 s, 1.20 GB" in gen
+
+
+@pytest.mark.parametrize("readme_text", ["# no markers\n", "<!-- results:end -->\n<!-- results:begin -->\n",
+                                         "<!-- results:begin -->\n<!-- results:begin -->\n<!-- results:end -->\n"])
+def test_a_readme_without_its_markers_is_a_clear_error(report, tmp_path, capsys, readme_text):
+    results, docs, readme = _synthetic(tmp_path)
+    readme.write_text(readme_text)
+    with pytest.raises(JaxraceError, match="must hold the marker lines <!-- results:begin --> and <!-- results:end"):
+        report.outputs(results, docs, readme)
+    assert report.main(["--results", str(results), "--docs", str(docs), "--readme", str(readme)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("report: error: ") and str(readme) in err
+    assert not docs.exists() and readme.read_text() == readme_text  # nothing half-written
+
+
+def test_every_spec_has_a_section_even_without_results(report, tmp_path):
+    results, docs, readme = _synthetic(tmp_path)
+    page = report.outputs(results, docs, readme)[docs]
+    for name, spec in report.SPECS.items():
+        assert f"\n## {name}\n" in page
+    assert f"No results yet: `{report.SPECS['rcp_table'].command}`" in _section(page, "rcp_table")
+
+
+# ---------------------------------------------------------------------------
+# The README's test command is the one CI runs.
+
+
+def _readme_test_commands() -> list[str]:
+    text = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```(?:bash|sh|console)?\n(.*?)```", text, re.S)
+    return [line.strip() for block in blocks for line in block.splitlines() if "pytest" in line]
+
+
+def _ci_test_commands() -> list[str]:
+    lines = (ROOT / ".ci" / "run").read_text().splitlines()
+    return [line.strip() for line in lines if "pytest" in line and not line.lstrip().startswith("#")]
+
+
+def test_the_readme_test_command_is_the_one_ci_runs():
+    readme, ci = _readme_test_commands(), _ci_test_commands()
+    assert len(readme) == 1, f"the README should show one test command, found {readme}"
+    assert len(ci) == 1, f".ci/run should run one test command, found {ci}"
+    assert shlex.split(readme[0]) == shlex.split(ci[0])
