@@ -305,20 +305,21 @@ OPS: dict[str, Callable[[float, float], bool]] = {
 EXPERT_RACE = {"track": "lvms", "driver": "expert", "cars": 11, "laps": 5, "races": 256, "start": "rolling"}
 SOLO = {"track": "lvms", "cars": 1, "start": "solo"}
 RACELINE_RCP = {"reference": "raceline"}
+SOAK = {"track": "lvms", "driver": "expert", "races": 1000, "cars": 11, "laps": 5}
 
 TARGETS: tuple[Target, ...] = (
     Target("sim_throughput", "simulator at 4096 races x 11 cars", {"races": 4096, "cars": 11},
-           Col("car_steps_per_s", "M car-steps/s", ".2f", M), ">=", 5e6, "design: 5 M on the CPU", backend="cpu",
+           Col("car_steps_per_s", "M car-steps/s", ".2f", M), ">=", 5e6, "issue 3", backend="cpu",
            also=(Col("ratio", "x NumPy", ".1f"),)),
     Target("generate", "60 car-hours generated, cold start", {"hours_requested": 60.0},
            Col("seconds", "s", ".1f"), "<=", 60.0, "issue 5", backend="cpu"),
     Target("generate", "60 car-hours dataset size", {"hours_requested": 60.0},
-           Col("bytes", "GB", ".3f", 1e-9), "<=", 1.5e9, "issue 36"),
+           Col("bytes", "GB", ".3f", 1e-9), "<=", 1.5e9, "issues 5, 36"),
     Target("train_throughput", "TPP training, paper-size model, batch 512", {"model": "tpp", "preset": "full",
                                                                              "batch": 512},
-           Col("samples_per_s", "samples/s", ",.0f"), ">=", 1000.0, "design", backend="cpu"),
+           Col("samples_per_s", "samples/s", ",.0f"), ">=", 1000.0, "issue 6", backend="cpu"),
     Target("loader_throughput", "TPP feature loader, every past interval", {"kind": "tpp", "row": "loader"},
-           Col("samples_per_s", "samples/s", ",.0f"), ">=", 50_000.0, "benchmarks/loader_throughput.py"),
+           Col("samples_per_s", "samples/s", ",.0f"), ">=", 50_000.0, "issue 5", backend="cpu"),
     Target("race", "expert races: non-finite states", EXPERT_RACE, Col("non_finite", "", "d"), "==", 0,
            "issue 30"),
     Target("race", "expert races: overtakes", EXPERT_RACE,
@@ -330,9 +331,13 @@ TARGETS: tuple[Target, ...] = (
     Target("race", "expert solo laps faster than the forward controller", {**SOLO, "driver": "expert"},
            Col("mean_lap_s", "s", ".3f"), "<", Other({**SOLO, "driver": "forward"}, "mean_lap_s", "the forward controller's mean lap"),
            "issue 30"),
-    Target("race_soak", "soak: non-finite states", {}, Col("non_finite", "", "d"), "==", 0, "benchmarks/race_soak.py"),
-    Target("race_soak", "soak: beyond the track edge", {}, Col("max_edge_excess_m", "m", ".4f"), "<=", 1e-3,
-           "benchmarks/race_soak.py"),
+    Target("race_soak", "soak: non-finite states", SOAK, Col("non_finite", "", "d"), "==", 0, "issue 4"),
+    Target("race_soak", "soak: beyond the track edge", SOAK, Col("max_edge_excess_m", "m", ".4f"), "<=", 1e-3,
+           "issue 4"),
+    Target("race_soak", "soak: overtakes", SOAK,
+           Col("overtakes_per_car_per_10_laps", "per car per 10 laps", ".2f"), ">=", 1.0, "issue 4"),
+    Target("race_soak", "soak: contacts caused", SOAK,
+           Col("contacts_caused_per_car_hour", "per car-hour", ".2f"), "<", 1.0, "issue 4"),
     Target("rcp_table", "supervised residual: tracking error vs forward, race line", {**RACELINE_RCP,
                                                                                       "controller": "rcp"},
            Col("tracking_error_change_pct", "%", "+.1f"), "<=", -30.0, "issue 30"),
@@ -467,9 +472,7 @@ def describe_machine(rows: Sequence[Mapping[str, Any]]) -> str:
     """The conditions of the rows (one machine): device kind, CPU, cores, backend, JAX versions."""
     cond = rows[0].get("conditions") or {}
     jax_versions = sorted({(r.get("conditions") or {}).get("jax") or "?" for r in rows})
-    count = cond.get("device_count")
-    devices = f"{count} x {cond.get('device_kind')}" if count and count > 1 else f"{cond.get('device_kind')}"
-    return (f"{devices} (JAX backend {cond.get('backend')}, JAX {', '.join(jax_versions)}); "
+    return (f"{cond.get('device_kind')} (JAX backend {cond.get('backend')}, JAX {', '.join(jax_versions)}); "
             f"CPU {cond.get('cpu')}, {cond.get('cores')} cores")
 
 

@@ -113,7 +113,7 @@ def test_latest_result_per_configuration_and_the_spread_of_repeats_on_one_machin
     results, docs, readme = _synthetic(tmp_path)
     files = report.outputs(results, docs, readme)
     sim = _section(files[docs], "sim_throughput")
-    on_a, on_b = sim.split("On 2 x cpu")[1:3]  # one table per machine, each with its conditions
+    on_a, on_b = sim.split("On cpu (JAX backend cpu")[1:3]  # one table per machine, each with its conditions
     assert "CPU Test CPU A, 2 cores" in on_a and "JAX 0.10.2" in on_a and "CPU Test CPU B, 8 cores" in on_b
     header, *body = _table_rows(on_a)
     assert header[:2] == ["races", "cars"] and header[-1] == "M car-steps/s: spread (min-max, n)"
