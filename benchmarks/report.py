@@ -118,6 +118,9 @@ def c(key: str, label: str | None = None, fmt: str = "", scale: float = 1.0) -> 
 
 
 M = 1e-6  # (scale: millions)
+# The host's load beside a timing: taken by the program when the timing started, or when the rows were saved.
+LOAD_AT_START = Col("loadavg_1min", "load average", ".1f")
+LOAD_AT_SAVE = Col("conditions.loadavg_1min", "load average", ".1f")
 DRIVING = (Col("mean_lap_s", "mean lap (s)", ".3f"), Col("best_lap_s", "best lap (s)", ".3f"),
            Col("tracking_error_m", "tracking error (m)", ".3f"),
            Col("overtakes_per_car_per_10_laps", "overtakes per car per 10 laps", ".2f"),
@@ -149,7 +152,7 @@ SPECS: dict[str, Spec] = {
                 Col("cpu_ns_per_car_step", "CPU ns per car-step", ".0f"),
                 Col("devices_speedup_median", "x one device", ".2f"),
                 Col("blocks_speedup_median", "x unblocked", ".2f"),
-                Col("compile_s", "compile (s)", ".1f")),
+                Col("compile_s", "compile (s)", ".1f"), LOAD_AT_START),
                spread="car_steps_per_s"),)),
     "generate": Spec(
         "`jaxrace generate` end to end from a cold start in a fresh process (imports, race line, compile, "
@@ -160,7 +163,7 @@ SPECS: dict[str, Spec] = {
                (Col("seconds", "wall (s)", ".1f"), Col("bytes", "size (GB)", ".3f", 1e-9),
                 Col("car_hours", "car-hours", ".1f"), Col("samples", "samples", ",d"),
                 Col("races", "races", ",d"), Col("shards", "shards", "d"),
-                Col("car_hours_per_s", "car-hours per s", ".2f")),
+                Col("car_hours_per_s", "car-hours per s", ".2f"), LOAD_AT_SAVE),
                spread="seconds"),)),
     "train_throughput": Spec(
         "Training steps per second (samples = batch x steps / s) of the TPP, its flow alone and flowjax's "
@@ -169,7 +172,7 @@ SPECS: dict[str, Spec] = {
         (Table((c("model"), c("preset"), c("batch")),
                (Col("samples_per_s", "samples/s", ",.0f"), Col("median_samples_per_s", "median samples/s", ",.0f"),
                 Col("params", "parameters", ",d"), Col("cpu_s_per_step", "CPU s per step", ".2f"),
-                Col("latency_s", "one plan (s)", ".3f"), Col("compile_s", "compile (s)", ".1f")),
+                Col("latency_s", "one plan (s)", ".3f"), Col("compile_s", "compile (s)", ".1f"), LOAD_AT_START),
                spread="samples_per_s"),)),
     "loader_throughput": Spec(
         "Training batches from a dataset: TPP (and TPP + RCP) feature samples per second after the first batch.",
@@ -177,7 +180,7 @@ SPECS: dict[str, Spec] = {
         (Table((c("kind"), c("batch"), c("past_interval_s", "past interval (s)"), c("motion_dropout", "dropout")),
                (Col("samples_per_s", "samples/s", ",.0f"), Col("ms_per_batch", "ms per batch", ".2f"),
                 Col("samples", "samples per epoch", ",d"), Col("device_MB", "race arrays (MB)", ".1f"),
-                Col("compile_s", "first batch (s)", ".2f")),
+                Col("compile_s", "first batch (s)", ".2f"), LOAD_AT_SAVE),
                where={"row": "loader"}, spread="samples_per_s"),)),
     "store_throughput": Spec(
         "Dataset shards on synthetic racing records: size per sample, write and read rates, zstd levels side by "
@@ -188,7 +191,7 @@ SPECS: dict[str, Spec] = {
                 Col("write_samples_per_s", "write (M samples/s)", ".2f", M),
                 Col("write_file_MBps", "write (file MB/s)", ".0f"),
                 Col("projected_60h_GB", "60 h projected (GB)", ".2f"),
-                Col("projected_60h_write_s", "60 h write projected (s)", ".1f")),
+                Col("projected_60h_write_s", "60 h write projected (s)", ".1f"), LOAD_AT_SAVE),
                where={"row": "store_write"}, spread="write_samples_per_s", title="write"),
          Table((c("samples"),),
                (Col("read_samples_per_s", "read (M samples/s)", ".2f", M), Col("read_file_MBps", "read (file MB/s)", ".0f"),
@@ -213,7 +216,7 @@ SPECS: dict[str, Spec] = {
                 Col("max_pos_err_f64_m", "position error, float64 (m)", ".3g"),
                 Col("beyond_limit_pos_err_m", "beyond the limit (m)", ".3g"),
                 Col("ns_per_car_step", "ns per car-step", ".1f"),
-                Col("ns_per_car_step_shared_params", "ns, shared parameters", ".1f")),
+                Col("ns_per_car_step_shared_params", "ns, shared parameters", ".1f"), LOAD_AT_SAVE),
                where={"scheme": PRESENT}, spread="ns_per_car_step"),
          Table((), (Col("chosen.scheme", "scheme"), Col("chosen.substeps", "substeps", "d")),
                where={"chosen": PRESENT}, title="The simulator's default"))),
@@ -233,7 +236,7 @@ SPECS: dict[str, Spec] = {
                 Col("contacts_caused_per_car_hour", "contacts caused per car-hour", ".2f"),
                 Col("drafts", "drafts", ",d"), Col("defends", "defends", ",d"), Col("yields", "yields", ",d"),
                 Col("spins", "spins", "d"), Col("max_edge_excess_m", "beyond the edge (m)", ".3f"),
-                Col("non_finite", "non-finite states", "d"), Col("wall_s", "wall (s)", ".0f")),
+                Col("non_finite", "non-finite states", "d"), Col("wall_s", "wall (s)", ".0f"), LOAD_AT_SAVE),
                spread="wall_s"),)),
     "closed_loop": Spec(
         "An ego driver in the middle of the grid against expert opponents (`jaxrace evaluate closed-loop`, "
@@ -603,7 +606,9 @@ def results_markdown(results: Mapping[str, Sequence[Mapping[str, Any]]]) -> str:
              "benchmark and evaluation command takes `--save` to append its rows there (`jaxrace.results`), with "
              "the conditions they were measured under; run the command shown under a table, then the report. "
              "Throughput on a shared machine drifts between runs: compare figures from one run, or the spread of "
-             "repeated runs, not single figures across machines.", "",
+             "repeated runs, not single figures across machines. A load average column gives the host's one-minute "
+             "load when the timing started or its rows were saved; above the number of cores, other work shared "
+             "them.", "",
              "Sections: " + ", ".join(f"[{n}](#{n})" for n in names) + ".", ""]
     lines += render_targets(results)
     for name in names:

@@ -11,7 +11,9 @@ through :func:`save`. Each line is one row as the program prints it, plus
 * ``"conditions"``: what the figure depends on besides the code's arguments:
   the command line, the package version and git commit (``dirty`` when the
   work tree had changes), the JAX version and backend, the device kind and
-  count, the CPU model and the cores this process may use, and the UTC date.
+  count, the CPU model and the cores this process may use, the host's
+  one-minute load average when the rows were saved (other work on a shared
+  machine slows every timing), and the UTC date.
 
 Programs use :func:`add_save_option` for the flag and a :class:`Rows` to
 print their JSON lines and save the same rows; :func:`check_writable` runs
@@ -102,6 +104,13 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+def _load() -> float | None:
+    try:
+        return round(os.getloadavg()[0], 2)
+    except (AttributeError, OSError):  # (no load average on this platform)
+        return None
+
+
 def conditions(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """The conditions of a measurement made now in this process (see the module docstring)."""
     import jax
@@ -130,6 +139,7 @@ def conditions(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "cpu": cpu_model(),
         "cores": usable_cores(),
         "python": platform.python_version(),
+        "loadavg_1min": _load(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
 

@@ -12,7 +12,7 @@ from jaxrace.cli import main
 from jaxrace.errors import JaxraceError
 
 CONDITION_FIELDS = ("command", "version", "commit", "dirty", "jax", "backend", "device_kind", "device_count",
-                    "cpu", "cores", "python", "date")
+                    "cpu", "cores", "python", "loadavg_1min", "date")
 
 
 def test_conditions_name_what_a_figure_depends_on():
