@@ -42,7 +42,7 @@ def main(argv=None):
         result = run_closed_loop(track, make_driver(name, track), num_races=args.races, config=config,
                                  seed=args.seed, latency=True)
         out = report_rows(result, ego_label=name)
-        cond = {"track": args.track, "laps": args.laps, "cars": args.cars, "grid_slot": args.grid_slot,
+        cond = {"ego": name, "track": args.track, "laps": args.laps, "cars": args.cars, "grid_slot": args.grid_slot,
                 "steps": result["steps"], "wall_s": round(result["wall_s"], 2),
                 "first_chunk_s": round(result["first_chunk_s"], 2), "device": jax.devices()[0].platform}
         results.emit(*({**r, **cond} for r in out))

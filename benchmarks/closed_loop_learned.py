@@ -93,7 +93,7 @@ def main(argv=None):
         t0 = time.perf_counter()
         result = run_closed_loop(track, driver, num_races=args.races, config=config, seed=args.seed, latency=True)
         out = report_rows(result, ego_label=label)
-        cond = {"planner": name, "track": args.track, "laps": args.laps, "cars": args.cars,
+        cond = {"ego": label, "planner": name, "track": args.track, "laps": args.laps, "cars": args.cars,
                 "grid_slot": args.grid_slot, "plan_every_steps": args.plan_every, "speed": args.speed,
                 "keep_distance": args.keep_distance, "rcp": args.rcp, "steps": result["steps"],
                 "wall_s": round(result["wall_s"], 2),

@@ -235,20 +235,21 @@ SPECS: dict[str, Spec] = {
                 Col("overtakes_per_car_per_10_laps", "overtakes per car per 10 laps", ".2f"),
                 Col("contacts_caused_per_car_hour", "contacts caused per car-hour", ".2f"),
                 Col("drafts", "drafts", ",d"), Col("defends", "defends", ",d"), Col("yields", "yields", ",d"),
-                Col("spins", "spins", "d"), Col("max_edge_excess_m", "beyond the edge (m)", ".3f"),
+                Col("spins", "spins", "d"), Col("max_edge_excess_m", "past the edge (m; < 0: inside)", ".3f"),
                 Col("non_finite", "non-finite states", "d"), Col("wall_s", "wall (s)", ".0f"), LOAD_AT_SAVE),
                spread="wall_s"),)),
     "closed_loop": Spec(
         "An ego driver in the middle of the grid against expert opponents (`jaxrace evaluate closed-loop`, "
         "`benchmarks/closed_loop.py`). " + CLOSED_LOOP_NOTE,
         "jaxrace evaluate closed-loop --ego expert --races 16 --laps 5 --json --save",
-        (Table((c("driver"), c("track"), c("races"), c("laps"), c("cars", "cars in the row")), CLOSED_LOOP),)),
+        (Table((c("ego"), c("driver"), c("track"), c("races"), c("laps"), c("cars", "cars in the row")),
+               CLOSED_LOOP),)),
     "closed_loop_learned": Spec(
         "The learned driver (a planner with the forward controller or the residual policy) and reference planners "
         "against expert opponents. " + CLOSED_LOOP_NOTE,
         "python benchmarks/closed_loop_learned.py --races 16 --laps 3 --save",
-        (Table((c("driver"), c("planner"), c("rcp"), c("keep_distance", "keep distance"), c("races"), c("laps")),
-               CLOSED_LOOP),)),
+        (Table((c("ego"), c("driver"), c("planner"), c("rcp"), c("keep_distance", "keep distance"), c("races"),
+                c("laps")), CLOSED_LOOP),)),
     "rcp_table": Spec(
         "Table II: tracking error and lap time of the forward controller and the residual policies, "
         "on the race line and the centre line (`jaxrace evaluate rcp`).",
@@ -308,6 +309,7 @@ OPS: dict[str, Callable[[float, float], bool]] = {
 EXPERT_RACE = {"track": "lvms", "driver": "expert", "cars": 11, "laps": 5, "races": 256, "start": "rolling"}
 SOLO = {"track": "lvms", "cars": 1, "start": "solo"}
 RACELINE_RCP = {"reference": "raceline"}
+LEARNED_1000 = {"ego": "learned", "driver": "learned", "races": 1000, "laps": 5}
 SOAK = {"track": "lvms", "driver": "expert", "races": 1000, "cars": 11, "laps": 5}
 
 TARGETS: tuple[Target, ...] = (
@@ -349,17 +351,17 @@ TARGETS: tuple[Target, ...] = (
     Target("rcp_table", "fine-tuned residual tracks better than the supervised one",
            {**RACELINE_RCP, "controller": "rcp_finetuned"}, Col("tracking_error_m", "m", ".3f"), "<",
            Other({**RACELINE_RCP, "controller": "rcp"}, "tracking_error_m", "the supervised residual's error"), "issue 30"),
-    Target("closed_loop", "learned driver: races finished clean", {"driver": "learned", "races": 1000, "laps": 5},
+    Target("closed_loop", "learned driver: races finished clean", LEARNED_1000,
            Col("clean_finish_rate", "", ".1%"), ">=", 0.99, "issue 31"),
-    Target("closed_loop", "learned driver: places gained", {"driver": "learned", "races": 1000, "laps": 5},
+    Target("closed_loop", "learned driver: places gained", LEARNED_1000,
            Col("position_change", "per race", "+.2f"), ">", 0.0, "issue 31"),
     Target("closed_loop", "learned driver: courtesy at least the experts'",
-           {"driver": "learned", "races": 1000, "laps": 5}, Col("courtesy", "", ".1f"), ">=",
-           Other({"driver": "builtin_ai (opponents)", "races": 1000, "laps": 5}, "courtesy", "the opponents' score"),
+           LEARNED_1000, Col("courtesy", "", ".1f"), ">=",
+           Other({**LEARNED_1000, "driver": "builtin_ai (opponents)"}, "courtesy", "the opponents' score"),
            "issue 31"),
     Target("closed_loop", "learned driver: weaves at most the experts'",
-           {"driver": "learned", "races": 1000, "laps": 5}, Col("courtesy_weaves", "per race", ".2f"), "<=",
-           Other({"driver": "builtin_ai (opponents)", "races": 1000, "laps": 5}, "courtesy_weaves", "the opponents' weaves"),
+           LEARNED_1000, Col("courtesy_weaves", "per race", ".2f"), "<=",
+           Other({**LEARNED_1000, "driver": "builtin_ai (opponents)"}, "courtesy_weaves", "the opponents' weaves"),
            "issue 31"),
     Target("planning", "lattice planner, one scene", {"method": "lattice", "batch": 1},
            Col("latency_ms", "ms", ".1f"), "<=", 20.0, "issue 31", backend="cpu"),

@@ -456,7 +456,8 @@ def _cmd_evaluate_closed_loop(args) -> int:
     ego = make_driver(args.ego, track, **options)
     result = run_closed_loop(track, ego, num_races=args.races, config=config, seed=args.seed, latency=True)
     rows = report_rows(result, ego_label=args.ego)
-    context = {"track": track.name, "races": args.races, "laps": args.laps, "cars": args.cars}
+    # (the ego's name on every row: the pooled opponents' row says whose race it was)
+    context = {"ego": args.ego, "track": track.name, "races": args.races, "laps": args.laps, "cars": args.cars}
     print(json_rows(rows, **context) if args.json else markdown_table(rows))
     _save(args, [{**r, **context} for r in rows])
     return 0

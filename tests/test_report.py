@@ -213,3 +213,19 @@ def test_the_readme_test_command_is_the_one_ci_runs():
     assert len(readme) == 1, f"the README should show one test command, found {readme}"
     assert len(ci) == 1, f".ci/run should run one test command, found {ci}"
     assert shlex.split(readme[0]) == shlex.split(ci[0])
+
+
+def test_a_bar_set_by_another_row_is_read_from_the_same_run(report, tmp_path):
+    def rows(ego, courtesy, opponents_courtesy):
+        cmd = f"jaxrace evaluate closed-loop --ego {ego} --races 1000 --laps 5 --save"
+        common = dict(ego=ego, track="lvms", races=1000, laps=5)
+        return [_row("closed_loop", CPU_A, cmd, driver=ego, courtesy=courtesy, **common),
+                _row("closed_loop", CPU_A, cmd, driver="builtin_ai (opponents)", courtesy=opponents_courtesy,
+                     **common)]
+
+    results, docs, readme = _synthetic(tmp_path)
+    # the learned driver's own race has opponents at 50; an expert ego's race, saved later, at 80
+    _write(results, "closed_loop", rows("learned", 60.0, 50.0) + rows("expert", 85.0, 80.0))
+    targets = _section(report.outputs(results, docs, readme)[docs], "Targets")
+    line = next(r for r in _table_rows(targets) if r[0] == "learned driver: courtesy at least the experts'")
+    assert line[1:5] == [">= the opponents' score", "60.0", "+10.0", "met"]
