@@ -47,6 +47,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrace.race.tracks import race_track
+from jaxrace.results import save
 from jaxrace.vehicle import dynamics as D
 from jaxrace.vehicle import identified as I
 from jaxrace.vehicle import params as P
@@ -298,11 +300,7 @@ def top_speed_rows(veh):
 
 
 def lap_rows(veh):
-    from jaxrace.track.builtin import lvms_outline
-    from jaxrace.track.track import make_track
-
-    xy, wl, wr, bank, _ = lvms_outline()
-    track = make_track(xy, wl, wr, bank, name="lvms", source="builtin track lvms", vehicle=veh)
+    track = race_track("lvms", vehicle=veh)
     return [{"quantity": "lap_estimate", "track": "lvms", "line": "race line speed profile",
              "value_s": round(track.lap_time_estimate(), 3),
              "max_speed_mps": round(float(np.max(np.asarray(track.raceline_v))), 3),
@@ -328,8 +326,6 @@ def main(argv=None):
     for row in rows:
         print(json.dumps(row, sort_keys=True))
     if args.save:
-        from jaxrace.results import save
-
         path = save("vehicle_validation", rows)
         print(f"appended {len(rows)} rows to {path}", file=sys.stderr)
     return 0

@@ -15,6 +15,19 @@ import os
 import sys
 
 from jaxrace.errors import JaxraceError
+from jaxrace.results import add_save_option, check_writable, save
+
+
+def _add_save(parser, name: str) -> None:
+    """``--save``: the command's rows also go to ``benchmarks/results/<name>.jsonl`` (:mod:`jaxrace.results`)."""
+    add_save_option(parser, name)
+    parser.set_defaults(results_name=name)
+
+
+def _save(args, rows) -> None:
+    """Appends the command's rows to its results file when ``--save`` was given (checked in :func:`main`)."""
+    if getattr(args, "save", False):
+        save(args.results_name, rows, argv=args.command_line)
 
 
 def _track_files(paths) -> list[str]:
@@ -37,12 +50,12 @@ def _track_files(paths) -> list[str]:
 def _cmd_tracks_list(args) -> int:
     import dataclasses
 
-    from jaxrace.track.io import get_track
+    from jaxrace.race.tracks import race_track
 
     names = _track_files(args.files) if args.files else ["lvms"] + [f"procedural:{k}" for k in range(args.procedural)]
     rows = []
     for name in names:
-        track = get_track(name, crossover=args.allow_crossover)
+        track = race_track(name, crossover=args.allow_crossover)
         rows.append({"name": track.name if args.files else name, "length_m": round(float(track.length), 1),
                      "lap_time_s": round(track.lap_time_estimate(), 2),
                      "direction": "CCW" if track.direction() > 0 else "CW",
@@ -63,12 +76,12 @@ def _cmd_tracks_list(args) -> int:
 
 
 def _cmd_tracks_show(args) -> int:
-    from jaxrace.track.io import get_track
+    from jaxrace.race.tracks import race_track
     from jaxrace.viz.track_plot import save_track_png
 
     if not args.out.lower().endswith(".png"):
         raise JaxraceError(f"--out must name a .png file, got {args.out!r}")
-    track = get_track(args.track, crossover=args.allow_crossover)
+    track = race_track(args.track, crossover=args.allow_crossover)
     path = save_track_png(track, args.out)
     print(f"wrote {path} ({track.name}: {float(track.length):.0f} m, "
           f"race line lap {track.lap_time_estimate():.2f} s)")
@@ -77,9 +90,10 @@ def _cmd_tracks_show(args) -> int:
 
 
 def _cmd_tracks_export(args) -> int:
-    from jaxrace.track.io import export_track, get_track
+    from jaxrace.race.tracks import race_track
+    from jaxrace.track.io import export_track
 
-    track = get_track(args.track, crossover=args.allow_crossover)
+    track = race_track(args.track, crossover=args.allow_crossover)
     track_path, line_path = export_track(track, args.out)
     print(f"wrote {track_path}")
     if line_path is not None:
@@ -135,11 +149,11 @@ def _race_table(out: dict) -> str:
 
 def _cmd_race(args) -> int:
     from jaxrace.eval.races import run_races
-    from jaxrace.track.io import get_track
+    from jaxrace.race.tracks import race_track
 
     if args.png and not args.png.lower().endswith(".png"):
         raise JaxraceError(f"--png must name a .png file, got {args.png!r}")
-    track = get_track(args.track, crossover=args.allow_crossover)
+    track = race_track(args.track, crossover=args.allow_crossover)
     out, _ = run_races(track, driver=args.driver, num_races=args.races, num_cars=args.cars, laps=args.laps,
                        start=args.start, seed=args.seed, randomize=args.randomize, progress=not args.json)
     if args.png:
@@ -150,6 +164,7 @@ def _cmd_race(args) -> int:
         print(_race_table(out))
         if args.png:
             print(f"wrote {args.png}")
+    _save(args, [out])
     return 0
 
 
@@ -189,6 +204,7 @@ def _add_race(sub):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--png", help="also save a picture of one race here")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    _add_save(p, "race")
     p.set_defaults(func=_cmd_race)
 
 
@@ -267,9 +283,10 @@ def _add_data(sub):
 
 
 def _cmd_replay(args) -> int:
+    from jaxrace.data.features import track_from_shared
     from jaxrace.data.store import Dataset
     from jaxrace.viz.race_plot import save_race_png
-    from jaxrace.viz.replay import _track_from_shared, write_replay_gif, write_replay_mcap
+    from jaxrace.viz.replay import write_replay_gif, write_replay_mcap
 
     if not (args.out or args.png or args.gif):
         raise JaxraceError("give --out RACE.mcap, --png PATH.png and/or --gif PATH.gif")
@@ -287,7 +304,7 @@ def _cmd_replay(args) -> int:
 
         rec = SimpleNamespace(x=race["x"], y=race["y"], active=race["active"].astype(bool),
                               contact=race["contact"])
-        save_race_png(_track_from_shared(shared), rec, args.png,
+        save_race_png(track_from_shared(shared), rec, args.png,
                       title=f"{args.folder} race {args.race}: {race['x'].shape[0] / 100:.0f} s, x = contact")
         print(f"wrote {args.png}")
     if args.gif:
@@ -312,7 +329,8 @@ def _add_replay(sub):
 def _cmd_evaluate_rcp(args) -> int:
     import os
 
-    from jaxrace.eval.rcp_eval import LapConfig, TableConfig, rcp_table, to_markdown
+    from jaxrace.control.laps import LapConfig
+    from jaxrace.eval.rcp_eval import TableConfig, rcp_table, to_markdown
 
     checkpoints = None
     if args.checkpoint:
@@ -331,6 +349,7 @@ def _cmd_evaluate_rcp(args) -> int:
     log = (lambda *a, **k: print(*a, file=sys.stderr, **k)) if not args.quiet else (lambda *a, **k: None)
     rows = rcp_table(args.track, work, config, checkpoints=checkpoints, progress=not args.quiet, log=log)
     print(json.dumps(rows, indent=1) if args.json else to_markdown(rows))
+    _save(args, rows)
     log(f"saved {os.path.join(work, 'rcp_table.json')} and .md")
     return 0
 
@@ -351,6 +370,7 @@ def _add_evaluate(sub) -> None:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--json", action="store_true", help="print the rows as JSON instead of markdown")
     r.add_argument("--quiet", action="store_true", help="no progress output")
+    _add_save(r, "rcp_table")
     r.set_defaults(func=_cmd_evaluate_rcp)
 
     t = esub.add_parser("tables", help="the original study's Tables I-III from a dataset and trained models "
@@ -369,6 +389,7 @@ def _add_evaluate(sub) -> None:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--json", action="store_true", help="print the result as JSON instead of markdown")
     t.add_argument("--quiet", action="store_true", help="no progress output")
+    _add_save(t, "tables")
     t.set_defaults(func=_cmd_evaluate_tables)
     c = esub.add_parser("closed-loop", help="an ego driver racing ten expert opponents: positions, overtakes, "
                                             "contacts, off-track time, courtesy")
@@ -383,6 +404,7 @@ def _add_evaluate(sub) -> None:
     c.add_argument("--grid-slot", default="mid", help="mid (default), random, front, back or a number")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--json", action="store_true", help="print JSON lines instead of markdown")
+    _add_save(c, "closed_loop")
     c.set_defaults(func=_cmd_evaluate_closed_loop)
 
 
@@ -396,8 +418,17 @@ def _cmd_evaluate_tables(args) -> int:
     log = (lambda *a, **k: None) if args.quiet else (lambda *a, **k: print(*a, file=sys.stderr, **k))
     result = make_tables(args.work, cfg, data_dir=args.data, progress=not args.quiet, log=log)
     print(json.dumps(result, indent=1, default=str) if args.json else to_markdown(result))
+    _save(args, _tables_rows(result))
     log(f"saved {os.path.join(args.work, 'tables.json')} and tables.md ({result['seconds']:.0f} s)")
     return 0
+
+
+def _tables_rows(result: dict) -> list[dict]:
+    """One results row per table row: its table, the preset, the dataset's identity and the run's seconds."""
+    ident = {"preset": result["config"]["preset"], "hours": result["config"]["hours"],
+             "dataset_sha256": result["dataset"]["manifest_sha256"], "dataset_races": result["dataset"]["races"],
+             "seconds": result["seconds"]}
+    return [{"table": name, **row, **ident} for name in ("table1", "table2", "table3") for row in result.get(name, ())]
 
 
 def _option_value(text: str):
@@ -412,7 +443,7 @@ def _option_value(text: str):
 def _cmd_evaluate_closed_loop(args) -> int:
     from jaxrace.drivers.registry import make_driver
     from jaxrace.eval.closed_loop import ClosedLoopConfig, json_rows, markdown_table, report_rows, run_closed_loop
-    from jaxrace.track.io import get_track
+    from jaxrace.race.tracks import race_track
 
     options = {}
     for item in args.ego_option:
@@ -423,13 +454,15 @@ def _cmd_evaluate_closed_loop(args) -> int:
     if args.races < 1:
         raise JaxraceError(f"--races must be >= 1, got {args.races}")
     slot = int(args.grid_slot) if args.grid_slot.isdigit() else args.grid_slot
-    track = get_track(args.track)
+    track = race_track(args.track)
     config = ClosedLoopConfig(num_cars=args.cars, laps=args.laps, grid_slot=slot)
     ego = make_driver(args.ego, track, **options)
     result = run_closed_loop(track, ego, num_races=args.races, config=config, seed=args.seed, latency=True)
     rows = report_rows(result, ego_label=args.ego)
-    print(json_rows(rows, track=track.name, races=args.races, laps=args.laps, cars=args.cars)
-          if args.json else markdown_table(rows))
+    # (the ego's name on every row: the pooled opponents' row says whose race it was)
+    context = {"ego": args.ego, "track": track.name, "races": args.races, "laps": args.laps, "cars": args.cars}
+    print(json_rows(rows, **context) if args.json else markdown_table(rows))
+    _save(args, [{**r, **context} for r in rows])
     return 0
 
 
@@ -460,9 +493,12 @@ def main(argv=None) -> int:
         use_huge_pages()  # (starts the program again once where it helps)
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.command_line = ["jaxrace", *(sys.argv[1:] if argv is None else argv)]
     from jaxrace._cache import enable_compilation_cache
 
     try:
+        if getattr(args, "save", False):  # (a broken results folder fails now, not after the work)
+            check_writable(args.results_name)
         enable_compilation_cache()
         return int(args.func(args) or 0)
     except JaxraceError as exc:

@@ -25,7 +25,8 @@ Derived quantities used by planners (all on a flat road, no slipstream):
   pumping reflected through the selected gear plus a driveline spin loss,
   `engine_brake_force` and `drivetrain_drag_force`;
 * the g-g-v limits of `ggv_limits` and the coast-down deceleration of
-  `resistance_accel`.
+  `resistance_accel`;
+* the point-mass g-g-v envelope of the speed profile, `ggv_from_vehicle`.
 
 The longitudinal request (``Controls.accel``, see `jaxrace.vehicle.dynamics`)
 is the combustion force per unit mass when positive and the brake force when
@@ -42,9 +43,12 @@ import math
 import jax
 import jax.numpy as jnp
 import jax.random as jr
+import numpy as np
 from flax import struct
 
-GRAVITY = 9.81  # m/s^2
+from jaxrace.constants import GRAVITY
+from jaxrace.track.speed import GGVLimits
+
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0  # (rad/s) per rpm
 REV_LIMITER_BAND_RPM = 100.0  # rpm below redline over which drive fades to 0
 # Bound on the load transfer ratio mu_x * h / L used when the rear traction
@@ -385,8 +389,6 @@ def check_params(params: VehicleParams) -> VehicleParams:
     Returns:
         ``params`` unchanged, so it can wrap an expression.
     """
-    import numpy as np  # host-side only
-
     for name, low, high in _RANGES:
         value = np.asarray(getattr(params, name))
         if not np.all(np.isfinite(value)):
@@ -652,3 +654,48 @@ def resistance_accel(params: VehicleParams, v, drag_scale=1.0):
     drag, df_f, df_r = aero_forces(params, v, drag_scale)
     resist = drag + params.c_roll * (params.mass * GRAVITY + df_f + df_r)
     return (resist + drivetrain_drag_force(params, v)) / params.mass
+
+
+def ggv_from_vehicle(params=None) -> GGVLimits:
+    """Point-mass g-g-v limits of one car (AV-21 defaults when ``params`` is None).
+
+    The lateral friction is the weaker axle's load-normalised peak
+    (mu * min(d_f, d_r)), and the downforce is what the axle that saturates
+    first sees when the lateral force is shared as yaw balance requires
+    (min(ClA_f L / lr, ClA_r L / lf)): the AV-21 carries 36 % of its
+    downforce but 44 % of its weight on the front, so the front axle limits
+    high-speed cornering; rolling resistance is folded into the drag (its
+    downforce part, c_roll * 0.5 rho ClA v^2) and into the power (its weight
+    part, c_roll m g at top speed); power is at the wheels (times the driveline
+    efficiency); the driveline's spin loss is the linear drag; the engine's
+    closed-throttle drag in gear (`engine_brake_force`) enters the braking
+    pass as the power P_eb that best fits it as P_eb / v (least squares over
+    20 m/s to the top speed: in each gear the drag grows with engine speed
+    while the gear ratio falls, so v F_eb stays within about 30 % of P_eb);
+    the top speed is the rev limit in top gear; the low-speed drive limit
+    and the brake limit come from the same force laws as the dynamics
+    (`ggv_limits`, less the drivetrain drag it counts in the request).
+    """
+    p = av21() if params is None else params
+    f = lambda v: float(np.asarray(v))  # noqa: E731
+    top_gear = f(np.asarray(p.gear_ratios)[-1])
+    v_rev = f(p.redline_rpm) * 2 * math.pi / 60 * f(p.wheel_radius) / (top_gear * f(p.final_drive))
+    speeds = np.concatenate([[1.0], np.arange(20.0, v_rev, 0.5)])
+
+    @jax.jit  # one compile, not one per op
+    def curves(v):
+        return ggv_limits(p, v)[0] - drivetrain_drag_force(p, v) / p.mass, engine_brake_force(p, v)
+
+    drive, f_eb = (np.asarray(a, np.float64) for a in curves(jnp.asarray(speeds, jnp.float32)))
+    v = speeds[1:]
+    engine_brake_power = float(np.sum(f_eb[1:] / v) / np.sum(1.0 / v**2))
+    wheelbase = f(p.lf) + f(p.lr)
+    return GGVLimits(
+        mass=f(p.mass), g=GRAVITY, mu=f(p.mu) * min(f(p.d_f), f(p.d_r)),
+        drag_coeff=0.5 * f(p.rho) * (f(p.cd_a) + f(p.c_roll) * (f(p.cl_a_front) + f(p.cl_a_rear))),
+        downforce_coeff=0.5 * f(p.rho) * min(f(p.cl_a_front) * wheelbase / f(p.lr),
+                                             f(p.cl_a_rear) * wheelbase / f(p.lf)),
+        power_w=f(p.max_power_w) * f(p.driveline_eff) - f(p.c_roll) * f(p.mass) * GRAVITY * v_rev,
+        max_drive_accel=float(drive[0]),
+        max_brake_accel=f(p.max_brake_force) / f(p.mass), v_max=v_rev, p=2.0,
+        drag_linear=f(p.driveline_drag), engine_brake_power_w=engine_brake_power)

@@ -3,14 +3,14 @@
 Per driven car slot, every step (0.01 s):
 
 1. the pose history of every car is pushed
-   (:func:`jaxrace.envs.race_env.push_history`);
+   (:func:`jaxrace.data.history.push_history`);
 2. every ``plan_every_steps`` steps the car's
    :class:`~jaxrace.data.features.TPPFeatures` are built from that history,
    the planner returns its ego-frame path (H, 2) and the path becomes a new
    :class:`~jaxrace.control.forward.Reference` (below); between plans the
    last reference is kept;
 3. the forward controller tracks the reference, plus the RCP residual when a
-   policy is given (:func:`jaxrace.drivers.rcp.policy_controls`, its inputs
+   policy is given (:func:`jaxrace.policies.rcp.policy_controls`, its inputs
    taken relative to the planned reference).
 
 Path -> reference (a lane offset from the race line, on the track's points).
@@ -67,16 +67,23 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx, struct
 
+from jaxrace.config import integer, number
 from jaxrace.control.forward import ForwardConfig, Reference, make_forward_controller, raceline_reference
-from jaxrace.data.features import FeatureConfig, RaceArrays, TPPFeatures, tpp_features
+from jaxrace.data.features import FeatureConfig, TPPFeatures
 from jaxrace.data.format import SAMPLE_RATE_HZ
-from jaxrace.envs.race_env import History, init_history, push_history
+from jaxrace.data.history import History, history_features, init_history, push_history
 from jaxrace.errors import JaxraceError
+from jaxrace.models import rcp as M
+from jaxrace.models.planner import ConstantVelocity
+from jaxrace.models.registry import PLANNER_FILE, load_planner
+from jaxrace.models.tpp import PlanConfig, TPPPlanner, is_run_folder, load_run_model
+from jaxrace.policies.rcp import Policy, load_policy, policy_controls, residual_fn
 from jaxrace.race.rollout import Driver
+from jaxrace.race.tracks import require_raceline
 from jaxrace.track.frenet import interp_periodic, to_frenet
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import Controls
-from jaxrace.vehicle.params import VehicleParams, av21
+from jaxrace.vehicle.params import VehicleParams, av21, resistance_accel
 
 SPEEDS = ("plan", "profile")
 BEHIND_M = 50.0  # the reference keeps the car's own offset this far behind the plan's start, m
@@ -103,8 +110,6 @@ def following_accel_cap(params, state, car):
     acceleration at ``FOLLOW_SPEED_GAIN * (v_cap - v_i)`` plus what holds the
     speed against drag and rolling resistance. +inf with no such car.
     """
-    from jaxrace.vehicle.params import resistance_accel
-
     c = state.active.shape[0]
     track_length = params.track.length
     take = lambda x: x[car]  # noqa: E731
@@ -174,23 +179,15 @@ def load_planner_checkpoint(path: str, plan_config=None):
     Raises:
       JaxraceError: ``path`` is neither kind of folder.
     """
-    from jaxrace.models.registry import PLANNER_FILE, load_planner
-
     if not isinstance(path, (str, os.PathLike)) or not os.path.isdir(path):
         raise JaxraceError(f"planner checkpoint {path!r} is not a folder")
     if os.path.isfile(os.path.join(path, PLANNER_FILE)):
         name, model = load_planner(str(path))
         if plan_config is not None and name == "tpp":
-            from jaxrace.models.tpp import TPPPlanner
-
             return name, TPPPlanner(model, plan_config)
         return name, model
-    if os.path.isfile(os.path.join(path, "config.json")) and os.path.isdir(os.path.join(path, "model")):
-        from jaxrace.learn.tpp import load_model
-        from jaxrace.models.tpp import TPPPlanner
-
-        model, _ = load_model(str(path))
-        return "tpp", TPPPlanner(model, plan_config)
+    if is_run_folder(path):
+        return "tpp", TPPPlanner(load_run_model(str(path)), plan_config)
     raise JaxraceError(f"{path}: not a planner folder (no {PLANNER_FILE}) nor a TPP run folder "
                        f"(config.json and model/)")
 
@@ -376,7 +373,7 @@ class LearnedState:
     """Driver state of the learned driver (per race; K driven cars).
 
     Attributes:
-      history: pose history of every car (:class:`~jaxrace.envs.race_env.History`).
+      history: pose history of every car (:class:`~jaxrace.data.history.History`).
       ref: Reference with (K, N) leaves: each driven car's current planned reference.
       plan: (K, H, 2) the last planned ego-frame paths, m.
       step: () int32 steps acted.
@@ -391,13 +388,11 @@ class LearnedState:
 
 
 def _policy(rcp_policy):
-    from jaxrace.drivers.rcp import Policy, load_policy
-
     if rcp_policy is None or isinstance(rcp_policy, Policy):
         return rcp_policy
     if isinstance(rcp_policy, (str, os.PathLike)):
         return load_policy(str(rcp_policy))
-    raise JaxraceError(f"rcp_policy must be a policy folder path or a jaxrace.drivers.rcp.Policy, got "
+    raise JaxraceError(f"rcp_policy must be a policy folder path or a jaxrace.policies.rcp.Policy, got "
                        f"{type(rcp_policy).__name__}")
 
 
@@ -423,7 +418,7 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
       track: the track (with a race line).
       planner: any planner (see :func:`planner_function`).
       rcp_policy: None (forward controller alone), a policy folder path or a
-        :class:`jaxrace.drivers.rcp.Policy` (residual and/or learned Q/R).
+        :class:`jaxrace.policies.rcp.Policy` (residual and/or learned Q/R).
       plan_every_steps: steps between plans (10: 10 Hz at dt = 0.01 s).
       features: the planner's feature settings (default its own; if given it
         must equal them).
@@ -447,21 +442,14 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
     Raises:
       JaxraceError: a bad option, a track without a race line, or mismatched features.
     """
-    from jaxrace.drivers.rcp import policy_controls, residual_fn
-    from jaxrace.models import rcp as M
-
     if not isinstance(track, Track):
         raise JaxraceError(f"track must be a jaxrace Track, got {type(track).__name__}")
-    if not track.has_raceline:
-        raise JaxraceError(f"track {track.name!r} has no race line")
+    require_raceline(track)
     plan_fn, own = planner_function(planner)
     if features is not None and features != own:
         raise JaxraceError(f"features {features} differ from the planner's feature_config {own}")
     features = own
-    if isinstance(plan_every_steps, bool) or not isinstance(plan_every_steps, (int, np.integer)) \
-            or plan_every_steps < 1:
-        raise JaxraceError(f"plan_every_steps must be an integer >= 1, got {plan_every_steps!r}")
-    plan_every_steps = int(plan_every_steps)
+    plan_every_steps = integer("plan_every_steps", plan_every_steps, what="an integer >= 1")
     if speed not in SPEEDS:
         raise JaxraceError(f"speed must be one of {', '.join(SPEEDS)}, got {speed!r}")
     if not isinstance(edge_margin_m, (int, float)) or isinstance(edge_margin_m, bool) or edge_margin_m < 0:
@@ -481,21 +469,14 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
     if policy is not None and policy.model is not None:
         residual = residual_fn(*M.split_model(policy.model))
     rate = float(features.future_rate_hz)
-    num_future, rows = features.num_future, features.past_steps
-    pad = features.future_steps
+    num_future = features.num_future
     car_idx = jnp.asarray(slots, jnp.int32)
     ref0 = raceline_reference(track)
 
     def plan_batch(per, trk):
         hist, car = per
 
-        def feats(h, c):
-            # The extractor also reads the future rows; pad them with the current pose (unused).
-            pose = jnp.concatenate([h.pose, jnp.broadcast_to(h.pose[-1], (pad,) + h.pose.shape[1:])])
-            s = jnp.concatenate([h.s, jnp.broadcast_to(h.s[-1], (pad,) + h.s.shape[1:])])
-            return tpp_features(features, trk, RaceArrays(pose=pose, s=s), rows, c)
-
-        f = jax.vmap(feats)(hist, car)
+        f = jax.vmap(lambda h, c: history_features(features, trk, h, c))(hist, car)
         paths = plan_fn(f).astype(jnp.float32)
 
         def one_ref(h, c, path):
@@ -548,8 +529,7 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
 def _plan_steps(plan_every_steps, plan_hz) -> int:
     if plan_hz is None:
         return plan_every_steps
-    if isinstance(plan_hz, bool) or not isinstance(plan_hz, (int, float)) or not plan_hz > 0:
-        raise JaxraceError(f"plan_hz must be a positive number, got {plan_hz!r}")
+    number("plan_hz", plan_hz, 0, low_open=True, what="a positive number")
     steps = SAMPLE_RATE_HZ / float(plan_hz)
     if abs(steps - round(steps)) > 1e-6 or round(steps) < 1:
         raise JaxraceError(f"plan_hz must divide {SAMPLE_RATE_HZ:g} Hz (a whole number of steps), got {plan_hz!r}")
@@ -569,32 +549,16 @@ def learned_from_options(track, vehicle=None, *, planner: str | None = None, rcp
       plan_steps: Adam steps of a TPP's most-likely-path search (None: the model's).
       the rest: :func:`planner_driver`'s keywords (cars, speed, forward_config, edge_margin_m).
     """
-    from jaxrace.models.planner import ConstantVelocity
-
     if planner is None:
         raise JaxraceError("the learned driver needs planner=<planner folder, TPP run folder or 'constant_velocity'>")
-    if plan_steps is not None and (isinstance(plan_steps, bool) or not isinstance(plan_steps, int) or plan_steps < 1):
-        raise JaxraceError(f"plan_steps must be an integer >= 1, got {plan_steps!r}")
+    integer("plan_steps", plan_steps, none=True, what="an integer >= 1")
     steps = _plan_steps(plan_every_steps, plan_hz)
     if planner == "constant_velocity":
         model = ConstantVelocity(FeatureConfig() if features is None else features)
     else:
         plan_config = None
         if plan_steps is not None:
-            from jaxrace.models.tpp import PlanConfig
-
             plan_config = PlanConfig(steps=plan_steps)
         _, model = load_planner_checkpoint(planner, plan_config)
     return planner_driver(track, model, rcp_policy=rcp, plan_every_steps=steps, features=features, vehicle=vehicle,
                           **options)
-
-
-def _register():
-    from jaxrace.drivers.registry import register
-
-    register("learned", learned_from_options,
-             "a trajectory planner (planner=<folder>|'constant_velocity') tracked by the forward controller "
-             "(+ rcp=<policy folder>), plan_every_steps / plan_hz")
-
-
-_register()
