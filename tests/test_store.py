@@ -93,7 +93,7 @@ def assert_records_equal(got, want):
 
 
 def test_field_table():
-    assert F.FORMAT_VERSION == 2 and F.READABLE_VERSIONS == (1, 2)
+    assert F.FORMAT_VERSION == 3 and F.READABLE_VERSIONS == (1, 2, 3)
     fields = F.CAR_FIELDS
     for name in ("x", "y", "s"):
         assert fields[name].dtype == "<f4"
@@ -314,8 +314,42 @@ def test_dataset_access_and_summary(tmp_path):
     assert summ["metrics"]["metrics.lap_time_s"] == pytest.approx(sum(20.25 + k for k in (0, 1, 2, 0, 1)))
     assert summ["metrics"]["num_active_cars"] == sum(m["num_active_cars"] for m in meta)
     assert not any("seed" in k for k in summ["metrics"])
+    # The racing per track, summed from the stats the writer counted (the race's own records).
+    from jaxrace.data import interactions as I
+
+    assert set(summ["interactions"]) == {"lvms", "oval"}
+    lvms = summ["interactions"]["lvms"]
+    want = sum(I.race_counts({n: a[k] for n, a in recs[0].items()}, dt=0.01)["overtakes"]
+               for k in range(3))
+    assert lvms["races"] == 3 and lvms["overtakes"]["count"] == want
+    assert lvms["car_hours"] == pytest.approx(sum(i.samples for i in infos[:1]) / 360000)
+    assert summ["starts"] == {"fresh": 5}
     with pytest.raises(JaxraceError, match="out of range"):
         ds.race(5)
+
+
+def test_stats_are_recounted_and_checked_against_the_records(tmp_path, monkeypatch):
+    from jaxrace.data import interactions as I
+
+    write_dataset(tmp_path)
+    want = S.Dataset(tmp_path).summary()
+    assert S.Dataset(tmp_path).check_stats() == 5
+    # Shards of format versions 1 and 2 hold no interaction counts: the summary counts them from the records.
+    counts = I.race_counts
+    monkeypatch.setattr(I, "race_counts", lambda race, **kw: {})
+    old = tmp_path / "old"
+    write_dataset(old)
+    assert "overtakes" not in S.Dataset(old).shard(0).race_stats[0]
+    monkeypatch.setattr(I, "race_counts", counts)
+    got = S.Dataset(old).summary()
+    assert got["interactions"] == want["interactions"]
+    # Stats that are not what the records hold are found, naming the shard and the race.
+    monkeypatch.setattr(I, "race_counts", lambda race, **kw: dict(counts(race, **kw), defends=99))
+    bad = tmp_path / "bad"
+    write_dataset(bad)
+    monkeypatch.setattr(I, "race_counts", counts)
+    with pytest.raises(JaxraceError, match=r"shard-00000.mcap: race 0: .*defends 99 stored, \d+ counted"):
+        S.Dataset(bad).check_stats()
 
 
 def test_metadata_reads_seek_past_the_records(tmp_path, monkeypatch):
@@ -437,8 +471,8 @@ def test_errors_name_the_file(tmp_path):
     # Manifest of another format version.
     mpath = tmp_path / "manifest.json"
     manifest = json.loads(mpath.read_text())
-    mpath.write_text(json.dumps({**manifest, "format_version": 3}))
-    with pytest.raises(JaxraceError, match=f"{mpath}.*format version 3, .* reads versions 1 and 2"):
+    mpath.write_text(json.dumps({**manifest, "format_version": 4}))
+    with pytest.raises(JaxraceError, match=f"{mpath}.*format version 4, .* reads versions 1, 2 and 3"):
         S.Dataset(tmp_path)
     mpath.write_text("{not json")
     with pytest.raises(JaxraceError, match=str(mpath)):
@@ -446,11 +480,11 @@ def test_errors_name_the_file(tmp_path):
 
 
 def test_shard_of_another_format_version(tmp_path, monkeypatch):
-    monkeypatch.setattr(F, "FORMAT_VERSION", 3)
-    S.write_shard(tmp_path / "v3.mcap", make_records(1, 5, 2), make_meta(1), {})
+    monkeypatch.setattr(F, "FORMAT_VERSION", 4)
+    S.write_shard(tmp_path / "v4.mcap", make_records(1, 5, 2), make_meta(1), {})
     monkeypatch.undo()
-    with pytest.raises(JaxraceError, match="v3.mcap.*format version 3, .* reads versions 1 and 2"):
-        S.read_shard(tmp_path / "v3.mcap")
+    with pytest.raises(JaxraceError, match="v4.mcap.*format version 4, .* reads versions 1, 2 and 3"):
+        S.read_shard(tmp_path / "v4.mcap")
     assert S.complete_shards(tmp_path) == set()
 
 
@@ -472,6 +506,8 @@ def _fielded_records(sizes, num_steps=30, num_cars=5):
     rec["active"][:] = 1
     for k, n in enumerate(sizes):
         rec["active"][k, num_steps // 2:, n - 1] = 0  # a car that retires stays stored
+        contact = rec["contact"][k]
+        contact[contact >= n] = -1  # (a partner is a car of the race)
         for name, spec in F.CAR_FIELDS.items():
             rec[name][k, :, n:] = spec.fill
     return rec
@@ -629,7 +665,7 @@ def test_no_wall_clock_in_the_file(tmp_path):
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert header.library == f"jaxrace {jaxrace.__version__}; mcap-python {mcap.__version__}"
     assert (stats.message_start_time, stats.message_end_time) == (0, 0)
-    assert meta["jaxrace"]["format_version"] == "2" and meta["jaxrace"]["samples"] == str(
+    assert meta["jaxrace"]["format_version"] == "3" and meta["jaxrace"]["samples"] == str(
         int(make_records(1, 5, 2)["active"].sum()))
 
 

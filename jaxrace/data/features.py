@@ -61,6 +61,7 @@ from flax import struct
 from jaxrace.control.forward import RCP_LOOKAHEADS_M, ForwardConfig
 from jaxrace.data.format import SAMPLE_RATE_HZ
 from jaxrace.errors import JaxraceError
+from jaxrace.race import events
 from jaxrace.track.frenet import interp_periodic, wrap_angle
 from jaxrace.track.track import Track
 
@@ -454,19 +455,18 @@ def neighbour_count(race, radius_m: float) -> np.ndarray:
     radius_m = float(radius_m)
     if not radius_m > 0:
         raise JaxraceError(f"scene radius must be positive, got {radius_m!r} m")
+    # In the records' float32: a distance is off by about 1e-5 m, at several
+    # times the speed of float64 arithmetic.
     if isinstance(race, RaceArrays):
-        xy = np.asarray(race.pose[..., :2], np.float64)
+        xy = np.asarray(race.pose[..., :2], np.float32)
     else:
         _check_race(race, ("x", "y", "active"))
-        xy = np.stack([np.asarray(race["x"], np.float64), np.asarray(race["y"], np.float64)], -1)
+        xy = np.stack([np.asarray(race["x"], np.float32), np.asarray(race["y"], np.float32)], -1)
     active = _active(race)
-    other = ~np.eye(active.shape[1], dtype=bool)[None]
     out = np.zeros(active.shape, np.int64)
     for t0 in range(0, active.shape[0], 4096):  # (rows, C, C) pair distances, bounded memory
-        p, a = xy[t0:t0 + 4096], active[t0:t0 + 4096]
-        d2 = np.sum((p[:, :, None, :] - p[:, None, :, :]) ** 2, axis=-1)
-        near = (d2 <= radius_m * radius_m) & a[:, None, :] & a[:, :, None] & other
-        out[t0:t0 + 4096] = near.sum(axis=-1)
+        p = xy[t0:t0 + 4096]
+        out[t0:t0 + 4096] = events.within(p[..., 0], p[..., 1], active[t0:t0 + 4096], radius_m).sum(axis=-1)
     return out
 
 

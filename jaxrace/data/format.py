@@ -1,4 +1,4 @@
-"""The on-disk record format of a jaxrace dataset (format version 2; version 1 files read too).
+"""The on-disk record format of a jaxrace dataset (format version 3; versions 1 and 2 read too).
 
 A dataset shard is an MCAP file with three channels (layout in
 :mod:`jaxrace.data.store`); this module defines what travels in them:
@@ -56,8 +56,11 @@ from google.protobuf import descriptor_pb2
 
 from jaxrace.errors import JaxraceError
 
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)  # version 1: every message holds all car slots
+FORMAT_VERSION = 3
+# Version 1: every message holds all car slots. Versions 1 and 2: the race
+# stats hold no interaction counts, and a generated race that did not sit
+# first in its packed world recorded its contact partners as world slots.
+READABLE_VERSIONS = (1, 2, 3)
 SAMPLE_RATE_HZ = 100  # one record per car per 0.01 s simulation step
 SAMPLES_PER_CAR_HOUR = 3600 * SAMPLE_RATE_HZ
 
@@ -131,7 +134,7 @@ CAR_FIELDS: dict[str, FieldSpec] = {
         FieldSpec("epsi", _F2, (), "rad", "heading relative to the centre line "
                   "(float16: error <= 1.2e-4 rad below 0.5 rad)", 30),
         FieldSpec("laps", _I2, (), "", "completed laps", 31),
-        FieldSpec("contact", _I1, (), "", "index of the car slot in contact, -1 for none", 32, fill=-1),
+        FieldSpec("contact", _I1, (), "", "the race's car slot in contact, -1 for none", 32, fill=-1),
         FieldSpec("contact_speed", _F2, (), "m/s", "closing speed of the contact, 0 for none "
                   "(float16: error <= 0.008 m/s below 32 m/s)", 33),
         FieldSpec("wall", _U1, (), "", "1 while touching a wall, else 0", 34),

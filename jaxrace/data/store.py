@@ -78,6 +78,7 @@ from mcap.writer import CompressionType, Writer
 
 import jaxrace
 from jaxrace.data import format as F
+from jaxrace.data import interactions
 from jaxrace.errors import JaxraceError
 
 TOPIC_SHARED = "/jaxrace/shared"
@@ -183,19 +184,28 @@ def _prepare_records(records) -> dict[str, np.ndarray]:
     return out
 
 
-def _race_stats(race: dict[str, np.ndarray]) -> dict[str, int]:
-    """Counts of one race's records ((T, c, ...) per field)."""
+def _race_stats(race: dict[str, np.ndarray], meta: dict, shared_meta: dict, dt: float) -> dict[str, int]:
+    """Counts of one race's records ((T, c, ...) per field), its interactions between cars included.
+
+    The interactions (:func:`jaxrace.data.interactions.race_counts`) take the
+    cars' lengths from the race's ``meta["vehicle_length"]`` (the AV-21's if
+    it has none) and the lap length from ``shared_meta["length_m"]``.
+    """
     active = race["active"] != 0  # (T, c)
     car_active = active.any(axis=0)  # (c,)
     laps = race["laps"].astype(np.int64)
     completed = np.clip(laps.max(axis=0) - laps[0], 0, None) * car_active
-    return {
+    stats = {
         "active_cars": int(car_active.sum()),
         "active_samples": int(np.count_nonzero(active)),
         "laps": int(completed.sum()),
         "contact_samples": int(np.count_nonzero((race["contact"] >= 0) & active)),
         "wall_samples": int(np.count_nonzero((race["wall"] != 0) & active)),
     }
+    length = shared_meta.get("length_m")
+    stats.update(interactions.race_counts(race, dt=dt, car_length_m=interactions.car_lengths(meta),
+                                          track_length_m=float(length) if isinstance(length, (int, float)) else None))
+    return stats
 
 
 def _stored_cars(rec: dict[str, np.ndarray]) -> np.ndarray:
@@ -368,11 +378,11 @@ def write_races(path, races: Sequence[dict[str, np.ndarray]], race_meta: Sequenc
         raise JaxraceError(f"{len(race_meta)} race metadata dicts for {num_races} races")
     if not isinstance(shared_meta, dict):
         raise JaxraceError(f"shared_meta must be a dict, got {type(shared_meta).__name__}")
-    stats = [_race_stats(race) for race in races]
-    race_json = []
+    race_json, stats = [], []
     for k, meta in enumerate(race_meta):
         if not isinstance(meta, dict):
             raise JaxraceError(f"race metadata {k} must be a dict, got {type(meta).__name__}")
+        stats.append(_race_stats(races[k], meta, shared_meta, dt))
         try:
             race_json.append(F.dumps({"race": k, "meta": meta, "stats": stats[k]}).encode())
         except (JaxraceError, TypeError, ValueError) as e:
@@ -528,7 +538,9 @@ class _Opened(NamedTuple):
 
 
 def _versions() -> str:
-    return " and ".join(str(v) for v in F.READABLE_VERSIONS)
+    """The readable versions in words: "1, 2 and 3"."""
+    v = [str(v) for v in F.READABLE_VERSIONS]
+    return v[0] if len(v) == 1 else f"{', '.join(v[:-1])} and {v[-1]}"
 
 
 def _open(path, data) -> _Opened:
@@ -776,6 +788,8 @@ def load_manifest(folder) -> dict:
 
 def _numeric_leaves(obj: dict, prefix: str = "") -> Iterator[tuple[str, float]]:
     for key, value in obj.items():
+        if not prefix and key == "start":  # where a race began, not an amount (summary counts the kinds)
+            continue
         if isinstance(value, dict):
             yield from _numeric_leaves(value, f"{prefix}{key}.")
         elif isinstance(value, (int, float)) and not isinstance(value, bool) and "seed" not in key.lower():
@@ -907,25 +921,48 @@ class Dataset:
         Returns:
           dict: car_hours, samples, races, shards, bytes (on disk, shards),
           cars_per_race {active cars: races}, tracks {name: races},
-          total_laps (completed by active cars), contact_samples,
-          wall_samples, metrics {key: sum} over every numeric value in the
-          race metadata (nested keys joined with '.', keys with 'seed' left out).
+          starts {kind: races} (``fresh`` rolling starts, ``continued``
+          episodes of a race under way; races without a ``start`` in their
+          metadata are fresh), total_laps (completed by active cars),
+          contact_samples, wall_samples, interactions {track:
+          :func:`jaxrace.data.interactions.rates` of its races, with their
+          races, car_hours and laps}, metrics {key: sum} over every numeric
+          value in the race metadata (nested keys joined with '.', keys with
+          'seed' left out).
+
+        A shard written before its races' interactions were counted when
+        writing (format versions 1 and 2) is decoded and counted here.
         """
         cars = collections.Counter()
         tracks = collections.Counter()
+        starts = collections.Counter()
         metrics: dict[str, float] = collections.defaultdict(float)
+        per_track: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
         laps = contacts = walls = 0
         for i in range(self.num_shards):
             _, race_meta, race_stats, shared = self._shard_meta(i)
             default_track = shared.get("name", shared.get("track", "unknown"))
+            if not all(key in stats for stats in race_stats for key in interactions.COUNT_KEYS):
+                race_stats = self.recount(i)
             for meta, stats in zip(race_meta, race_stats):
                 cars[stats["active_cars"]] += 1
                 laps += stats["laps"]
                 contacts += stats["contact_samples"]
                 walls += stats["wall_samples"]
-                tracks[str(meta.get("track", default_track))] += 1
+                track = str(meta.get("track", default_track))
+                tracks[track] += 1
+                start = meta.get("start")
+                starts[str(start.get("kind")) if isinstance(start, dict) else "fresh"] += 1
+                per_track[track].update({"races": 1, "samples": stats["active_samples"], "laps": stats["laps"],
+                                         **{key: stats[key] for key in interactions.COUNT_KEYS}})
                 for key, value in _numeric_leaves(meta):
                     metrics[key] += value
+        inter = {}
+        for track, sums in sorted(per_track.items()):
+            inter[track] = {"races": sums["races"], "car_hours": sums["samples"] / F.SAMPLES_PER_CAR_HOUR,
+                            "laps": sums["laps"],
+                            **interactions.rates(sums, samples=sums["samples"], laps=sums["laps"],
+                                                 sample_rate_hz=F.SAMPLE_RATE_HZ)}
         totals = self.manifest["totals"]
         return {
             "car_hours": totals["car_hours"],
@@ -935,11 +972,68 @@ class Dataset:
             "bytes": totals["bytes"],
             "cars_per_race": dict(sorted(cars.items())),
             "tracks": dict(sorted(tracks.items())),
+            "starts": dict(sorted(starts.items())),
             "total_laps": laps,
             "contact_samples": contacts,
             "wall_samples": walls,
+            "interactions": inter,
             "metrics": dict(sorted(metrics.items())),
         }
+
+    def start_ids(self) -> np.ndarray:
+        """(races,) int64: the global id of the race each race's start began with (its own for a fresh start).
+
+        From each race's ``meta["start"]["from"]`` (``"<shard>/<race>"``, a
+        race of the same shard); a race without it is a start of its own.
+        Reads metadata only.
+        """
+        out = np.arange(self.num_races, dtype=np.int64)
+        for i in range(self.num_shards):
+            first = int(self._first_race[i])
+            for j, meta in enumerate(self._shard_meta(i)[1]):
+                start = meta.get("start")
+                origin = start.get("from") if isinstance(start, dict) else None
+                if isinstance(origin, str) and "/" in origin:
+                    k = origin.rsplit("/", 1)[1]
+                    if not k.isdigit() or int(k) > j:
+                        raise JaxraceError(f"{self.shard_file(i)}: race {j} continues race {origin!r}, which "
+                                           "is not an earlier race of its shard")
+                    out[first + j] = first + int(k)
+        return out
+
+    def recount(self, i: int) -> list[dict]:
+        """Shard ``i``'s race stats counted again from its records (what the writer stores).
+
+        Decodes the shard (checking its sha256 once). ``inspect --verify``
+        compares the result with the stats stored in the shard
+        (:meth:`check_stats`).
+        """
+        shard = self.shard(i)
+        dt = float(shard.header.get("dt", 1.0 / F.SAMPLE_RATE_HZ))
+        out = []
+        for j, meta in enumerate(shard.race_meta):
+            # Every slot: those beyond the race's stored ones are inactive and count nothing.
+            out.append(_race_stats({name: a[j] for name, a in shard.records.items()}, meta, shard.shared, dt))
+        return out
+
+    def check_stats(self) -> int:
+        """Counts every shard's races again from their records and compares with the stored stats.
+
+        Returns the number of races checked. Raises JaxraceError naming the
+        shard file, the race and the counts that differ. Shards that hold no
+        interaction counts (format versions 1 and 2) are compared on what
+        they hold.
+        """
+        checked = 0
+        for i in range(self.num_shards):
+            stored = self._shard_meta(i)[2]
+            for j, (want, got) in enumerate(zip(stored, self.recount(i))):
+                bad = {k: (want[k], got[k]) for k in want if k in got and want[k] != got[k]}
+                if bad:
+                    raise JaxraceError(f"{self.shard_file(i)}: race {j}: stored stats differ from its records "
+                                       f"({', '.join(f'{k} {a} stored, {b} counted' for k, (a, b) in bad.items())})")
+                checked += 1
+        return checked
 
 
 def _splitmix64(x: np.ndarray) -> np.ndarray:
@@ -950,11 +1044,19 @@ def _splitmix64(x: np.ndarray) -> np.ndarray:
 
 
 def split(ds: Dataset | int, val_fraction: float = 0.2, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Train/validation split by whole races, deterministic in (race id, seed).
+    """Train/validation split by whole simulated races, deterministic in (race id, seed).
 
-    Each race gets a hash of (seed, race id); the round(val_fraction * n)
-    races with the smallest hashes are validation. A race's rank does not
-    depend on how the dataset was read, and growing the dataset moves few races.
+    The races that continue one start (:meth:`Dataset.start_ids`) are one
+    simulated race cut into episodes, the end of one the beginning of the
+    next: they go to the same side, so no validation race is the
+    continuation of a training race. Each race gets the hash of (seed, id of
+    the race its start began with); the races with the smallest hashes are
+    validation, whole starts at a time, until they are at least
+    round(val_fraction * n). A race's rank does not depend on how the dataset
+    was read, and growing the dataset moves few races. Where every race is
+    its own start (``ds`` a number, or datasets without continued races)
+    this is exactly the round(val_fraction * n) races with the smallest
+    hashes of their own ids.
 
     Args:
       ds: a Dataset, or the number of races.
@@ -968,9 +1070,12 @@ def split(ds: Dataset | int, val_fraction: float = 0.2, seed: int = 0) -> tuple[
         raise JaxraceError(f"val_fraction must be in [0, 1], got {val_fraction}")
     n = len(ds) if isinstance(ds, Dataset) else int(ds)
     ids = np.arange(n, dtype=np.uint64)
+    starts = ds.start_ids().astype(np.uint64) if isinstance(ds, Dataset) else ids
     with np.errstate(over="ignore"):
         key = _splitmix64(np.array([seed & 0xFFFFFFFFFFFFFFFF], dtype=np.uint64))
-        h = _splitmix64(ids ^ key)
-    order = np.argsort(h, kind="stable")
+        h = _splitmix64(starts ^ key)
+    order = np.argsort(h, kind="stable")  # (races of one start share a hash: adjacent, in id order)
     num_val = int(round(val_fraction * n))
+    if 0 < num_val < n:  # the whole start of the last validation race
+        num_val = int(np.searchsorted(h[order], h[order[num_val - 1]], side="right"))
     return np.sort(order[num_val:]).astype(np.int64), np.sort(order[:num_val]).astype(np.int64)

@@ -15,8 +15,15 @@ Per car, over a race:
   the other is larger (it moved into the car alongside);
 * tactic entries (draft, defend, yield, overtake, avoid) and the time spent
   more than 1 m off the race line in each tactic;
+* time side by side (another car alongside) and time with another car
+  within :data:`~jaxrace.data.features.SOLO_RADIUS_M` (60 m: a multi-car
+  scene, not a solo one);
 * wall time (off-track: touching the wall), spins (|epsi| > 0.5 rad at speed
   > 10 m/s, counted at onset), and non-finite states.
+
+The rules for overtakes, contacts, tactic entries and cars alongside or near
+are :mod:`jaxrace.race.events`, which a dataset's counts
+(:mod:`jaxrace.data.interactions`, ``jaxrace inspect``) apply too.
 """
 
 from __future__ import annotations
@@ -29,10 +36,14 @@ import jax.random as jr
 import numpy as np
 from flax import struct
 
+from jaxrace.data.features import SOLO_RADIUS_M
+from jaxrace.data.interactions import TACTIC_COUNTS
+from jaxrace.drivers.expert import TACTICS
+from jaxrace.race import events
 from jaxrace.race.rollout import Driver, params_axes
 from jaxrace.race.state import RaceConfig, RaceParams, RaceState
 from jaxrace.race.step import race_step
-from jaxrace.track.frenet import interp_periodic, wrap_progress
+from jaxrace.track.frenet import interp_periodic
 
 NUM_TACTICS = 7
 OFF_LINE_M = 1.0
@@ -56,6 +67,8 @@ class RaceMetrics:
     contact_speed_max: jnp.ndarray
     tactic_entries: jnp.ndarray
     off_line_time: jnp.ndarray
+    alongside_time: jnp.ndarray
+    near_time: jnp.ndarray
     wall_time: jnp.ndarray
     spins: jnp.ndarray
     non_finite: jnp.ndarray
@@ -73,13 +86,13 @@ def init_metrics(state: RaceState) -> RaceMetrics:
         steps=zi, lap_time_sum=z, lap_count=zi, best_lap=jnp.full(c, jnp.inf, jnp.float32), track_err_sum=z,
         overtakes_made=zi, overtakes_suffered=zi, contacts=zi, contacts_caused=zi, contact_speed_sum=z,
         contact_speed_max=z, tactic_entries=jnp.zeros((c, NUM_TACTICS), jnp.int32),
-        off_line_time=jnp.zeros((c, NUM_TACTICS), jnp.float32), wall_time=z, spins=zi, non_finite=zi,
+        off_line_time=jnp.zeros((c, NUM_TACTICS), jnp.float32), alongside_time=z, near_time=z, wall_time=z, spins=zi, non_finite=zi,
         prev_partner=jnp.full(c, -1, jnp.int32), since_contact=jnp.full(c, 1e3, jnp.float32), prev_tactic=jnp.zeros(c, jnp.int32),
         prev_spun=jnp.zeros(c, bool))
 
 
 def attribute_contacts(partner, prev_partner, since_contact, s, ey, lateral_speed, car_length, track_length, dt,
-                       repeat_s: float = 1.0):
+                       repeat_s: float = events.CONTACT_REPEAT_S):
     """Contact onsets of one race's cars and the car that caused each.
 
     A contact starts when a car touches a partner other than its last one,
@@ -100,15 +113,15 @@ def attribute_contacts(partner, prev_partner, since_contact, s, ey, lateral_spee
     Returns:
       (onset (C,) bool, caused (C,) bool, new prev_partner, new since_contact).
     """
-    onset = (partner >= 0) & ((partner != prev_partner) | (since_contact > repeat_s))
+    # The carried seconds as whole steps (their float sum drifts from k * dt
+    # by far less than half a step): the rule counts steps.
+    quiet = jnp.round(since_contact / dt).astype(jnp.int32)
+    onset = events.contact_onset(partner, prev_partner, quiet, round(repeat_s / dt))
     last_partner = jnp.where(partner >= 0, partner, prev_partner)
     since = jnp.where(partner >= 0, 0.0, since_contact + dt)
-    p = jnp.clip(partner, 0, partner.shape[-1] - 1)
-    gap = wrap_progress(s[p] - s, track_length)  # > 0: partner ahead of me
-    alongside = jnp.abs(gap) < 0.5 * car_length
-    toward_me = lateral_speed * jnp.sign(ey[p] - ey)
-    toward_partner = lateral_speed[p] * jnp.sign(ey - ey[p])
-    caused = onset & jnp.where(alongside, toward_me > toward_partner, gap > 0)
+    at = lambda x: events.at_partner(x, partner)  # noqa: E731
+    gap = events.wrap_gap(at(s) - s, track_length)  # > 0: partner ahead of me
+    caused = events.contact_caused(onset, gap, ey, at(ey), lateral_speed, at(lateral_speed), car_length)
     return onset, caused, last_partner, since
 
 
@@ -121,7 +134,6 @@ def update_metrics(m: RaceMetrics, params: RaceParams, old: RaceState, new: Race
     """Adds one step's events to the accumulators."""
     track = params.track
     active = new.active
-    c = active.shape[0]
     act_f = active.astype(jnp.float32)
     # laps
     timed = (new.laps > old.laps) & (old.laps >= 1) & active
@@ -131,10 +143,7 @@ def update_metrics(m: RaceMetrics, params: RaceParams, old: RaceState, new: Race
     rl = interp_periodic(track, track.raceline_ey, new.s)
     err = jnp.abs(new.ey - rl)
     # overtakes: order swaps by progress
-    pair = active[:, None] & active[None, :] & ~jnp.eye(c, dtype=bool)
-    before = old.s[:, None] < old.s[None, :]  # i behind j
-    after = new.s[:, None] > new.s[None, :]  # i ahead of j
-    swap = pair & before & after
+    swap = events.order_swaps(old.s, new.s, active)
     made = jnp.sum(swap, axis=1).astype(jnp.int32)
     suffered = jnp.sum(swap, axis=0).astype(jnp.int32)
     # contacts at onset, with attribution
@@ -145,7 +154,7 @@ def update_metrics(m: RaceMetrics, params: RaceParams, old: RaceState, new: Race
     speed = jnp.where(onset, new.contact.rel_speed, 0.0)
     # tactics
     tactic = jnp.where(active, tactic, 0)
-    entry = (tactic != m.prev_tactic) & (tactic >= 0) & active
+    entry = events.tactic_entries(tactic, m.prev_tactic, active)
     one_hot = jax.nn.one_hot(jnp.clip(tactic, 0, NUM_TACTICS - 1), NUM_TACTICS, dtype=jnp.int32)
     off_line = (err > OFF_LINE_M) & active & (tactic >= 0)
     # spins and walls
@@ -162,6 +171,8 @@ def update_metrics(m: RaceMetrics, params: RaceParams, old: RaceState, new: Race
         contact_speed_sum=m.contact_speed_sum + speed, contact_speed_max=jnp.maximum(m.contact_speed_max, speed),
         tactic_entries=m.tactic_entries + one_hot * entry[:, None].astype(jnp.int32),
         off_line_time=m.off_line_time + one_hot * (off_line[:, None] * dt),
+        alongside_time=m.alongside_time + jnp.where(events.alongside(new.s, active, params.vehicle.length), dt, 0.0),
+        near_time=m.near_time + jnp.where(events.near(new.cars.x, new.cars.y, active, SOLO_RADIUS_M), dt, 0.0),
         wall_time=m.wall_time + new.wall_contact.astype(jnp.float32) * dt,
         spins=m.spins + (spun & ~m.prev_spun).astype(jnp.int32),
         non_finite=m.non_finite + (~finite & active).astype(jnp.int32),
@@ -212,8 +223,7 @@ def summarize(metrics: RaceMetrics, state: RaceState, dt: float) -> dict:
     contacts = int(m.contacts.sum())
     entries = m.tactic_entries.sum(axis=(0, 1))
     off_line = m.off_line_time.sum(axis=(0, 1))
-    from jaxrace.drivers.expert import TACTICS
-
+    tactics = {name: int(sum(entries[k] for k in ids)) for name, ids in TACTIC_COUNTS.items()}
     per10 = 10.0 / max(laps_total, 1e-9)
     return {
         "races": int(active.shape[0]),
@@ -230,11 +240,10 @@ def summarize(metrics: RaceMetrics, state: RaceState, dt: float) -> dict:
         "contacts_caused_per_car_hour": round(float(m.contacts_caused.sum()) / max(car_hours, 1e-9), 3),
         "contact_speed_mean_mps": round(float(m.contact_speed_sum.sum() / max(contacts, 1)), 3),
         "contact_speed_max_mps": round(float(m.contact_speed_max.max()), 3),
-        "drafts": int(entries[1]),
-        "overtake_attempts": int(entries[2] + entries[3]),
-        "defends": int(entries[4]),
-        "yields": int(entries[5]),
-        "avoids": int(entries[6]),
+        "overtakes_per_car_hour": round(float(m.overtakes_made.sum()) / max(car_hours, 1e-9), 3),
+        **tactics,
+        "side_by_side_s": round(float(m.alongside_time.sum()), 2),
+        "multi_car_share": round(float(m.near_time.sum()) / max(float(m.steps.sum()) * dt, 1e-9), 4),
         "off_line_s_by_tactic": {name: round(float(v), 2) for name, v in zip(TACTICS, off_line)},
         "off_track_s": round(float(m.wall_time.sum()), 3),
         "spins": int(m.spins.sum()),
