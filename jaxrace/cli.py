@@ -174,7 +174,7 @@ def _cmd_generate(args) -> int:
 
     config = GenerateConfig(hours=args.hours, track=args.track, max_cars=args.cars, seed=args.seed,
                             races_per_shard=args.races_per_shard, episode_steps=args.episode_steps,
-                            randomize=args.randomize)
+                            episodes_per_start=args.episodes_per_start, randomize=args.randomize)
     manifest = generate(args.out, config, progress=not args.quiet)
     totals = manifest["totals"]
     print(f"wrote {pathlib.Path(args.out).resolve()}: {totals['shards']} shards, {totals['races']} races, "
@@ -191,7 +191,9 @@ def _inspect_text(folder) -> str:
     summary = ds.summary()
     lines = [f"dataset {folder}"]
     for key, value in summary.items():
-        if isinstance(value, dict):
+        if key == "interactions":
+            lines += _interaction_lines(value)
+        elif isinstance(value, dict):
             inner = ", ".join(f"{k}: {v}" for k, v in value.items())
             lines.append(f"  {key}: {inner}")
         elif isinstance(value, float):
@@ -201,16 +203,42 @@ def _inspect_text(folder) -> str:
     return "\n".join(lines)
 
 
+def _figure(v) -> str:
+    """A count or rate for a table: integers whole, other numbers to 4 significant digits, no exponent."""
+    if v is None:
+        return "-"
+    if isinstance(v, int) or abs(v) >= 1000:
+        return f"{v:,.0f}"
+    return f"{v:.4g}"
+
+
+def _interaction_lines(per_track: dict) -> list[str]:
+    """The racing of each track as a table: counts, per car-hour, per car per 10 laps."""
+    lines = []
+    for track, row in per_track.items():
+        lines.append(f"  racing on {track}: {row['races']} races, {row['car_hours']:.4g} car-hours, "
+                     f"{row['laps']} laps")
+        lines.append(f"    {'':<18}{'count':>10}{'per car-hour':>14}{'per car per 10 laps':>21}")
+        for key, value in row.items():
+            if isinstance(value, dict):
+                lines.append(f"    {key:<18}{_figure(value['count']):>10}{_figure(value['per_car_hour']):>14}"
+                             f"{_figure(value['per_car_per_10_laps']):>21}")
+        shares = [f"{key} {row[key]:.3f}" for key in row if key.endswith("_share") and row[key] is not None]
+        if shares:
+            lines.append(f"    shares of the samples: {', '.join(shares)}")
+    return lines
+
+
 def _cmd_inspect(args) -> int:
+    if args.verify:
+        from jaxrace.data.store import Dataset
+
+        Dataset(args.folder, verify=True).check_stats()  # checksums, then every race counted again
     if args.json:
         from jaxrace.data.store import Dataset
 
-        print(json.dumps(Dataset(args.folder, verify=args.verify).summary(), sort_keys=True, default=str))
+        print(json.dumps(Dataset(args.folder).summary(), sort_keys=True, default=str))
     else:
-        if args.verify:
-            from jaxrace.data.store import Dataset
-
-            Dataset(args.folder, verify=True)
         print(_inspect_text(args.folder))
     return 0
 
@@ -225,12 +253,16 @@ def _add_data(sub):
     p.add_argument("--races-per-shard", type=int, default=512,
                    help="most races per jitted chunk and shard (default 512; the plan may use fewer)")
     p.add_argument("--episode-steps", type=int, default=1000, help="steps per race (100 Hz)")
+    p.add_argument("--episodes-per-start", type=int, default=6,
+                   help="races recorded from each rolling start: the first is the start, each later one "
+                        "continues the race under way (default %(default)s; 1: every race a fresh start)")
     p.add_argument("--randomize", type=float, default=0.0, help="relative jitter of vehicle parameters")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_generate)
     q = sub.add_parser("inspect", help="summarise a dataset folder")
     q.add_argument("folder")
-    q.add_argument("--verify", action="store_true", help="check every shard's checksum")
+    q.add_argument("--verify", action="store_true",
+                   help="check every shard's checksum and count every race's stats again from its records")
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=_cmd_inspect)
 

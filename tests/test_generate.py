@@ -21,9 +21,11 @@ from jaxrace.data.format import decode_car_steps
 from jaxrace.data.store import TOPIC_CARS, write_shard
 from jaxrace.data.generate import GenerateConfig, generate
 
-# Two small shards: 6 races x 150 steps each.
-SMALL = GenerateConfig(hours=0.02, races_per_shard=6, episode_steps=150, seed=3)
-SMALL_ARGS = ["--hours", "0.02", "--races-per-shard", "6", "--episode-steps", "150", "--seed", "3", "--quiet"]
+# Two small shards: 2 starts each, each recorded as 3 races of 150 steps (a
+# fresh start and two continued episodes).
+SMALL = GenerateConfig(hours=0.02, races_per_shard=6, episode_steps=150, episodes_per_start=3, seed=3)
+SMALL_ARGS = ["--hours", "0.02", "--races-per-shard", "6", "--episode-steps", "150", "--episodes-per-start", "3",
+              "--seed", "3", "--quiet"]
 
 
 def _digests(folder):
@@ -41,7 +43,7 @@ def test_dataset_holds_what_the_manifest_says(reference):
     out, manifest = reference
     assert SMALL.num_shards() == 2 and manifest["totals"]["shards"] == 2
     ds = Dataset(out, verify=True)
-    assert ds.num_races == 10  # 2 shards of 5 races (the 0.02 h spread evenly)
+    assert ds.num_races == 12  # 2 shards of 2 starts of 3 races (the 0.02 h spread evenly)
     race = ds.race(0)
     active = race["active"].astype(bool)
     assert race["x"].shape == (150, 11)
@@ -85,27 +87,115 @@ def test_shards_store_each_races_own_cars_as_write_shard_does(reference, tmp_pat
         assert again.sha256 == entry["sha256"] and again.samples == entry["samples"]
 
 
+def test_continued_races_carry_on_the_race_their_start_began(reference):
+    from jaxrace.data import split
+
+    out, _ = reference
+    ds = Dataset(out)
+    m = SMALL.episodes_per_start
+    for k in range(0, ds.num_races, m):
+        shard = k // SMALL.races_per_shard
+        first = ds.race(k)
+        n = first["meta"]["cars"]
+        origin = first["meta"]["id"]
+        assert first["meta"]["start"] == {"kind": "fresh", "from": origin, "t_s": 0.0}
+        prev = first
+        for e in range(1, m):
+            race = ds.race(k + e)
+            meta = race["meta"]
+            assert meta["start"] == {"kind": "continued", "from": origin, "previous": prev["meta"]["id"],
+                                     "t_s": e * SMALL.episode_steps * 0.01}
+            assert meta["id"].startswith(f"{shard}/")
+            # The same cars, drivers and vehicles, one step on from where the previous race stopped.
+            for key in ("cars", "personality", "vehicle_mass", "vehicle_length", "mu_scale"):
+                assert meta[key] == first["meta"][key]
+            moved = race["s"][0, :n] - prev["s"][-1, :n]
+            run = prev["active"][-1, :n] != 0
+            np.testing.assert_allclose(moved[run], prev["vx"][-1, :n][run] * 0.01, atol=0.05)
+            assert set(race["laps"][0, :n] - prev["laps"][-1, :n]) <= {0, 1}  # laps keep counting
+            assert (race["active"][0, :n] <= prev["active"][-1, :n]).all()  # a retired car stays retired
+            prev = race
+    # The races of one start go to the same side of the split: no validation
+    # race continues a training race.
+    starts = ds.start_ids()
+    np.testing.assert_array_equal(starts, np.repeat(np.arange(0, ds.num_races, m), m))
+    for seed in range(4):
+        train, val = split(ds, 0.3, seed)
+        assert set(starts[train]).isdisjoint(starts[val]) and len(train) + len(val) == ds.num_races
+        assert len(val) % m == 0 and len(val) >= round(0.3 * ds.num_races)
+
+
+def test_contacts_in_a_race_packed_behind_another_name_its_own_cars():
+    """A race in world slots 3-4 records its cars' contact partners as slots 0-1 of the race."""
+    import jax
+    import jax.numpy as jnp
+    import jax.random as jr
+
+    from jaxrace.data import generate as G
+    from jaxrace.data.interactions import race_counts
+    from jaxrace.race.grid import init_state
+    from jaxrace.race.state import RaceParams
+    from jaxrace.track.io import get_track
+
+    config = SMALL.sized()
+    track = get_track(config.track)
+    world_params, states, _, keys, _, packing = G._shard_races(config, track, jr.PRNGKey(0), G._shard_arrays(config))
+    w, c = packing.num_worlds, config.max_cars
+    # World 0: race A (3 cars spread out) in slots 0-2, race B (2 cars starting
+    # with their bodies overlapping, so they touch at once) in slots 3-4; the
+    # other worlds empty. The chunk is the one generate compiles for SMALL.
+    mine = G.Packing(np.array([3, 2]), c)
+    assert mine.slot[1, :2].tolist() == [3, 4] and mine.num_worlds == 1
+    group = np.full((w, c), -1, np.int32)
+    group[0] = mine.group[0]
+    s = np.array([100.0, 140.0, 180.0, 1000.0, 1000.5] + [-1500.0 - 50 * i for i in range(c - 5)])
+    ey = np.array([0.0, 0.0, 0.0, 0.5, -0.5] + [0.0] * (c - 5))
+    speed = np.where(np.arange(c) < 5, 50.0, 0.0)
+    params = RaceParams(track=track, vehicle=world_params.vehicle, mu_scale=world_params.mu_scale,
+                        group=jnp.asarray(group))
+    one = lambda active: init_state(params.replace(vehicle=jax.tree_util.tree_map(lambda x: x[0], params.vehicle)),  # noqa: E731
+                                    s, ey, speed, active)
+    worlds = [one(np.arange(c) < 5)] + [one(np.zeros(c, bool))] * (w - 1)
+    states = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *worlds).replace(t=jnp.zeros((w,), jnp.float32))
+    run = G.make_chunk_fn(config, track)
+    params_s, states_s, keys_s = G._mesh_put((params.replace(track=None), states, keys), w)
+    rec, _, overflow = run(params_s.replace(track=track), states_s, keys_s)
+    races = G.race_records(rec, overflow, mine, np.array([3, 2]), config.episodes_per_start)
+    b = races[config.episodes_per_start]  # race B's first episode
+    touching = b["contact"] >= 0
+    assert touching.any() and not (races[0]["contact"] >= 0).any()
+    assert set(np.unique(b["contact"])) <= {-1, 0, 1}
+    t_idx, car = np.nonzero(touching)
+    np.testing.assert_array_equal(b["contact"][t_idx, car], 1 - car)  # each names the other
+    assert race_counts(b, dt=0.01, track_length_m=float(track.length))["contacts"] >= 2
+
+
 @pytest.mark.parametrize("hours, kwargs", [
-    (60.0, {}), (0.5, {}), (0.02, dict(races_per_shard=6, episode_steps=150)),
-    (0.3, dict(max_cars=3, solo_fraction=0.6, episode_steps=3000, races_per_shard=64)),
-    (5.0, dict(max_cars=1, races_per_shard=7)), (1.0, dict(solo_fraction=1.0)), (1.0, dict(solo_fraction=0.0)),
+    (60.0, {}), (0.5, {}), (60.0, dict(episodes_per_start=1)), (0.02, dict(races_per_shard=6, episode_steps=150)),
+    (0.02, dict(races_per_shard=6, episode_steps=150, episodes_per_start=3)),
+    (0.3, dict(max_cars=3, solo_fraction=0.6, episode_steps=3000, races_per_shard=64, episodes_per_start=5)),
+    (5.0, dict(max_cars=1, races_per_shard=7, episodes_per_start=1)), (1.0, dict(solo_fraction=1.0)),
+    (1.0, dict(solo_fraction=0.0, episodes_per_start=2)),
 ])
 def test_the_shard_plan_holds_the_hours_asked_for(hours, kwargs):
     from jaxrace.data.generate import RETIRE_MARGIN
 
     config = GenerateConfig(hours=hours, **kwargs)
     shards, races = config.plan()
-    sizes = config.field_sizes(races)
-    slots = shards * int(sizes.sum()) * config.episode_steps
-    assert 1 <= races <= config.races_per_shard
+    m = config.episodes_per_start
+    starts = races // m
+    assert races == starts * m  # whole starts
+    sizes = config.field_sizes(starts)
+    slots = shards * int(sizes.sum()) * config.start_steps
+    assert 1 <= races <= config.races_per_shard and config.start_steps == m * config.episode_steps
     assert slots >= hours * 360000 * (1 + RETIRE_MARGIN)
-    # One race fewer per shard would not do, or the shards are full.
-    fewer = shards * int(config.field_sizes(races - 1).sum()) * config.episode_steps if races > 1 else 0
-    assert fewer < hours * 360000 * (1 + RETIRE_MARGIN) or races == config.races_per_shard
+    # One start fewer per shard would not do, or the shards are full.
+    fewer = shards * int(config.field_sizes(starts - 1).sum()) * config.start_steps if starts > 1 else 0
+    assert fewer < hours * 360000 * (1 + RETIRE_MARGIN) or starts == config.starts_per_shard
     # The sizes are the mix: solo with solo_fraction, the rest spread over 2..max_cars.
     assert sizes.min() >= 1 and sizes.max() <= config.max_cars
     if 0 < config.solo_fraction < 1 and config.max_cars > 1:
-        assert abs(np.mean(sizes == 1) - config.solo_fraction) <= 1.0 / races + 1e-9
+        assert abs(np.mean(sizes == 1) - config.solo_fraction) <= 1.0 / starts + 1e-9
         assert set(np.unique(sizes[sizes > 1])) <= set(range(2, config.max_cars + 1))
     # The sized configuration plans the same shards.
     assert config.sized().plan() == (shards, races) and config.sized().num_shards() == shards
@@ -224,10 +314,16 @@ def test_inspect_prints_a_summary_and_bad_folders_fail_cleanly(reference, tmp_pa
     out, _ = reference
     assert main(["inspect", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "car_hours" in text and "races: 10" in text
-    assert main(["inspect", str(out), "--json"]) == 0
+    assert "car_hours" in text and "races: 12" in text and "starts: continued: 8, fresh: 4" in text
+    assert "racing on lvms: 12 races" in text and "per car per 10 laps" in text
+    assert main(["inspect", str(out), "--json", "--verify"]) == 0
     summary = json.loads(capsys.readouterr().out)
-    assert summary["races"] == 10
+    assert summary["races"] == 12 and summary["starts"] == {"continued": 8, "fresh": 4}
+    racing = summary["interactions"]["lvms"]
+    assert racing["races"] == 12 and racing["car_hours"] == pytest.approx(summary["car_hours"])
+    for key in ("overtakes", "overtake_attempts", "drafts", "defends", "yields", "contacts", "side_by_side_s"):
+        assert set(racing[key]) == {"count", "per_car_hour", "per_car_per_10_laps"}
+    assert 0 < racing["multi_car_share"] <= 1
     assert main(["inspect", str(tmp_path / "nothing")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("jaxrace: error:") and "nothing" in err
@@ -254,7 +350,7 @@ def test_replay_writes_a_foxglove_mcap_and_pictures(reference, tmp_path, capsys)
     assert (tmp_path / "r.png").read_bytes()[:4] == b"\x89PNG"
     assert (tmp_path / "r.gif").read_bytes()[:3] == b"GIF"
     assert main(["replay", str(out), "--race", "99", "--out", str(tmp_path / "x.mcap")]) == 2
-    assert "--race must be in 0..9" in capsys.readouterr().err
+    assert "--race must be in 0..11" in capsys.readouterr().err
 
 
 def test_logged_forward_commands_equal_the_forward_controller():

@@ -110,6 +110,7 @@ class GenerateConfig:
     solo_fraction: float = 0.15
     races_per_shard: int = 512
     episode_steps: int = 1000
+    episodes_per_start: int = 6
     seed: int = 0
     randomize: float = 0.0
     mu_range: tuple[float, float] = (1.0, 1.0)
@@ -122,6 +123,9 @@ class GenerateConfig:
             raise JaxraceError(f"--cars must be between 1 and 32, got {self.max_cars}")
         if self.races_per_shard < 1 or self.episode_steps < 10:
             raise JaxraceError("races per shard must be >= 1 and episode steps >= 10")
+        if not 1 <= self.episodes_per_start <= self.races_per_shard:
+            raise JaxraceError(f"--episodes-per-start must be between 1 and the races per shard "
+                               f"({self.races_per_shard}), got {self.episodes_per_start}")
         if not 0.0 <= self.solo_fraction <= 1.0:
             raise JaxraceError(f"solo fraction must be in [0, 1], got {self.solo_fraction}")
 
@@ -131,27 +135,38 @@ class GenerateConfig:
         multi = (2 + self.max_cars) / 2 if self.max_cars > 1 else 1.0
         return self.solo_fraction * 1.0 + (1 - self.solo_fraction) * multi
 
-    def field_sizes(self, num_races: int) -> np.ndarray:
-        """Field sizes of a shard of ``num_races`` races, ascending: the mix's quantiles at (k + 1/2) / R."""
-        u = (np.arange(num_races) + 0.5) / num_races
+    @property
+    def starts_per_shard(self) -> int:
+        """Starts simulated per shard: each is recorded as ``episodes_per_start`` races."""
+        return self.races_per_shard // self.episodes_per_start
+
+    @property
+    def start_steps(self) -> int:
+        """Steps simulated from each start: ``episodes_per_start`` episodes of ``episode_steps``."""
+        return self.episodes_per_start * self.episode_steps
+
+    def field_sizes(self, num_starts: int) -> np.ndarray:
+        """Field sizes of a shard of ``num_starts`` starts, ascending: the mix's quantiles at (k + 1/2) / S."""
+        u = (np.arange(num_starts) + 0.5) / num_starts
         if self.max_cars == 1:
-            return np.ones(num_races, np.int32)
+            return np.ones(num_starts, np.int32)
         p = self.solo_fraction
         multi = 2 + np.floor((u - p) / max(1.0 - p, 1e-12) * (self.max_cars - 1))
         return np.where(u < p, 1, np.clip(multi, 2, self.max_cars)).astype(np.int32)
 
     def plan(self) -> tuple[int, int]:
         """(shards, races per shard): the fewest shards of at most ``races_per_shard`` races, then the
-        fewest races per shard, whose field sizes hold at least the requested car-hours plus
-        :data:`RETIRE_MARGIN` (cars that retire before the episode ends stop being logged)."""
+        fewest races per shard (a multiple of ``episodes_per_start``: whole starts), whose field sizes
+        hold at least the requested car-hours plus :data:`RETIRE_MARGIN` (cars that retire before
+        the episode ends stop being logged)."""
         target = self.hours * SAMPLES_PER_CAR_HOUR * (1.0 + RETIRE_MARGIN)
-        cap, steps = self.races_per_shard, self.episode_steps
+        cap, steps = self.starts_per_shard, self.start_steps
         shards = max(1, math.ceil(target / (cap * steps * self.expected_cars)))
         while True:
             start = max(1, math.floor(target / (shards * steps * self.expected_cars)) - self.max_cars)
             for r in range(min(start, cap), cap + 1):
                 if shards * int(self.field_sizes(r).sum()) * steps >= target:
-                    return shards, r
+                    return shards, r * self.episodes_per_start
             shards += 1
 
     def num_shards(self) -> int:
@@ -264,12 +279,13 @@ def _compiler_options(devices=None) -> dict | None:
 
 
 def _shard_races(config: GenerateConfig, track, key, arrays):
-    """Race params, initial states and field sizes of one shard (pure in the key), packed into worlds.
+    """Params, initial states and field sizes of one shard's starts (pure in the key), packed into worlds.
 
     ``arrays``: :func:`_shard_arrays` of ``config``, built once per run (a new one compiles again).
-    Returns (world params, world states, field sizes (R,), world driver keys, race params, Packing).
+    Returns (world params, world states, field sizes (S,), world driver keys, start params, Packing)
+    for the shard's S = ``config.starts_per_shard`` starts.
     """
-    r, c = config.races_per_shard, config.max_cars
+    r, c = config.starts_per_shard, config.max_cars
     n, veh, mu, states, k_drv = arrays(key, track)
     params = RaceParams(track=track, vehicle=veh, mu_scale=mu)
     packing = Packing(np.asarray(n), c)
@@ -282,12 +298,13 @@ def _shard_races(config: GenerateConfig, track, key, arrays):
 
 
 def _shard_arrays(config: GenerateConfig):
-    """``(key, track) -> (field sizes, vehicles, friction, initial states, driver key)`` of one shard, jitted.
+    """``(key, track) -> (field sizes, vehicles, friction, initial states, driver key)`` of one shard's
+    starts, jitted.
 
     One compiled call instead of the few hundred small ones that running it
     op by op dispatches and compiles (about half the first shard's set-up time).
     """
-    r, c = config.races_per_shard, config.max_cars
+    r, c = config.starts_per_shard, config.max_cars
     sizes = config.field_sizes(r)
 
     @functools.partial(jax.jit, compiler_options=_compiler_options())
@@ -384,6 +401,12 @@ def _storage_dtypes(out, real):
     return out, overflow
 
 
+def _first_slot(group):
+    """(C,) the first world slot of each slot's race: a race's cars sit in consecutive slots
+    (:class:`Packing`), so a world slot minus it is the car's slot in its own race."""
+    return jnp.argmax(group[None, :] == group[:, None], axis=1)
+
+
 def _car_major(x):
     """(W, C, ...) -> (C, W, ...): the layout in which the drivers compute a field."""
     return jnp.swapaxes(x, 0, 1)
@@ -392,12 +415,13 @@ def _car_major(x):
 def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceConfig(), devices=None):
     """The jitted function that simulates one shard and returns its records.
 
-    ``chunk(world params, world states, world keys) -> (records, swaps (W, C),
-    personalities, overflow)``: records of the T steps in the files'
-    dtypes, (W, T, C, ...) per field; overflow {float16 field: (W,) bool}, where a
-    car's finite value overflowed float16 (:func:`_storage_dtypes`). With several
-    ``devices`` (default: the local devices) the worlds are split between
-    them, W a multiple of their count (:func:`_mesh_put`).
+    ``chunk(world params, world states, world keys) -> (records, personalities,
+    overflow)``: records of the T = ``config.start_steps`` steps simulated
+    from the starts, in the files' dtypes, (W, T, C, ...) per field; overflow
+    {float16 field: (W,) bool}, where a car's finite value overflowed float16
+    (:func:`_storage_dtypes`). With several ``devices`` (default: the local
+    devices) the worlds are split between them, W a multiple of their count
+    (:func:`_mesh_put`).
     """
     drv = expert_driver(track)
     forward = lane_forward_commands(track)
@@ -413,17 +437,14 @@ def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceC
             "steer": cars.steer, "ax": cars.ax, "steer_cmd": controls.steer, "accel_cmd": controls.accel,
             "fwd_steer": fwd[0], "fwd_accel": fwd[1], "s": race.s, "ey": race.ey, "epsi": race.epsi,
             "laps": race.laps.astype(jnp.int16),
-            "contact": jnp.where(race.contact.in_contact, race.contact.partner, -1).astype(jnp.int8),
+            "contact": jnp.where(race.contact.in_contact, race.contact.partner - _first_slot(params.group),
+                                 -1).astype(jnp.int8),
             "contact_speed": race.contact.rel_speed, "wall": race.wall_contact.astype(jnp.uint8),
             "tactic": ds.tactic.astype(jnp.int8), "active": race.active.astype(jnp.uint8),
         }
         out, overflow = _storage_dtypes(out, params.group >= 0)
         new, _ = race_step(params, race, controls, race_config)
-        # Position swaps, counted for the car that moved ahead (i), within its own race.
-        swaps = jnp.sum((race.s[:, None] < race.s[None, :]) & (new.s[:, None] > new.s[None, :])
-                        & race.active[:, None] & race.active[None, :]
-                        & (params.group[:, None] == params.group[None, :]), axis=1)
-        return new, ds, out, swaps, overflow
+        return new, ds, out, overflow
 
     def chunk(params, states, keys):
         axes = params_axes(params)
@@ -433,23 +454,22 @@ def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceC
 
         def body(carry, i):
             races, ds, overflow = carry
-            races, ds, out, swaps, over = batched_step(params, races, ds, keys, i)
+            races, ds, out, over = batched_step(params, races, ds, keys, i)
             out = {k: _car_major(v) if k in CAR_MAJOR_FIELDS else v for k, v in out.items()}
             overflow = {k: overflow[k] | over[k] for k in overflow}
-            return (races, ds, overflow), (out, swaps)
+            return (races, ds, overflow), out
 
         no_overflow = {k: jnp.zeros(keys.shape[:1], bool) for k in FLOAT16_FIELDS}
-        (_, ds, overflow), (rec, swaps) = jax.lax.scan(body, (states, dstates, no_overflow),
-                                                       jnp.arange(config.episode_steps))
+        (_, ds, overflow), rec = jax.lax.scan(body, (states, dstates, no_overflow), jnp.arange(config.start_steps))
         # World-major, (W, T, C, ...): a race's records are then rows of
         # consecutive slots, which the writer copies at memory speed.
         rec = {k: jnp.moveaxis(v, 2, 0) if k in CAR_MAJOR_FIELDS else jnp.swapaxes(v, 0, 1)
                for k, v in rec.items()}
-        return rec, jnp.sum(swaps, axis=0), ds.personality, overflow
+        return rec, ds.personality, overflow
 
     # Worlds never interact: each device runs the chunk on its block of
     # worlds (jaxrace.race.devices), with no traffic between devices.
-    world_axes = ({k: 0 for k in CAR_FIELDS}, 0, 0, 0)
+    world_axes = ({k: 0 for k in CAR_FIELDS}, 0, 0)
     in_axes = (RaceParams(track=None, vehicle=0, mu_scale=0, group=0), 0, 0)
     return jax.jit(over_devices(chunk, in_axes, world_axes, devices), compiler_options=_compiler_options(devices))
 
@@ -462,15 +482,17 @@ def _world_blocks(x) -> list[np.ndarray]:
     return [np.asarray(sh.data) for sh in sorted(x.addressable_shards, key=lambda sh: sh.index[0].start or 0)]
 
 
-def race_records(rec, overflow, packing: Packing, sizes) -> list[dict[str, np.ndarray]]:
+def race_records(rec, overflow, packing: Packing, sizes, episodes: int = 1) -> list[dict[str, np.ndarray]]:
     """Per race, field -> (T, n, ...) view of the chunk's records in its cars' world slots.
 
     ``rec``, ``overflow``: :func:`make_chunk_fn`'s records and float16
     overflow flags (world axes possibly split over devices and padded);
-    ``sizes`` (R,): the races' field sizes. A race's cars sit in consecutive
-    slots of one world (:class:`Packing`), so each view is a strided slice,
-    which :func:`jaxrace.data.store.write_races` copies as it encodes. A real
-    car's float16 overflow is an error naming the fields.
+    ``sizes`` (S,): the starts' field sizes. The records of each start are
+    cut into ``episodes`` races of T = (steps simulated) / ``episodes``
+    steps; race ``k * episodes + j`` is episode j of start k. A start's cars
+    sit in consecutive slots of one world (:class:`Packing`), so each view is
+    a strided slice, which :func:`jaxrace.data.store.write_races` copies as
+    it encodes. A real car's float16 overflow is an error naming the fields.
     """
     w = packing.num_worlds
     bad = sorted(k for k, flag in jax.device_get(overflow).items() if flag[:w].any())
@@ -478,12 +500,16 @@ def race_records(rec, overflow, packing: Packing, sizes) -> list[dict[str, np.nd
         raise JaxraceError(f"record fields {bad}: values beyond the range of float16 "
                            f"(max {np.finfo(np.float16).max})")
     blocks = {k: _world_blocks(x) for k, x in rec.items()}
-    starts = np.cumsum([0] + [len(b) for b in next(iter(blocks.values()))[:-1]])  # every field splits alike
+    first = next(iter(blocks.values()))
+    block_start = np.cumsum([0] + [len(b) for b in first[:-1]])  # every field splits alike
+    steps = first[0].shape[1] // episodes
     races = []
     for r, n in enumerate(np.asarray(sizes)):
         world, j = int(packing.world[r, 0]), int(packing.slot[r, 0])
-        b = int(np.searchsorted(starts, world, side="right")) - 1
-        races.append({k: parts[b][world - starts[b], :, j:j + n] for k, parts in blocks.items()})
+        b = int(np.searchsorted(block_start, world, side="right")) - 1
+        for e in range(episodes):
+            rows = slice(e * steps, (e + 1) * steps)
+            races.append({k: parts[b][world - block_start[b], rows, j:j + n] for k, parts in blocks.items()})
     return races
 
 
@@ -495,36 +521,53 @@ def _shared_meta(track):
             "raceline_ey": np.asarray(track.raceline_ey), "raceline_v": np.asarray(track.raceline_v)}
 
 
-def _race_meta(config, shard, n, swaps, pers, params):
+def _race_meta(config, shard, n, pers, params, dt):
+    """Metadata of a shard's races: ``config.episodes_per_start`` per start, in order (:func:`race_records`).
+
+    ``start`` says where a race began: ``{"kind": "fresh", "from": its own
+    id, "t_s": 0}`` for the rolling start of a pack, ``{"kind": "continued",
+    "from": the id of the fresh race whose start it continues, "previous":
+    the race it follows on from, "t_s": seconds since that start}`` for the
+    later episodes of the same simulated race (the same cars, personalities
+    and vehicles, their state and memory as the previous episode left them).
+    """
     metas = []
     n = np.asarray(n)
-    swaps = np.asarray(swaps)
     pers = jax.tree_util.tree_map(np.asarray, pers)
     mass = np.asarray(params.vehicle.mass)
+    length = np.asarray(params.vehicle.length)
     mu = np.asarray(params.mu_scale)
+    m = config.episodes_per_start
     for k in range(n.shape[0]):
         c = int(n[k])
-        metas.append({
-            "track": config.track, "id": f"{shard}/{k}", "seed": config.seed, "cars": c,
-            "overtakes": int(swaps[k]),
-            "personality": {f.name: getattr(pers, f.name)[k, :c].round(4).tolist()
-                            for f in dataclasses.fields(pers)},
-            "vehicle_mass": mass[k, :c].round(3).tolist(), "mu_scale": [float(mu[k, 0])],
-        })
+        first = k * m
+        for e in range(m):
+            start = {"kind": "fresh" if e == 0 else "continued", "from": f"{shard}/{first}",
+                     "t_s": round(e * config.episode_steps * dt, 6)}
+            if e:
+                start["previous"] = f"{shard}/{first + e - 1}"
+            metas.append({
+                "track": config.track, "id": f"{shard}/{first + e}", "seed": config.seed, "cars": c,
+                "start": start,
+                "personality": {f.name: getattr(pers, f.name)[k, :c].round(4).tolist()
+                                for f in dataclasses.fields(pers)},
+                "vehicle_mass": mass[k, :c].round(3).tolist(), "vehicle_length": length[k, :c].round(4).tolist(),
+                "mu_scale": [float(mu[k, 0])],
+            })
     return metas
 
 
 def num_worlds(config: GenerateConfig) -> int:
     """Worlds a shard of ``config`` packs into (the same for every shard: first-fit decreasing
     sees the field sizes largest first, and every shard holds the same sizes in another order)."""
-    return len(pack_worlds(config.field_sizes(config.races_per_shard), config.max_cars))
+    return len(pack_worlds(config.field_sizes(config.starts_per_shard), config.max_cars))
 
 
 def _shard_shapes(config: GenerateConfig, track, arrays):
     """Shapes and dtypes of :func:`_shard_races`' (world params without track, world states, world
     keys), placed as :func:`_mesh_put` places them: what the chunk is lowered for, before any
     shard's arrays exist."""
-    r, c, w = config.races_per_shard, config.max_cars, num_worlds(config)
+    r, c, w = config.starts_per_shard, config.max_cars, num_worlds(config)
     _, veh, mu, states, k_drv = jax.eval_shape(arrays, jr.PRNGKey(0), track)
 
     def packed(x):
@@ -583,6 +626,7 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     # make_chunk_fn) then find it compiled.
     pool.submit(expert_controller)
     track = get_track(config.track)
+    race_config = RaceConfig()
     num_shards = config.num_shards()
     pid, nproc = jax.process_index(), jax.process_count()
     mine = [k for k in range(num_shards) if k % nproc == pid]
@@ -608,7 +652,7 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     # two took twice as long).
     run = first = None
     if todo:
-        chunk = make_chunk_fn(config, track)
+        chunk = make_chunk_fn(config, track, race_config)
         params_a, states_a, keys_a = _shard_shapes(config, track, arrays)
         lowered = chunk.lower(params_a.replace(track=track), states_a, keys_a)
         first = pool.submit(shard, todo[0])
@@ -618,15 +662,13 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
         world_params, states, n, keys, params, packing = first.result() if j == 0 else shard(k)
         w = packing.num_worlds
         params_s, states_s, keys_s = _mesh_put((world_params.replace(track=None), states, keys), w)
-        rec, swaps, pers, overflow = run(params_s.replace(track=track), states_s, keys_s)
+        rec, pers, overflow = run(params_s.replace(track=track), states_s, keys_s)
         # The writer copies each race's cars from the world records as it
         # encodes them (padding worlds unread), in its thread while the next
         # chunk computes.
-        races = race_records(rec, overflow, packing, n)
-        swaps, pers = jax.tree_util.tree_map(lambda x: np.asarray(x)[:w], (swaps, pers))
-        swaps = packing.unpack(swaps).sum(axis=1)
-        pers = jax.tree_util.tree_map(packing.unpack, pers)
-        metas = _race_meta(config, k, n, swaps, pers, params)
+        races = race_records(rec, overflow, packing, n, config.episodes_per_start)
+        pers = jax.tree_util.tree_map(lambda x: packing.unpack(np.asarray(x)[:w]), pers)
+        metas = _race_meta(config, k, n, pers, params, race_config.dt)
         pending.append(pool.submit(write, k, races, metas))
         samples_done += sum(int(np.count_nonzero(race["active"])) for race in races)
         if progress:
