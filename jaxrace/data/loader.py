@@ -19,11 +19,21 @@ the consumer works on the current one; nothing needs a Python thread.
 
 Determinism: the sample order depends only on (seed, epoch) and the race ids;
 motion dropout draws from ``fold_in(fold_in(PRNGKey(seed), epoch), batch)``.
+
+Scene weighting (off unless a :class:`SceneWeighting` is given): samples of
+an ego car within a window around an event it takes part in (an overtake,
+made or suffered, the start of a defence or of a yield, by default; the
+events of :mod:`jaxrace.data.interactions`, counted from the records as
+``jaxrace inspect`` counts them) appear ``repeat`` times in every epoch,
+the others once, so the rarer racing the driver must learn weighs more in
+the loss without inventing any sample. An epoch is then a permutation of
+that multiset, drawn as above.
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 from typing import Iterator, Sequence
 
 import jax
@@ -33,8 +43,46 @@ import numpy as np
 from flax import struct
 
 from jaxrace.data import features as Fe
+from jaxrace.data import interactions
 from jaxrace.data.store import Dataset
 from jaxrace.errors import JaxraceError
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneWeighting:
+    """Oversampling of the samples around the racing events of their ego car.
+
+    Attributes:
+      events: the events looked for (names of
+        :data:`jaxrace.data.interactions.CAR_EVENTS`).
+      before_s: seconds of samples before the event's record that count as
+        around it; after_s: seconds after it.
+      repeat: times such a sample appears in an epoch (an integer >= 2; the
+        other samples appear once).
+    """
+
+    events: tuple[str, ...] = ("overtake", "defend", "yield")
+    before_s: float = 2.0
+    after_s: float = 2.0
+    repeat: int = 4
+
+    def __post_init__(self):
+        object.__setattr__(self, "events", tuple(self.events))
+        bad = [e for e in self.events if e not in interactions.CAR_EVENTS]
+        if bad or not self.events:
+            raise JaxraceError(f"SceneWeighting.events: unknown or no events {bad or []}; choose from "
+                               f"{', '.join(interactions.CAR_EVENTS)}")
+        for name in ("before_s", "after_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v < float("inf"):
+                raise JaxraceError(f"SceneWeighting.{name} must be a finite number >= 0, got {v!r}")
+        if isinstance(self.repeat, bool) or not isinstance(self.repeat, int) or self.repeat < 2:
+            raise JaxraceError(f"SceneWeighting.repeat must be an integer >= 2, got {self.repeat!r}")
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "SceneWeighting | None":
+        """The inverse of ``dataclasses.asdict`` (None stays None: no weighting)."""
+        return None if d is None else cls(**d)
 
 
 @struct.dataclass
@@ -85,6 +133,9 @@ class Loader:
       drop_last: drop the ragged end of an epoch (fixed shapes either way:
         False pads the last batch, ``weight`` 0).
       prefetch: batches dispatched ahead of the one handed out.
+      weighting: None (every sample once per epoch) or a
+        :class:`SceneWeighting`: the samples around racing events of their
+        ego car appear ``repeat`` times per epoch.
 
     Raises:
       JaxraceError: bad arguments, races on different tracks, no valid sample.
@@ -92,7 +143,8 @@ class Loader:
 
     def __init__(self, dataset: Dataset, race_ids: Sequence[int], config: Fe.FeatureConfig = Fe.FeatureConfig(),
                  *, batch_size: int = 512, seed: int = 0, kind: str = "tpp", shuffle: bool = True,
-                 dropout: bool = True, scene: str | None = None, drop_last: bool = True, prefetch: int = 2):
+                 dropout: bool = True, scene: str | None = None, drop_last: bool = True, prefetch: int = 2,
+                 weighting: SceneWeighting | None = None):
         if not isinstance(config, Fe.FeatureConfig):
             raise JaxraceError(f"config must be a FeatureConfig, got {type(config).__name__}")
         if kind not in Fe.KINDS:
@@ -103,6 +155,8 @@ class Loader:
             raise JaxraceError(f"prefetch must be an integer >= 0, got {prefetch!r}")
         if scene is not None and scene not in Fe.SCENES:
             raise JaxraceError(f"unknown scene {scene!r}; choose one of {sorted(Fe.SCENES)}")
+        if weighting is not None and not isinstance(weighting, SceneWeighting):
+            raise JaxraceError(f"weighting must be a SceneWeighting or None, got {type(weighting).__name__}")
         ids = np.asarray(race_ids, dtype=np.int64).reshape(-1)
         if ids.size == 0:
             raise JaxraceError("race_ids is empty")
@@ -121,6 +175,7 @@ class Loader:
         self.scene = scene
         self.drop_last = bool(drop_last)
         self.prefetch = int(prefetch)
+        self.weighting = weighting
         self.race_ids = np.sort(ids)  # sorted: each shard is decoded once
         self._next_epoch = 0
         self._build()
@@ -129,7 +184,8 @@ class Loader:
         ds, cfg = self.dataset, self.config
         rcp = self.kind != "tpp"
         shared0, checked = None, set()
-        packed, masks = [], []
+        packed, masks, around = [], [], []
+        wt = self.weighting
         for k in self.race_ids:
             shard = ds.locate(int(k))[0]
             if shard not in checked:  # every race of a shard shares its track
@@ -143,6 +199,12 @@ class Loader:
                 checked.add(shard)
             rec = ds.race(int(k))
             h = Fe.host_race_arrays(rec, rcp=rcp)
+            if wt is not None:
+                dt = 1.0 / Fe.SAMPLE_RATE_HZ
+                ev = interactions.race_events(rec, dt=dt, car_length_m=interactions.car_lengths(rec["meta"]),
+                                              track_length_m=shared0.get("length_m"))
+                around.append(interactions.within_window(interactions.car_events(ev, wt.events),
+                                                         round(wt.before_s / dt), round(wt.after_s / dt)))
             del rec
             if self.kind == "rcp":
                 mask = h["pose"][..., 4] > 0.5
@@ -166,20 +228,29 @@ class Loader:
                 h[name] = None  # free as we go
             return out
 
-        rows, cars, race_of = [], [], []
+        rows, cars, race_of, weighted = [], [], [], []
         for j, mask in enumerate(masks):
             t, c = np.nonzero(mask)
             rows.append(t.astype(np.int64) + j * t_len)
             cars.append(c)
             race_of.append(np.full(t.shape, j))
+            if wt is not None:
+                weighted.append(around[j][t, c])
         self._rows = np.concatenate(rows).astype(np.int32)
         self._cars = np.concatenate(cars).astype(np.int32)
         self._race_index = np.concatenate(race_of).astype(np.int32)
+        # The samples of an epoch: every valid one, those around events repeated.
+        self._epoch_samples = np.arange(self._rows.size)
+        self.num_weighted = 0
+        if wt is not None:
+            hot = np.flatnonzero(np.concatenate(weighted))
+            self.num_weighted = int(hot.size)
+            self._epoch_samples = np.concatenate([self._epoch_samples, np.repeat(hot, wt.repeat - 1)])
         self._t_len = t_len
         if self._rows.size == 0:
             raise JaxraceError(f"no valid samples in {len(packed)} races (kind {self.kind!r}, scene "
                                f"{self.scene!r}, past {cfg.past_steps} + future {cfg.future_steps} steps)")
-        if self.drop_last and self._rows.size < self.batch_size:
+        if self.drop_last and self._epoch_samples.size < self.batch_size:
             raise JaxraceError(f"{self._rows.size} valid samples make no full batch of {self.batch_size}")
         pose, s_arr, rcp_arr = stack("pose"), stack("s"), stack("rcp")
         self.track = Fe.track_from_shared(shared0)
@@ -192,12 +263,18 @@ class Loader:
 
     @property
     def num_samples(self) -> int:
-        """Valid samples over all races (one epoch, before dropping the ragged end)."""
+        """Valid samples over all races."""
         return int(self._rows.size)
+
+    @property
+    def epoch_size(self) -> int:
+        """Samples one epoch draws (before dropping the ragged end): :attr:`num_samples`, plus
+        ``repeat - 1`` more for each of the :attr:`num_weighted` samples around events when weighted."""
+        return int(self._epoch_samples.size)
 
     def __len__(self) -> int:
         """Batches per epoch."""
-        n, b = self.num_samples, self.batch_size
+        n, b = self.epoch_size, self.batch_size
         return n // b if self.drop_last else -(-n // b)
 
     @property
@@ -207,11 +284,10 @@ class Loader:
     # Batches.
 
     def order(self, epoch: int) -> np.ndarray:
-        """Sample order of ``epoch`` (indices into the valid-sample list)."""
-        n = self.num_samples
+        """Sample order of ``epoch`` (indices into the valid-sample list; repeated ones when weighted)."""
         if not self.shuffle:
-            return np.arange(n)
-        return np.random.default_rng((self.seed, int(epoch))).permutation(n)
+            return self._epoch_samples
+        return self._epoch_samples[np.random.default_rng((self.seed, int(epoch))).permutation(self.epoch_size)]
 
     def _dispatch(self, idx: np.ndarray, weight: np.ndarray, key) -> Batch:
         rows, cars = self._rows[idx], self._cars[idx]

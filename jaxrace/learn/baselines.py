@@ -31,6 +31,7 @@ import numpy as np
 from flax import nnx
 
 from jaxrace.data.features import FeatureConfig
+from jaxrace.data.loader import SceneWeighting
 from jaxrace.errors import JaxraceError
 from jaxrace.learn import trainer as T
 from jaxrace.models import baselines as B
@@ -55,6 +56,9 @@ class _TrainCommon:
       eval_every: evaluate every this many steps (0: only at the end).
       log_every: a train line every this many steps.
       steps_per_call: optimiser steps per jitted call.
+      scene_weighting: None (every training sample once per epoch, as the
+        study trains), or the :class:`~jaxrace.data.loader.SceneWeighting`
+        that repeats the training samples around overtakes, defences and yields.
     """
 
     features: FeatureConfig = FeatureConfig(motion_dropout=0.1)
@@ -67,8 +71,12 @@ class _TrainCommon:
     eval_every: int = 2000
     log_every: int = 100
     steps_per_call: int = 1
+    scene_weighting: SceneWeighting | None = None
 
     def __post_init__(self):
+        if self.scene_weighting is not None and not isinstance(self.scene_weighting, SceneWeighting):
+            raise JaxraceError(f"{type(self).__name__}.scene_weighting must be a SceneWeighting or None, "
+                               f"got {type(self.scene_weighting).__name__}")
         if not isinstance(self.features, FeatureConfig):
             raise JaxraceError(f"{type(self).__name__}.features must be a FeatureConfig, "
                                f"got {type(self.features).__name__}")
@@ -255,7 +263,7 @@ def train_baseline(name: str, data_dir: str, out_dir: str, config=None, *, progr
     else:
         train_ids, val_ids = np.arange(len(ds)), np.zeros(0, np.int64)
     train = Loader(ds, train_ids, cfg.features, batch_size=cfg.batch_size, seed=cfg.seed, kind="tpp",
-                   dropout=True)
+                   dropout=True, weighting=cfg.scene_weighting)
     val = None
     if len(val_ids):
         val = Loader(ds, val_ids, cfg.features, batch_size=cfg.batch_size, seed=cfg.seed, kind="tpp",

@@ -29,7 +29,7 @@ import numpy as np
 from flax import nnx
 
 from jaxrace.data.features import FeatureConfig
-from jaxrace.data.loader import Loader
+from jaxrace.data.loader import Loader, SceneWeighting
 from jaxrace.data.store import Dataset, split
 from jaxrace.errors import JaxraceError
 from jaxrace.eval.open_loop import format_table, open_loop_table
@@ -62,6 +62,9 @@ class TPPConfig:
       eval_batch_size: batch of validation and open-loop evaluation.
       eval_batches: open-loop evaluation batches per scene (0: all).
       standardization_batches: training batches measuring the target statistics.
+      scene_weighting: None (the study's recipe: every training sample once
+        per epoch), or the :class:`~jaxrace.data.loader.SceneWeighting` that
+        repeats the training samples around overtakes, defences and yields.
     """
 
     features: FeatureConfig = FeatureConfig(motion_dropout=0.1)
@@ -79,6 +82,7 @@ class TPPConfig:
     eval_batch_size: int = 256
     eval_batches: int = 16
     standardization_batches: int = 16
+    scene_weighting: SceneWeighting | None = None
 
     def __post_init__(self):
         if not isinstance(self.features, FeatureConfig):
@@ -96,6 +100,9 @@ class TPPConfig:
                 raise JaxraceError(f"TPPConfig.{name} must be an integer >= 0, got {v!r}")
         if not 0.0 < self.val_fraction < 1.0:
             raise JaxraceError(f"TPPConfig.val_fraction must be in (0, 1), got {self.val_fraction!r}")
+        if self.scene_weighting is not None and not isinstance(self.scene_weighting, SceneWeighting):
+            raise JaxraceError(f"TPPConfig.scene_weighting must be a SceneWeighting or None, "
+                               f"got {type(self.scene_weighting).__name__}")
 
 
 def cpu_recipe() -> TPPConfig:
@@ -204,8 +211,9 @@ def config_from_dict(d: dict) -> TPPConfig:
     feats["horizons_s"] = tuple(feats["horizons_s"])
     model = TPPModelConfig(encoder=MobileNetConfig(**enc), flow=NAFConfig(**m["flow"]), plan=PlanConfig(**m["plan"]),
                            relative_to_cv=m.get("relative_to_cv", False))  # runs before the option: False
-    rest = {k: v for k, v in d.items() if k not in ("features", "model", "optim")}
-    return TPPConfig(features=FeatureConfig(**feats), model=model, optim=OptimConfig(**d["optim"]), **rest)
+    rest = {k: v for k, v in d.items() if k not in ("features", "model", "optim", "scene_weighting")}
+    return TPPConfig(features=FeatureConfig(**feats), model=model, optim=OptimConfig(**d["optim"]),
+                     scene_weighting=SceneWeighting.from_dict(d.get("scene_weighting")), **rest)
 
 
 def build_model(cfg: TPPConfig) -> TPP:
@@ -296,7 +304,7 @@ def train(data_dir: str, run_dir: str, cfg: TPPConfig, *, progress: bool = True,
         raise JaxraceError(f"{data_dir}: {len(ds)} races leave an empty train or validation split at "
                            f"val_fraction {cfg.val_fraction}")
     train_loader = Loader(ds, train_ids, cfg.features, batch_size=cfg.batch_size, seed=cfg.seed, kind="tpp",
-                          dropout=True)
+                          dropout=True, weighting=cfg.scene_weighting)
     val_loader = Loader(ds, val_ids, cfg.features, batch_size=cfg.eval_batch_size, seed=cfg.seed, kind="tpp",
                         dropout=False, drop_last=False)
     model = build_model(cfg)
