@@ -1,6 +1,7 @@
 """Times `jaxrace generate` end to end from a cold start and prints one JSON line.
 
     python benchmarks/generate.py --hours 60 --out /tmp/jaxrace-60h
+    python benchmarks/generate.py --hours 60 --race-races 256 --save
 
 Runs the CLI in a fresh process (imports, track and race line, compile,
 simulation, compression and writing all included; the install excluded) with
@@ -8,6 +9,16 @@ the persistent compilation cache disabled, so the compile counts too. The
 folder is deleted first. ``devices``: the devices the command split its
 worlds over (JAX's local devices: on a CPU one per core, or ``--cpu-devices
 N``, which sets ``JAXRACE_CPU_DEVICES``; ``jaxrace._runtime``).
+
+The row also holds the racing in the dataset, as ``jaxrace inspect`` counts
+it (the counts the writer stored, :mod:`jaxrace.data.interactions`): each
+interaction's count, per car-hour and per car per 10 laps. With
+``--race-races N`` it runs ``jaxrace race`` on the same track with the same
+experts (``--cars`` the dataset's most cars, 5 laps, N races) after the
+timing and adds its rates (``race_*``) and the dataset's rate over the race
+command's (``*_vs_race``): whether the demonstrations hold the racing of full
+races. ``--save`` appends the row to ``benchmarks/results/generate.jsonl``
+(:func:`jaxrace.results.save`).
 """
 
 from __future__ import annotations
@@ -29,6 +40,11 @@ def main():
     parser.add_argument("--out", default="/tmp/jaxrace-bench-generate")
     parser.add_argument("--races-per-shard", type=int, default=512)
     parser.add_argument("--episode-steps", type=int, default=1000)
+    parser.add_argument("--episodes-per-start", type=int, default=None,
+                        help="races recorded from each start (default: the command's)")
+    parser.add_argument("--race-races", type=int, default=0,
+                        help="also race N full races of the same experts and compare the rates (0: no)")
+    parser.add_argument("--save", action="store_true", help="append the row to benchmarks/results/generate.jsonl")
     parser.add_argument("--keep", action="store_true", help="keep the dataset folder")
     parser.add_argument("--warm-cache", action="store_true", help="allow the persistent compilation cache")
     parser.add_argument("--cpu-devices", type=int, default=None,
@@ -43,6 +59,12 @@ def main():
         env["JAXRACE_CPU_DEVICES"] = str(args.cpu_devices)
     cmd = [sys.executable, "-m", "jaxrace.cli", "generate", "--hours", str(args.hours), "--out", str(out),
            "--races-per-shard", str(args.races_per_shard), "--episode-steps", str(args.episode_steps), "--quiet"]
+    if args.episodes_per_start is not None:
+        cmd += ["--episodes-per-start", str(args.episodes_per_start)]
+    if args.save:
+        from jaxrace.results import results_dir
+
+        _check_writable(results_dir())  # before the long run, not after it
     t0 = time.perf_counter()
     subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
     seconds = time.perf_counter() - t0
@@ -51,17 +73,70 @@ def main():
     size = sum(p.stat().st_size for p in out.iterdir())
     import jax
 
-    print(json.dumps({
+    from jaxrace.data import Dataset
+
+    config = manifest["config"]
+    row = {
         "benchmark": "generate", "hours_requested": args.hours, "seconds": round(seconds, 2),
         "glibc_tunables": env.get("GLIBC_TUNABLES", ""),  # (huge pages: jaxrace._runtime)
         "bytes": size, "samples": totals["samples"], "car_hours": round(totals["car_hours"], 3),
         "car_hours_per_s": round(totals["car_hours"] / seconds, 4), "races": totals["races"],
         "shards": totals["shards"], "devices": manifest["extra"]["devices_per_process"],
         "races_per_shard": args.races_per_shard, "episode_steps": args.episode_steps,
+        "episodes_per_start": config.get("episodes_per_start", 1), "track": config["track"],
         "cold_cache": not args.warm_cache, "device": jax.devices()[0].platform, "cpu_count": os.cpu_count(),
-        "machine": platform.machine()}))
+        "machine": platform.machine()}
+    summary = Dataset(out).summary()
+    row["starts"] = summary["starts"]
+    racing = next(iter(summary["interactions"].values()))  # (one track per generated dataset)
+    row["laps"] = racing["laps"]
+    for key, value in racing.items():
+        if isinstance(value, dict):
+            row[key] = value["count"]
+            row[f"{key}_per_car_hour"] = value["per_car_hour"]
+            row[f"{key}_per_car_per_10_laps"] = value["per_car_per_10_laps"]
+        elif key.endswith("_share"):
+            row[key] = value
     if not args.keep:
         shutil.rmtree(out, ignore_errors=True)
+    if args.race_races:
+        row.update(_race_comparison(env, config["track"], config["max_cars"], args.race_races, row))
+    print(json.dumps(row))
+    if args.save:
+        from jaxrace.results import save
+
+        save("generate", [row])
+
+
+RACE_COUNTS = ("overtakes", "overtake_attempts", "drafts", "defends", "yields", "contacts")
+
+
+def _race_comparison(env, track: str, cars: int, races: int, row: dict) -> dict:
+    """``jaxrace race`` with the same experts on the same track: its rates and the dataset's over them."""
+    cmd = [sys.executable, "-m", "jaxrace.cli", "race", "--track", track, "--cars", str(cars), "--laps", "5",
+           "--races", str(races), "--json"]
+    race = json.loads(subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout)
+    hours, laps = race["car_hours"], race["laps_completed"]
+    out = {"race_command": " ".join(["jaxrace"] + cmd[3:]), "race_car_hours": hours, "race_laps": laps}
+    for key in RACE_COUNTS:
+        per_hour = race[key] / hours if hours else None
+        per_10 = 10 * race[key] / laps if laps else None
+        out[f"race_{key}_per_car_hour"] = None if per_hour is None else round(per_hour, 3)
+        out[f"race_{key}_per_car_per_10_laps"] = None if per_10 is None else round(per_10, 3)
+        for unit in ("per_car_hour", "per_car_per_10_laps"):
+            mine, theirs = row.get(f"{key}_{unit}"), out[f"race_{key}_{unit}"]
+            out[f"{key}_{unit}_vs_race"] = round(mine / theirs, 3) if mine is not None and theirs else None
+    return out
+
+
+def _check_writable(folder: pathlib.Path) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / ".write-check"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        sys.exit(f"generate.py: error: cannot write results to {folder}: {e.strerror or e}")
 
 
 if __name__ == "__main__":

@@ -284,7 +284,7 @@ def _add_data(sub):
     p.add_argument("--races-per-shard", type=int, default=512,
                    help="most races per jitted chunk and shard (default 512; the plan may use fewer)")
     p.add_argument("--episode-steps", type=int, default=1000, help="steps per race (100 Hz)")
-    p.add_argument("--episodes-per-start", type=int, default=6,
+    p.add_argument("--episodes-per-start", type=int, default=16,
                    help="races recorded from each rolling start: the first is the start, each later one "
                         "continues the race under way (default %(default)s; 1: every race a fresh start)")
     p.add_argument("--randomize", type=float, default=0.0, help="relative jitter of vehicle parameters")

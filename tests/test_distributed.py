@@ -23,7 +23,7 @@ from jaxrace.data.generate import GenerateConfig, generate
 
 # Two small shards, one per process (the shapes of tests/test_generate.py, so
 # the persistent compilation cache serves both).
-CONFIG = GenerateConfig(hours=0.02, races_per_shard=6, episode_steps=150, seed=5)
+CONFIG = GenerateConfig(hours=0.02, races_per_shard=6, episode_steps=150, episodes_per_start=3, seed=5)
 
 WORKER = """
 import json, sys

@@ -42,6 +42,8 @@ def _records(num_races=3, num_steps=3100, num_cars=5, seed=0):
     out["contact"] = rng.integers(-1, num_cars, out["contact"].shape).astype(np.int8)
     out["active"] = np.ones_like(out["active"])
     for k in range(num_races):
+        contact = out["contact"][k]
+        contact[contact >= k + 2] = -1  # (a partner is a car of the race)
         for name, f in F.CAR_FIELDS.items():
             out[name][k, :, k + 2:] = f.fill
     return out

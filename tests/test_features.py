@@ -478,3 +478,67 @@ def test_loader_eval_padding_scene_and_errors(tiny):
             Loader(tiny, [0], cfg, **kwargs)
     with pytest.raises(JaxraceError, match="race id 99"):
         Loader(tiny, [0, 99], cfg)
+
+
+def test_scene_weighting_repeats_the_samples_around_an_overtake(tmp_path):
+    from jaxrace.data.loader import SceneWeighting
+
+    # Two races of two cars on the straight: in race 0 car 0 (at 60 m/s)
+    # passes car 1 (50 m/s, 25.05 m ahead) between records 250 and 251; in race 1 nobody passes.
+    t_len = 600
+    t = np.arange(t_len)[:, None] * DT
+    recs = {name: [] for name in CAR_FIELDS}
+    for s in (np.concatenate([60 * t, 25.05 + 50 * t], 1), np.concatenate([50 * t, 30 + 50 * t], 1)):
+        x, y, yaw = on_track(s, np.array([[-1.0, 1.0]]))
+        rec = records(x, y, yaw, 50.0, s=s, seed=1)
+        rec["ey"] = np.broadcast_to([-1.0, 1.0], s.shape).astype(np.float32)
+        rec["contact"][:] = -1
+        rec["tactic"][:] = 0
+        for name, f in CAR_FIELDS.items():
+            a = rec[name]
+            recs[name].append(np.round(a) if f.np_dtype.kind in "iu" else a)
+    recs = {k: np.stack(v) for k, v in recs.items()}
+    info = S.write_shard(S.shard_path(tmp_path, 0), recs, [{"id": "0/0"}, {"id": "0/1"}], stadium_shared())
+    S.write_manifest(tmp_path, {"seed": 0}, [info])
+    ds = S.Dataset(tmp_path)
+    assert ds.shard(0).race_stats[0]["overtakes"] == 1 and ds.shard(0).race_stats[1]["overtakes"] == 0
+    cfg = Fe.FeatureConfig()
+    plain = Loader(ds, [0, 1], cfg, batch_size=50, seed=3, kind="tpp", dropout=False)
+    wt = SceneWeighting(events=("overtake",), before_s=0.5, after_s=1.0, repeat=3)
+    weighted = Loader(ds, [0, 1], cfg, batch_size=50, seed=3, kind="tpp", dropout=False, weighting=wt)
+    assert weighted.num_samples == plain.num_samples
+    # Both cars of race 0 from 0.5 s before the pass (record 251) to 1 s after it, where valid.
+    valid = Fe.valid_mask(ds.race(0), cfg)
+    window = np.zeros_like(valid)
+    window[251 - 50:251 + 100 + 1] = True
+    hot = int((valid & window).sum())
+    assert weighted.num_weighted == hot > 100
+    assert weighted.epoch_size == plain.num_samples + 2 * hot and len(weighted) == weighted.epoch_size // 50
+    # Every epoch holds each sample around the pass 3 times, every other sample once.
+    for epoch in (0, 1):
+        order = weighted.order(epoch)
+        key = weighted._race_index[order] * 10**6 + weighted._rows[order] % weighted._t_len * 10 + weighted._cars[order]
+        _, times = np.unique(key, return_counts=True)
+        assert sorted(set(times)) == [1, 3] and (times == 3).sum() == hot
+    # The batches draw those samples at their weight: in the first batches of an
+    # epoch (without replacement from the epoch's multiset) the share of samples
+    # around the pass is 3 hot / (n + 2 hot) within 6 standard deviations (the
+    # seed is fixed, so this is one draw; its deviation is far inside the bound).
+    batches = list(weighted.epoch(0))[:10]
+    t_b = np.concatenate([b.t for b in batches])
+    race_b = np.concatenate([b.race for b in batches])
+    share = np.mean((race_b == 0) & (t_b >= 201) & (t_b <= 351))
+    m, n_all = t_b.size, weighted.epoch_size
+    p = 3 * hot / n_all
+    sigma = np.sqrt(p * (1 - p) / m * (n_all - m) / (n_all - 1))
+    assert abs(share - p) < 6 * sigma and share > 1.5 * hot / plain.num_samples
+    # The same seed gives the same epochs; the unweighted loader keeps its order.
+    np.testing.assert_array_equal(weighted.order(0), Loader(ds, [0, 1], cfg, batch_size=50, seed=3, kind="tpp",
+                                                            dropout=False, weighting=wt).order(0))
+    np.testing.assert_array_equal(plain.order(0), np.random.default_rng((3, 0)).permutation(plain.num_samples))
+    for bad, text in ((dict(repeat=1), "repeat must be an integer >= 2"), (dict(events=("wheelie",)), "wheelie"),
+                      (dict(before_s=-1.0), "before_s must be a finite number >= 0")):
+        with pytest.raises(JaxraceError, match=text):
+            SceneWeighting(**bad)
+    with pytest.raises(JaxraceError, match="weighting must be a SceneWeighting"):
+        Loader(ds, [0, 1], cfg, weighting={"repeat": 3})

@@ -171,7 +171,8 @@ def test_contacts_in_a_race_packed_behind_another_name_its_own_cars():
 
 
 @pytest.mark.parametrize("hours, kwargs", [
-    (60.0, {}), (0.5, {}), (60.0, dict(episodes_per_start=1)), (0.02, dict(races_per_shard=6, episode_steps=150)),
+    (60.0, {}), (0.5, {}), (60.0, dict(episodes_per_start=1)),
+    (0.02, dict(races_per_shard=6, episode_steps=150, episodes_per_start=1)),
     (0.02, dict(races_per_shard=6, episode_steps=150, episodes_per_start=3)),
     (0.3, dict(max_cars=3, solo_fraction=0.6, episode_steps=3000, races_per_shard=64, episodes_per_start=5)),
     (5.0, dict(max_cars=1, races_per_shard=7, episodes_per_start=1)), (1.0, dict(solo_fraction=1.0)),
@@ -199,6 +200,14 @@ def test_the_shard_plan_holds_the_hours_asked_for(hours, kwargs):
         assert set(np.unique(sizes[sizes > 1])) <= set(range(2, config.max_cars + 1))
     # The sized configuration plans the same shards.
     assert config.sized().plan() == (shards, races) and config.sized().num_shards() == shards
+
+
+def test_a_start_must_fit_a_shard():
+    from jaxrace.errors import JaxraceError
+
+    for bad in (dict(races_per_shard=6), dict(episodes_per_start=0)):
+        with pytest.raises(JaxraceError, match="--episodes-per-start must be between 1 and the races per shard"):
+            GenerateConfig(hours=1.0, **bad).plan()
 
 
 def test_generation_programs_take_the_cpu_compiler_options_on_cpu_only():

@@ -115,13 +115,16 @@ def test_experts_see_only_their_own_race():
 
 
 def test_packing_fills_worlds_and_each_race_once():
-    config = GenerateConfig(hours=60).sized()
-    sizes = np.random.default_rng(0).permutation(config.field_sizes(config.races_per_shard))
-    worlds = pack_worlds(sizes, 11)
-    assert sorted(r for w in worlds for r in w) == list(range(len(sizes)))
-    assert all(sum(sizes[r] for r in w) <= 11 for w in worlds)
-    assert sizes.sum() / (11 * len(worlds)) > 0.98  # the default mix leaves almost no slot empty
-    assert pack_worlds(sizes, 11) == worlds  # a pure function of the sizes
+    # Hundreds of races per shard leave almost no slot empty; the default's
+    # few dozen starts per shard (16 races each) a few per cent.
+    for config, full in ((GenerateConfig(hours=60, episodes_per_start=1).sized(), 0.98),
+                         (GenerateConfig(hours=60).sized(), 0.95)):
+        sizes = np.random.default_rng(0).permutation(config.field_sizes(config.starts_per_shard))
+        worlds = pack_worlds(sizes, 11)
+        assert sorted(r for w in worlds for r in w) == list(range(len(sizes)))
+        assert all(sum(sizes[r] for r in w) <= 11 for w in worlds)
+        assert sizes.sum() / (11 * len(worlds)) > full
+        assert pack_worlds(sizes, 11) == worlds  # a pure function of the sizes
     with pytest.raises(JaxraceError, match="field sizes must be in 1..11"):
         pack_worlds([3, 12], 11)
 
@@ -130,9 +133,10 @@ def test_every_shard_packs_into_the_world_count_the_chunk_is_compiled_for():
     # The chunk is lowered for num_worlds(config) before any shard exists; every
     # shard's field sizes, in whatever order its key draws, must pack into as many.
     rng = np.random.default_rng(3)
-    for config in (GenerateConfig(hours=60).sized(), GenerateConfig(max_cars=5, races_per_shard=37),
-                   GenerateConfig(max_cars=1, races_per_shard=9), GenerateConfig(solo_fraction=0.6)):
-        sizes = config.field_sizes(config.races_per_shard)
+    for config in (GenerateConfig(hours=60).sized(), GenerateConfig(max_cars=5, races_per_shard=37 * 16),
+                   GenerateConfig(max_cars=1, races_per_shard=9, episodes_per_start=1),
+                   GenerateConfig(hours=60, episodes_per_start=1).sized(), GenerateConfig(solo_fraction=0.6)):
+        sizes = config.field_sizes(config.starts_per_shard)
         counts = {Packing(rng.permutation(sizes), config.max_cars).num_worlds for _ in range(5)}
         assert counts == {generate_mod.num_worlds(config)}
 

@@ -170,7 +170,8 @@ def tiny_dataset(tmp_path_factory):
     from jaxrace.data.generate import GenerateConfig, generate
 
     data = tmp_path_factory.mktemp("tpp_data")
-    generate(data, GenerateConfig(hours=0.01, races_per_shard=8, episode_steps=100, max_cars=4, seed=3),
+    generate(data, GenerateConfig(hours=0.01, races_per_shard=8, episode_steps=100, episodes_per_start=1,
+                                   max_cars=4, seed=3),
              progress=False, log=lambda *a, **k: None)
     return str(data)
 

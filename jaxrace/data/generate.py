@@ -4,27 +4,40 @@ Every car of every race is a demonstrator seen from its own seat, so "hours"
 are car-hours at 100 Hz: 60 h = 21.6 M samples.
 
 One shard = one jitted chunk: ``races_per_shard`` races of ``episode_steps``
-steps with ``max_cars`` slots. Each race is a rolling start of a pack at a
+steps with ``max_cars`` slots, made from S = ``races_per_shard //
+episodes_per_start`` starts. A start is a rolling start of a pack at a
 random place on the track (gaps, offsets and speeds drawn; see
-:func:`jaxrace.race.grid.random_pack`), so even short episodes hold drafting,
-overtaking and yielding; the field size is 1 (a solo lap) with probability
-``solo_fraction`` and otherwise uniform in 2..max_cars. The field sizes of a
-shard are a stratified sample of that mix (its quantiles at (k + 1/2) / R,
-in an order drawn from the shard's key), so the car count of every shard is
-known before it is simulated and the dataset holds at least the requested
-car-hours (:meth:`GenerateConfig.plan`) instead of missing them by the luck
-of the draw. Personalities are drawn per car, and vehicle parameters and
-road friction are optionally randomised.
+:func:`jaxrace.race.grid.random_pack`), simulated for ``episodes_per_start``
+episodes and stored as that many races: the first is the start itself, each
+later one begins where the one before ended, in the middle of the race
+under way. The first seconds after a rolling start hold little passing
+(the pack settles into line) where later ones hold the drafting, passing
+and defending of full races, so recording the race under way is what gives
+a dataset the racing of full races, at no extra simulation: every simulated
+step is recorded. The price is the chunk's width: S starts instead of
+``races_per_shard`` races run side by side, for ``episodes_per_start``
+times as many steps. On a CPU the cost of a car-step hardly changes with
+the number of worlds down to a few dozen; a GPU, which runs a step's worlds
+in parallel, wants more starts per shard (``--races-per-shard``);
+``benchmarks/generate.py`` measures the whole run. The field size is 1 (a solo lap)
+with probability ``solo_fraction`` and otherwise uniform in 2..max_cars, per
+start. The field sizes of a shard are a stratified sample of that mix (its
+quantiles at (k + 1/2) / S, in an order drawn from the shard's key), so the
+car count of every shard is known before it is simulated and the dataset
+holds at least the requested car-hours (:meth:`GenerateConfig.plan`)
+instead of missing them by the luck of the draw. Personalities are drawn
+per car, and vehicle parameters and road friction are optionally
+randomised; all travel with a start's cars into its later races.
 
-Packing: a race of n cars needs n slots, not ``max_cars``, so the races of
+Packing: a start of n cars needs n slots, not ``max_cars``, so the starts of
 a shard are packed into worlds of ``max_cars`` slots (first-fit decreasing
-by field size: about 5.7 cars fill 11 slots per race on average, the packed
-worlds are more than 99 % full) and simulated together; cars of different
-races in one world do not interact (:attr:`jaxrace.race.state.RaceParams.group`).
-The writer copies each race's cars from their world slots
-(:func:`race_records`), so the files hold one race per race index with its
-cars in slots 0..n-1 of ``max_cars`` (the later slots are not stored and
-read back as the fills: format version 2).
+by field size: about 5.7 cars fill 11 slots per start on average) and
+simulated together; cars of different starts in one world do not interact
+(:attr:`jaxrace.race.state.RaceParams.group`). The writer copies each race's
+cars from their world slots (:func:`race_records`), so the files hold one
+race per race index with its cars in slots 0..n-1 of ``max_cars`` (the later
+slots are not stored and read back as the fills), and a contact's partner
+as its slot in the race: the world slot less the race's first.
 
 Per car and step the shard keeps the state the expert acted on (pose,
 velocities, yaw rate, steering, Frenet s/ey/epsi, laps, the last contact
@@ -110,7 +123,7 @@ class GenerateConfig:
     solo_fraction: float = 0.15
     races_per_shard: int = 512
     episode_steps: int = 1000
-    episodes_per_start: int = 6
+    episodes_per_start: int = 16
     seed: int = 0
     randomize: float = 0.0
     mu_range: tuple[float, float] = (1.0, 1.0)
@@ -159,6 +172,7 @@ class GenerateConfig:
         fewest races per shard (a multiple of ``episodes_per_start``: whole starts), whose field sizes
         hold at least the requested car-hours plus :data:`RETIRE_MARGIN` (cars that retire before
         the episode ends stop being logged)."""
+        self.validate()
         target = self.hours * SAMPLES_PER_CAR_HOUR * (1.0 + RETIRE_MARGIN)
         cap, steps = self.starts_per_shard, self.start_steps
         shards = max(1, math.ceil(target / (cap * steps * self.expected_cars)))

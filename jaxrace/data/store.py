@@ -310,7 +310,9 @@ def write_shard(path, records: dict, race_meta: Sequence[dict], shared_meta: dic
       path: final file name, usually :func:`shard_path`.
       records: every :data:`~jaxrace.data.format.CAR_FIELDS` name -> array
         (R, T, C, *shape); cast to the field's dtype (integers are range
-        checked, float16 fields overflow checked). Each race's messages hold
+        checked, float16 fields overflow checked; an active car's
+        ``contact`` must name a slot of its race, as the interaction counts
+        in the race's stats need). Each race's messages hold
         its slots up to the last one that is ever active or holds a value
         other than its field's fill (:func:`_stored_cars`); the later slots
         read back as the fills.

@@ -388,7 +388,8 @@ def prepare_policies(track_name: str, work_dir: str, config: TableConfig | None 
         data_dir = os.path.join(work_dir, "data")
         gen = GenerateConfig(hours=config.hours, track=track_name, max_cars=config.max_cars,
                              solo_fraction=config.solo_fraction, episode_steps=config.episode_steps,
-                             races_per_shard=config.races_per_shard, seed=config.seed)
+                             races_per_shard=config.races_per_shard, seed=config.seed,
+                             episodes_per_start=1)  # (solo-heavy long episodes: every race a start of its own)
         generate(data_dir, gen, progress=progress, log=log)
         log(f"data ready ({time.perf_counter() - t0:.0f} s)")
         model, _ = train_rcp_on_dataset(data_dir, sup_dir, config.rcp, progress=progress, log=log)

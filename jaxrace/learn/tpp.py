@@ -119,7 +119,10 @@ def cpu_recipe() -> TPPConfig:
 
 
 def full_recipe() -> TPPConfig:
-    """The full recipe for a GPU: the paper's encoders, batch 512, 20 k steps."""
+    """The full recipe for a GPU: the paper's encoders, batch 512, 20 k steps.
+
+    Both recipes train on every sample once per epoch, as the study does (no
+    ``scene_weighting``)."""
     return TPPConfig()
 
 
