@@ -13,12 +13,10 @@ N``, which sets ``JAXRACE_CPU_DEVICES``; ``jaxrace._runtime``).
 The row also holds the racing in the dataset, as ``jaxrace inspect`` counts
 it (the counts the writer stored, :mod:`jaxrace.data.interactions`): each
 interaction's count, per car-hour and per car per 10 laps. With
-``--race-races N`` it runs ``jaxrace race`` on the same track with the same
-experts (``--cars`` the dataset's most cars, 5 laps, N races) after the
-timing and adds its rates (``race_*``) and the dataset's rate over the race
-command's (``*_vs_race``): whether the demonstrations hold the racing of full
-races. ``--save`` appends the row to ``benchmarks/results/generate.jsonl``
-(:func:`jaxrace.results.save`).
+``--race-races N`` it then runs ``jaxrace race`` on the same track with the
+same experts (``--cars`` the dataset's most cars, 5 laps, N races) and adds
+its rates (``race_*``) and the dataset's rate over the race command's
+(``*_vs_race``): whether the demonstrations hold the racing of full races.
 """
 
 from __future__ import annotations
@@ -33,6 +31,8 @@ import subprocess
 import sys
 import time
 
+from jaxrace.results import Rows, add_save_option, run_program
+
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -44,12 +44,13 @@ def main():
                         help="races recorded from each start (default: the command's)")
     parser.add_argument("--race-races", type=int, default=0,
                         help="also race N full races of the same experts and compare the rates (0: no)")
-    parser.add_argument("--save", action="store_true", help="append the row to benchmarks/results/generate.jsonl")
     parser.add_argument("--keep", action="store_true", help="keep the dataset folder")
     parser.add_argument("--warm-cache", action="store_true", help="allow the persistent compilation cache")
     parser.add_argument("--cpu-devices", type=int, default=None,
                         help="JAX CPU devices for the command (default: one per core; 1: no split)")
+    add_save_option(parser, "generate")
     args = parser.parse_args()
+    results = Rows("generate", args.save)
     out = pathlib.Path(args.out)
     shutil.rmtree(out, ignore_errors=True)
     env = dict(os.environ)
@@ -61,10 +62,6 @@ def main():
            "--races-per-shard", str(args.races_per_shard), "--episode-steps", str(args.episode_steps), "--quiet"]
     if args.episodes_per_start is not None:
         cmd += ["--episodes-per-start", str(args.episodes_per_start)]
-    if args.save:
-        from jaxrace.results import results_dir
-
-        _check_writable(results_dir())  # before the long run, not after it
     t0 = time.perf_counter()
     subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
     seconds = time.perf_counter() - t0
@@ -101,11 +98,7 @@ def main():
         shutil.rmtree(out, ignore_errors=True)
     if args.race_races:
         row.update(_race_comparison(env, config["track"], config["max_cars"], args.race_races, row))
-    print(json.dumps(row))
-    if args.save:
-        from jaxrace.results import save
-
-        save("generate", [row])
+    results.emit(row)
 
 
 RACE_COUNTS = ("overtakes", "overtake_attempts", "drafts", "defends", "yields", "contacts")
@@ -129,18 +122,8 @@ def _race_comparison(env, track: str, cars: int, races: int, row: dict) -> dict:
     return out
 
 
-def _check_writable(folder: pathlib.Path) -> None:
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        probe = folder / ".write-check"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        sys.exit(f"generate.py: error: cannot write results to {folder}: {e.strerror or e}")
-
-
 if __name__ == "__main__":
     from jaxrace._runtime import use_huge_pages
 
     use_huge_pages()  # (starts the program again once; jaxrace._runtime)
-    main()
+    sys.exit(run_program(main))
