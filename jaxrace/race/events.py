@@ -29,6 +29,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrace.track.frenet import wrap_progress
+
 CONTACT_REPEAT_S = 1.0  # s: touches of the same two cars at most this far apart are one contact
 
 
@@ -116,10 +118,8 @@ def at_partner(x, partner):
 
 
 def wrap_gap(raw, track_length):
-    """A progress difference wrapped to [-length/2, length/2) (``track_length`` None: as it is)."""
-    if track_length is None:
-        return raw
-    return (raw + 0.5 * track_length) % track_length - 0.5 * track_length
+    """:func:`~jaxrace.track.frenet.wrap_progress` of a progress difference (``track_length`` None: as it is)."""
+    return raw if track_length is None else wrap_progress(raw, track_length)
 
 
 def _xp(x):
