@@ -32,7 +32,7 @@ from flax import nnx
 
 from jaxrace.config import instance, integer, number
 from jaxrace.data.features import FeatureConfig
-from jaxrace.data.loader import Loader
+from jaxrace.data.loader import Loader, SceneWeighting
 from jaxrace.data.store import Dataset, split
 from jaxrace.errors import JaxraceError
 from jaxrace.learn import trainer as T
@@ -58,6 +58,9 @@ class _TrainCommon:
       eval_every: evaluate every this many steps (0: only at the end).
       log_every: a train line every this many steps.
       steps_per_call: optimiser steps per jitted call.
+      scene_weighting: None (every training sample once per epoch, as the
+        study trains), or the :class:`~jaxrace.data.loader.SceneWeighting`
+        that repeats the training samples around overtakes, defences and yields.
     """
 
     features: FeatureConfig = FeatureConfig(motion_dropout=0.1)
@@ -70,9 +73,12 @@ class _TrainCommon:
     eval_every: int = 2000
     log_every: int = 100
     steps_per_call: int = 1
+    scene_weighting: SceneWeighting | None = None
 
     def __post_init__(self):
         owner = type(self).__name__
+        if self.scene_weighting is not None:
+            instance(f"{owner}.scene_weighting", self.scene_weighting, SceneWeighting)
         instance(f"{owner}.features", self.features, FeatureConfig)
         instance(f"{owner}.optim", self.optim, T.OptimConfig)
         for name in ("batch_size", "steps", "log_every", "steps_per_call"):
@@ -244,7 +250,7 @@ def train_baseline(name: str, data_dir: str, out_dir: str, config=None, *, progr
     else:
         train_ids, val_ids = np.arange(len(ds)), np.zeros(0, np.int64)
     train = Loader(ds, train_ids, cfg.features, batch_size=cfg.batch_size, seed=cfg.seed, kind="tpp",
-                   dropout=True)
+                   dropout=True, weighting=cfg.scene_weighting)
     val = None
     if len(val_ids):
         val = Loader(ds, val_ids, cfg.features, batch_size=cfg.batch_size, seed=cfg.seed, kind="tpp",
