@@ -154,7 +154,8 @@ def _cmd_race(args) -> int:
         raise JaxraceError(f"--png must name a .png file, got {args.png!r}")
     track = get_track(args.track, crossover=args.allow_crossover)
     out, _ = run_races(track, driver=args.driver, num_races=args.races, num_cars=args.cars, laps=args.laps,
-                       start=args.start, seed=args.seed, randomize=args.randomize, progress=not args.json)
+                       start=args.start, seed=args.seed, randomize=args.randomize,
+                       progress=not (args.json or args.quiet))
     if args.png:
         _race_picture(track, args, out)
     if args.json:
@@ -203,6 +204,7 @@ def _add_race(sub):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--png", help="also save a picture of one race here")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_save(p, "race")
     p.set_defaults(func=_cmd_race)
 
@@ -401,6 +403,7 @@ def _add_evaluate(sub) -> None:
     c.add_argument("--grid-slot", default="mid", help="mid (default), random, front, back or a number")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--json", action="store_true", help="print JSON lines instead of markdown")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_save(c, "closed_loop")
     c.set_defaults(func=_cmd_evaluate_closed_loop)
 
@@ -440,6 +443,7 @@ def _option_value(text: str):
 def _cmd_evaluate_closed_loop(args) -> int:
     from jaxrace.drivers.registry import make_driver
     from jaxrace.eval.closed_loop import ClosedLoopConfig, json_rows, markdown_table, report_rows, run_closed_loop
+    from jaxrace.progress import bar as progress_bar
     from jaxrace.track.io import get_track
 
     options = {}
@@ -454,7 +458,13 @@ def _cmd_evaluate_closed_loop(args) -> int:
     track = get_track(args.track)
     config = ClosedLoopConfig(num_cars=args.cars, laps=args.laps, grid_slot=slot)
     ego = make_driver(args.ego, track, **options)
-    result = run_closed_loop(track, ego, num_races=args.races, config=config, seed=args.seed, latency=True)
+    with progress_bar(1, "racing", enabled=not args.quiet, unit="chunk") as bar:
+        def moved(done, total):  # (between jitted chunks)
+            bar.total = total
+            bar.update(done - bar.n)
+
+        result = run_closed_loop(track, ego, num_races=args.races, config=config, seed=args.seed, latency=True,
+                                 progress=moved)
     rows = report_rows(result, ego_label=args.ego)
     # (the ego's name on every row: the pooled opponents' row says whose race it was)
     context = {"ego": args.ego, "track": track.name, "races": args.races, "laps": args.laps, "cars": args.cars}

@@ -59,7 +59,6 @@ import dataclasses
 import functools
 import math
 import pathlib
-import sys
 import time
 
 import jax
@@ -87,6 +86,7 @@ from jaxrace.drivers.expert import (
 from jaxrace.race.collision import sincos
 from jaxrace.vehicle.params import resistance_accel
 from jaxrace.errors import JaxraceError
+from jaxrace.progress import bar as progress_bar
 from jaxrace.race.devices import AXIS as RACE_AXIS
 from jaxrace.race.devices import over_devices, race_mesh
 from jaxrace.race.grid import random_pack
@@ -564,7 +564,15 @@ def _mesh_put(tree, num_races: int):
 
 
 def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=print) -> dict:
-    """Generates (or resumes) a dataset in ``out_dir``; returns the manifest dict."""
+    """Generates (or resumes) a dataset in ``out_dir``; returns the manifest dict.
+
+    The manifest's ``extra["phases_s"]`` gives this process's seconds in each
+    phase: ``setup`` (track, race line, the shard plan), ``compile`` (tracing
+    and compiling the chunk), ``simulate`` (the chunks and their host-side
+    packing; the writer compresses and writes beside it in its thread) and
+    ``write`` (waiting for the writer after the last chunk).
+    """
+    t_start = time.perf_counter()
     config.validate()
     config = config.sized()
     out = pathlib.Path(out_dir)
@@ -607,6 +615,7 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     # (XLA's compile lets go of the interpreter; traced beside it, each of the
     # two took twice as long).
     run = first = None
+    phases = {"setup": time.perf_counter() - t_start}
     if todo:
         chunk = make_chunk_fn(config, track)
         params_a, states_a, keys_a = _shard_shapes(config, track, arrays)
@@ -614,6 +623,8 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
         first = pool.submit(shard, todo[0])
         run = lowered.compile()
 
+    phases["compile"] = time.perf_counter() - t_start - sum(phases.values())
+    bar = progress_bar(len(todo), "generating", enabled=progress, unit="shard")
     for j, k in enumerate(todo):
         world_params, states, n, keys, params, packing = first.result() if j == 0 else shard(k)
         w = packing.num_worlds
@@ -629,17 +640,15 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
         metas = _race_meta(config, k, n, swaps, pers, params)
         pending.append(pool.submit(write, k, races, metas))
         samples_done += sum(int(np.count_nonzero(race["active"])) for race in races)
-        if progress:
-            el = time.perf_counter() - t0
-            rate = samples_done / max(el, 1e-9)
-            left = (len(todo) - j - 1) * (samples_done / (j + 1)) / max(rate, 1e-9)
-            print(f"\rgenerating shard {j + 1}/{len(todo)}  {samples_done / 1e6:6.2f} M samples  "
-                  f"{samples_done / SAMPLES_PER_CAR_HOUR:6.2f} car-h  {rate / 1e3:7.1f} k samples/s  "
-                  f"ETA {left:5.0f} s", end="", file=sys.stderr, flush=True)
+        bar.set_postfix_str(f"{samples_done / SAMPLES_PER_CAR_HOUR:.2f} car-h, "
+                            f"{samples_done / max(time.perf_counter() - t0, 1e-9) / 1e3:.1f} k samples/s",
+                            refresh=False)
+        bar.update(1)
+    bar.close()
+    phases["simulate"] = time.perf_counter() - t_start - sum(phases.values())
     written = {k: f.result() for k, f in zip(todo, pending)}
     pool.shutdown()
-    if progress and todo:
-        print(file=sys.stderr)
+    phases["write"] = time.perf_counter() - t_start - sum(phases.values())
     if nproc > 1:
         _wait_for_all_processes("jaxrace-generate-shards")
     manifest = None
@@ -652,7 +661,8 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
             "seeds": {"base": config.seed, "shard_key": "fold_in(PRNGKey(seed), shard)"},
             "target_samples": int(target), "processes": nproc,
             "devices_per_process": len(jax.local_devices()),
-            "generation_s": round(time.perf_counter() - t0, 2)})
+            "generation_s": round(time.perf_counter() - t0, 2),
+            "phases_s": {name: round(seconds, 3) for name, seconds in phases.items()}})
         manifest = store.load_manifest(out)
     return manifest
 
@@ -666,17 +676,19 @@ def _wait_for_all_processes(name: str) -> None:
     A barrier of the coordination service, not a device collective: the
     first CPU collective (``multihost_utils.sync_global_devices``) sets up
     its Gloo context with a fixed 30 s wait, which a process that finishes
-    its shards earlier than the others (or a loaded machine) exceeds.
+    its shards earlier than the others (or a loaded machine) exceeds. JAX's
+    public API has no such barrier; orbax's public
+    ``multihost.get_barrier_sync_fn`` waits at one on the client that
+    ``jax.distributed.initialize`` started, with a timeout.
     """
-    from jax._src import distributed
-
-    client = distributed.global_state.client
-    if client is None:  # not initialised through jax.distributed: the collective is all there is
+    if not jax.distributed.is_initialized():  # several processes without jax.distributed: only the collective
         from jax.experimental import multihost_utils
 
         multihost_utils.sync_global_devices(name)
         return
-    client.wait_at_barrier(name, timeout_in_ms=BARRIER_TIMEOUT_S * 1000)
+    from orbax.checkpoint import multihost
+
+    multihost.get_barrier_sync_fn()(key=name, timeout_ms=BARRIER_TIMEOUT_S * 1000)
 
 
 def _config_dict(config: GenerateConfig) -> dict:

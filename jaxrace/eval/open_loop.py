@@ -26,6 +26,7 @@ import numpy as np
 from jaxrace.data.features import TPPFeatures
 from jaxrace.errors import JaxraceError
 from jaxrace.models.planner import Planner
+from jaxrace.progress import bar as progress_bar
 
 METRICS = ("rmse", "nll", "ade", "fde")
 
@@ -116,7 +117,7 @@ def evaluate(planner: Planner, batches: Iterable[Any], max_batches: int | None =
 
 
 def open_loop_table(planners: Mapping[str, Planner], scenes: Mapping[str, Callable[[], Iterable[Any]]],
-                    max_batches: int | None = None) -> list[dict]:
+                    max_batches: int | None = None, progress: bool = False) -> list[dict]:
     """Metrics of every planner on every scene.
 
     Args:
@@ -124,14 +125,18 @@ def open_loop_table(planners: Mapping[str, Planner], scenes: Mapping[str, Callab
       scenes: scene name -> a function returning that scene's batches
         (called once per planner so every planner sees the same samples).
       max_batches: per scene and planner.
+      progress: a progress bar over the (scene, planner) pairs (:mod:`jaxrace.progress`).
 
     Returns:
       One row per (scene, planner): {"scene", "model", metrics...}.
     """
     rows = []
-    for scene, make in scenes.items():
-        for name, planner in planners.items():
-            rows.append({"scene": scene, "model": name, **evaluate(planner, make(), max_batches)})
+    with progress_bar(len(scenes) * len(planners), "evaluating", enabled=progress, unit="model") as bar:
+        for scene, make in scenes.items():
+            for name, planner in planners.items():
+                bar.set_postfix_str(f"{scene}: {name}", refresh=False)
+                rows.append({"scene": scene, "model": name, **evaluate(planner, make(), max_batches)})
+                bar.update(1)
     return rows
 
 

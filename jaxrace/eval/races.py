@@ -1,14 +1,14 @@
 """Batches of races with metrics: what ``jaxrace race`` runs.
 
 The race runs in jitted chunks of ``chunk_steps`` (the metrics and states
-carried between them, the buffers donated), so a progress line can be
-printed between chunks without any host callback inside the scan.
+carried between them, the buffers donated), so the progress bar
+(:mod:`jaxrace.progress`) moves between chunks without any host callback
+inside the scan.
 """
 
 from __future__ import annotations
 
 import math
-import sys
 import time
 
 import jax
@@ -18,6 +18,7 @@ import jax.random as jr
 from jaxrace.drivers.registry import make_driver
 from jaxrace.errors import JaxraceError
 from jaxrace.eval.race_metrics import batched_metrics_rollout, summarize
+from jaxrace.progress import bar as progress_bar
 from jaxrace.race.grid import race_batch
 from jaxrace.race.state import RaceConfig
 
@@ -54,20 +55,17 @@ def run_races(track, *, driver: str = "expert", num_races: int = 256, num_cars: 
     metrics = None
     t0 = time.perf_counter()
     compile_s = None
+    bar = progress_bar(num_chunks * chunk, "racing", enabled=progress, unit="step")
     for i in range(num_chunks):
         state, dstate, metrics = batched_metrics_rollout(params, state, drv, dstate, keys, metrics,
                                                          jnp.int32(i * chunk), num_steps=chunk, config=config)
         if i == 0:
             jax.block_until_ready(metrics)
             compile_s = time.perf_counter() - t0
-        if progress:
-            done = (i + 1) / num_chunks
-            print(f"\rracing {done * 100:5.1f}%  ({(i + 1) * chunk * config.dt:.0f} of "
-                  f"{num_chunks * chunk * config.dt:.0f} s simulated)", end="", file=sys.stderr, flush=True)
+        bar.update(chunk)
     jax.block_until_ready(metrics)
     wall = time.perf_counter() - t0
-    if progress:
-        print(file=sys.stderr)
+    bar.close()
     out = summarize(metrics, state, config.dt)
     out.update({"track": track.name, "driver": driver, "laps": laps, "start": start, "seed": seed,
                 "steps": num_chunks * chunk, "wall_s": round(wall, 2), "first_chunk_s": round(compile_s, 2),

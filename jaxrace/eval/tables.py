@@ -232,7 +232,7 @@ def table1(data_dir: str, work_dir: str, cfg: TablesConfig, *, progress: bool = 
         raise JaxraceError(f"{data_dir}: the validation races hold no solo or four-player scene")
     log(f"Table I: evaluating {len(planners)} planners on {', '.join(scenes)}")
     ordered = {k: planners[k] for k in TABLE1_MODELS if k in planners}
-    rows = open_loop_table(ordered, scenes, max_batches=cfg.eval_batches or None)
+    rows = open_loop_table(ordered, scenes, max_batches=cfg.eval_batches or None, progress=progress)
     return rows, ids
 
 

@@ -49,8 +49,9 @@ from jaxrace.control.forward import ForwardConfig, make_forward_controller
 from jaxrace.drivers.rcp import Policy, make_reference, policy_controls, residual_fn, save_policy
 from jaxrace.errors import JaxraceError
 from jaxrace.eval.rcp_eval import LapConfig, start_states
-from jaxrace.learn.trainer import MetricsLog, Progress
+from jaxrace.learn.trainer import MetricsLog
 from jaxrace.models.rcp import split_model
+from jaxrace.progress import bar as progress_bar
 from jaxrace.race.rollout import params_axes
 from jaxrace.race.state import RaceConfig
 from jaxrace.race.step import race_step
@@ -328,18 +329,19 @@ class ClosedLoop:
             os.makedirs(run_dir, exist_ok=True)
             log = MetricsLog(os.path.join(run_dir, "metrics.jsonl"))
             log.truncate(-1)
-        bar = Progress(cfg.steps, desc=desc, enabled=progress)
+        bar = progress_bar(cfg.steps, desc, enabled=progress)
         base = jr.PRNGKey(cfg.seed)
         history, t0 = [], time.perf_counter()
         for n in range(cfg.steps):
             theta, opt_state, loss, aux, gnorm, finite = self._step(theta, opt_state, jr.fold_in(base, n), switches)
+            bar.update(1)
             if (n + 1) % cfg.log_every == 0 or n + 1 == cfg.steps or n == 0:
                 rec = {"step": n + 1, "loss": float(loss), "grad_norm": float(gnorm), "finite": bool(finite),
                        **{k: float(v) for k, v in aux.items()}, "elapsed_s": round(time.perf_counter() - t0, 2)}
                 history.append(rec)
                 if log:
                     log.write(rec)
-                bar.update(n + 1, loss=float(loss))
+                bar.set_postfix(loss=f"{rec['loss']:.4g}")
         bar.close()
         return theta, history
 

@@ -27,7 +27,6 @@ import dataclasses
 import json
 import math
 import os
-import sys
 import time
 from typing import Any, Callable, Iterator, Mapping
 
@@ -38,6 +37,7 @@ import numpy as np
 import optax
 
 from jaxrace.errors import JaxraceError
+from jaxrace.progress import bar as progress_bar
 
 PyTree = Any
 LossFn = Callable[[PyTree, Any, jax.Array], tuple[jax.Array, Mapping[str, jax.Array]]]
@@ -159,42 +159,6 @@ def _jsonable(x):
     if isinstance(x, float) and not math.isfinite(x):
         return str(x)
     return x
-
-
-class Progress:
-    """A one-line progress bar on stderr: redrawn in place on a terminal,
-    a plain line every ``every`` fraction otherwise (logs stay short)."""
-
-    def __init__(self, total: int, desc: str = "train", enabled: bool = True, every: float = 0.1,
-                 stream=None):
-        self.total = max(int(total), 1)
-        self.desc = desc
-        self.enabled = enabled
-        self.stream = stream or sys.stderr
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self.every = every
-        self._next = 0.0
-        self.t0 = time.perf_counter()
-
-    def update(self, done: int, **fields) -> None:
-        if not self.enabled:
-            return
-        frac = min(done / self.total, 1.0)
-        if not self.tty and frac < self._next and done < self.total:
-            return
-        self._next = frac + self.every
-        elapsed = time.perf_counter() - self.t0
-        eta = elapsed / frac * (1 - frac) if frac > 0 else float("nan")
-        bar = "#" * int(frac * 20)
-        extra = " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in fields.items())
-        line = f"{self.desc} [{bar:<20}] {done}/{self.total} {elapsed:.0f}s eta {eta:.0f}s {extra}"
-        self.stream.write(("\r" + line) if self.tty else (line + "\n"))
-        self.stream.flush()
-
-    def close(self) -> None:
-        if self.enabled and self.tty:
-            self.stream.write("\n")
-            self.stream.flush()
 
 
 class Checkpointer:
@@ -349,7 +313,7 @@ class FitConfig:
         evaluation and at the end).
       log_every: a train line in metrics.jsonl every this many steps.
       steps_per_call: optimiser steps per jitted call (lax.scan).
-      progress: draw a progress bar on stderr.
+      progress: draw a progress bar on stderr (only on a terminal: :mod:`jaxrace.progress`).
       max_to_keep: checkpoints kept.
     """
 
@@ -485,7 +449,8 @@ def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], 
     pending: list = []  # device outputs since the last log line
     window_t0 = time.perf_counter()
     window_samples = 0
-    bar = Progress(cfg.steps, desc=os.path.basename(os.path.normpath(run_dir)) or "train", enabled=cfg.progress)
+    bar = progress_bar(cfg.steps, os.path.basename(os.path.normpath(run_dir)) or "train", enabled=cfg.progress,
+                       initial=step)
     stream = batches(step)
     ck_every = cfg.checkpoint_every or cfg.eval_every
     try:
@@ -500,6 +465,7 @@ def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], 
                 stacked = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *chunk)
                 params, opt_state, out = jit_multi(params, opt_state, n, stacked)
             pending.append(out)
+            bar.update(end - step)  # (per jitted chunk, from the host: no device value needed)
             step = end
             if step % cfg.log_every == 0 or step == cfg.steps:
                 losses = np.concatenate([np.asarray(o[0]) for o in pending])
@@ -515,7 +481,7 @@ def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], 
                        "samples_per_s": window_samples / dt if dt > 0 else float("nan")}
                 log.write(rec)
                 history.append(rec)
-                bar.update(step, loss=rec["loss"])
+                bar.set_postfix(loss=f"{rec['loss']:.4g}")
                 pending, window_samples, window_t0 = [], 0, time.perf_counter()
             if eval_fn is not None and ((cfg.eval_every and step % cfg.eval_every == 0) or step == cfg.steps):
                 rec = {"step": step, "split": "val", **{k: float(v) for k, v in eval_fn(params).items()}}
