@@ -139,3 +139,58 @@ def test_config_errors(kwargs, match):
         T.FitConfig(**kwargs)
     with pytest.raises(JaxraceError, match="OptimConfig.lr"):
         T.OptimConfig(lr=float("nan"))
+
+
+def _events(run_dir):
+    """Every TensorBoard event of ``run_dir``'s event files, in file order (TFRecord framing:
+    length, its CRC, an Event message, its CRC)."""
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    for name in sorted(os.listdir(run_dir)):
+        if name.startswith("events.out.tfevents."):
+            data = open(os.path.join(run_dir, name), "rb").read()
+            pos = 0
+            while pos < len(data):
+                (n,) = struct.unpack_from("<Q", data, pos)
+                yield event_pb2.Event.FromString(data[pos + 12:pos + 12 + n])
+                pos += 12 + n + 4
+
+
+def _purges(run_dir):
+    return [e.step for e in _events(run_dir) if e.HasField("session_log") and e.session_log.status == 1]
+
+
+def _scalars(run_dir):
+    """{tag: {step: value}} as TensorBoard shows them: a purge (START) at step n hides the events from n on."""
+    out: dict[str, dict[int, float]] = {}
+    for event in _events(run_dir):
+        if event.HasField("session_log") and event.session_log.status == event.session_log.START:
+            for series in out.values():
+                for step in [s for s in series if s >= event.step]:
+                    del series[step]
+        for v in event.summary.value:
+            out.setdefault(v.tag, {})[event.step] = v.simple_value
+    return out
+
+
+def test_metrics_also_go_to_tensorboard_and_a_resume_purges_what_it_redoes(tmp_path):
+    pytest.importorskip("tensorboardX")  # (the optional tensorboard extra)
+    T.fit(str(tmp_path / "a"), init(), loss_fn, batches, config=CFG, eval_fn=evaluate)
+    recs = T.read_metrics(str(tmp_path / "a"))
+    board = _scalars(str(tmp_path / "a"))
+    train = {r["step"]: r for r in recs if r["split"] == "train"}
+    assert board["train/loss"] == pytest.approx({s: r["loss"] for s, r in train.items()}, rel=1e-6)
+    assert board["train/mse"] == pytest.approx({s: r["mse"] for s, r in train.items()}, rel=1e-6)
+    assert board["val/w_err"] == pytest.approx({r["step"]: r["w_err"] for r in recs if r["split"] == "val"},
+                                               rel=1e-6)
+    assert _purges(str(tmp_path / "a")) == []
+    # killed after the checkpoint at 20 and resumed: step 25, logged before the kill, is purged and redone
+    with pytest.raises(KeyboardInterrupt):
+        T.fit(str(tmp_path / "b"), init(), loss_fn, lambda s: batches(s, stop_at=27), config=CFG, eval_fn=evaluate)
+    T.fit(str(tmp_path / "b"), init(), loss_fn, batches, config=CFG, eval_fn=evaluate)
+    assert _purges(str(tmp_path / "b")) == [21]
+    resumed = _scalars(str(tmp_path / "b"))
+    assert sorted(resumed["train/loss"]) == sorted(train)
+    assert resumed["train/loss"] == pytest.approx(board["train/loss"], rel=1e-6)

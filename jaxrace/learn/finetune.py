@@ -343,6 +343,8 @@ class ClosedLoop:
                     log.write(rec)
                 bar.set_postfix(loss=f"{rec['loss']:.4g}")
         bar.close()
+        if log:
+            log.close()
         return theta, history
 
     def evaluate(self, theta: dict, key, *, use_res: bool) -> tuple[float, dict]:

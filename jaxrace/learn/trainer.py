@@ -7,6 +7,8 @@ batches and leaves a run folder behind::
       config.json        the caller's configuration (``run_config``), checked on resume
       metrics.jsonl      one JSON object per line: train lines every ``log_every``
                          steps, ``"split": "val"`` lines at each evaluation
+      events.out.tfevents.*  the same scalars for TensorBoard, when tensorboardX
+                         is installed (:class:`MetricsLog`)
       checkpoints/<step> orbax checkpoints of {params, opt_state, step}
 
 The train step is ``jax.value_and_grad`` of the caller's ``loss_fn`` followed
@@ -103,17 +105,31 @@ def make_optimizer(config: OptimConfig, total_steps: int) -> optax.GradientTrans
 
 
 class MetricsLog:
-    """Append-only JSON-lines file, flushed per line.
+    """Append-only JSON-lines file, flushed per line, and the same scalars as TensorBoard events.
 
     ``truncate(step)`` drops lines logged after ``step`` (used on resume, so
     the file of a resumed run equals that of an uninterrupted one, except
     the wall-clock fields).
+
+    TensorBoard: when ``tensorboardX`` is installed (the ``tensorboard``
+    extra) and ``tensorboard`` is true, every numeric field of every record
+    also goes to an event file in the same folder, tagged
+    ``<split>/<field>`` (``train/loss``, ``val/nll_1s``; a record without a
+    split is ``train``) at the record's step, so ``tensorboard --logdir``
+    on the run folder (or a folder of runs) shows the curves. A resumed run
+    opens a new event file that purges the events after its step, as the
+    JSON lines are truncated. Without tensorboardX only the JSON lines are
+    written.
     """
 
-    def __init__(self, path: str):
+    def __init__(self, path: str, tensorboard: bool = True):
         self.path = path
+        self._tensorboard = tensorboard
+        self._board = None
+        self._purge_step: int | None = None
 
     def truncate(self, step: int) -> None:
+        self._purge_step = step + 1 if step >= 0 else None
         if not os.path.exists(self.path):
             return
         with open(self.path) as f:
@@ -132,8 +148,33 @@ class MetricsLog:
         os.replace(tmp, self.path)
 
     def write(self, record: Mapping[str, Any]) -> None:
+        record = _jsonable(record)
         with open(self.path, "a") as f:
-            f.write(json.dumps(_jsonable(record)) + "\n")
+            f.write(json.dumps(record) + "\n")
+        board = self._events()
+        if board is not None and "step" in record:
+            split = record.get("split", "train")
+            for key, value in record.items():
+                if key not in ("step", "split") and isinstance(value, (int, float)) and not isinstance(value, bool):
+                    board.add_scalar(f"{split}/{key}", value, int(record["step"]))
+            board.flush()
+
+    def close(self) -> None:
+        """Closes the event file, if one was opened (the JSON lines need nothing)."""
+        if self._board is not None:
+            self._board.close()
+            self._board = None
+
+    def _events(self):
+        """The TensorBoard writer, opened on first use; None without tensorboardX (or when off)."""
+        if self._board is None and self._tensorboard:
+            try:
+                from tensorboardX import SummaryWriter
+            except ImportError:
+                self._tensorboard = False
+                return None
+            self._board = SummaryWriter(os.path.dirname(os.path.abspath(self.path)), purge_step=self._purge_step)
+        return self._board
 
 
 def read_metrics(run_dir: str) -> list[dict]:
@@ -493,5 +534,6 @@ def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], 
                 window_t0 = time.perf_counter()
     finally:
         bar.close()
+        log.close()
         ckpt.close()
     return FitResult(params=params, step=step, history=history)
