@@ -181,7 +181,8 @@ def test_deterministic_bytes(tmp_path):
     assert m1 == m2
 
 
-def test_chunks_are_zstd_at_the_store_level_and_the_writer_is_left_as_it_was(tmp_path):
+def test_chunks_are_zstd_at_the_mcap_writers_own_level(tmp_path):
+    """The store compresses through mcap-python's writer as it is: no module of the library swapped."""
     import mcap.writer
     import zstandard
     from mcap.records import Chunk
@@ -189,31 +190,14 @@ def test_chunks_are_zstd_at_the_store_level_and_the_writer_is_left_as_it_was(tmp
 
     path = tmp_path / "z.mcap"
     S.write_shard(path, make_records(2, 400, 3), make_meta(2), make_shared())
-    assert mcap.writer.zstandard is zstandard  # restored after the write
+    assert mcap.writer.zstandard is zstandard
     with open(path, "rb") as fh:
         chunks = [r for r in StreamReader(fh, emit_chunks=True).records if isinstance(r, Chunk)]
     assert chunks and all(c.compression == "zstd" for c in chunks)
     for c in chunks:
         raw = zstandard.ZstdDecompressor().decompress(c.data, max_output_size=c.uncompressed_size)
         assert len(raw) == c.uncompressed_size
-        assert c.data == zstandard.compress(raw, level=S.ZSTD_LEVEL)
-    if S.ZSTD_LEVEL != 3:  # (the writer's own level gives other bytes on these records)
-        assert any(c.data != zstandard.compress(zstandard.ZstdDecompressor().decompress(
-            c.data, max_output_size=c.uncompressed_size)) for c in chunks)
-    # a plain mcap Writer outside write_shard keeps its own level
-    plain = tmp_path / "plain.mcap"
-    with open(plain, "wb") as fh:
-        w = Writer(fh)
-        w.start()
-        sid = w.register_schema("s", "jsonschema", b"{}")
-        ch = w.register_channel("/t", "json", sid)
-        data = bytes(range(256)) * 200 + b"x" * 5000
-        w.add_message(ch, log_time=0, data=data, publish_time=0)
-        w.finish()
-    with open(plain, "rb") as fh:
-        (chunk,) = [r for r in StreamReader(fh, emit_chunks=True).records if isinstance(r, Chunk)]
-    raw = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
-    assert chunk.data == zstandard.compress(raw)
+        assert c.data == zstandard.compress(raw) == zstandard.compress(raw, level=S.ZSTD_LEVEL)
 
 
 def test_any_mcap_reader_and_google_protobuf_decode(tmp_path):
@@ -356,6 +340,26 @@ def test_metadata_reads_seek_past_the_records(tmp_path, monkeypatch):
     path.write_bytes(good[:8] + b"\0" * (len(good) - 8))  # same size, no footer
     with pytest.raises(JaxraceError, match=f"{path}.*truncated"):
         S.Dataset(tmp_path).summary()
+
+
+def test_the_data_section_crc_covers_what_no_chunk_crc_does(tmp_path):
+    """A byte of a message index (between the chunks, covered by no chunk CRC) changed: a whole read
+    and the resume check name the shard through mcap's data-section CRC check."""
+    path = tmp_path / "s.mcap"
+    S.write_shard(path, make_records(2, 30, 3), make_meta(2), make_shared())
+    good = path.read_bytes()
+    with open(path, "rb") as fh:
+        index = make_reader(fh).get_summary().chunk_indexes[0]
+    offset = min(index.message_index_offsets.values()) + 17  # (a log time: opcode 1, length 8, channel 2, size 4 bytes)
+    bad = bytearray(good)
+    bad[offset] ^= 0x01
+    path.write_bytes(bytes(bad))
+    with pytest.raises(JaxraceError, match=f"{path}: corrupt jaxrace shard \\(CRCValidationError"):
+        S.read_shard(path)
+    with pytest.raises(JaxraceError, match=f"{path}: corrupt jaxrace shard \\(CRCValidationError"):
+        S.shard_info(path)
+    path.write_bytes(good)
+    assert S.shard_info(path).races == 2
 
 
 def test_split_by_race():

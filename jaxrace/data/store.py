@@ -31,18 +31,26 @@ any number of cars; and there is one schema to read. Field-major arrays
 inside the message keep each field's bytes together for the compressor
 (per-field, (C, T) order compressed no better in measurements).
 
-Compression: zstd level 1. mcap-python's writer compresses each chunk with
-``zstandard.compress(data)`` (level 3) and takes no level, so for the
-duration of a write the name ``zstandard`` in its module refers to a
-stand-in whose ``compress`` uses :data:`ZSTD_LEVEL` (:func:`_chunk_level`;
-readers need nothing). Level 3's compression was most of a shard's write
-time; level 1 compresses about twice as fast for a few per cent more bytes
-(level -1 and LZ4 are faster still but make clearly larger files). Float
-records leave little for any level: the low mantissa bytes are noise
-(``benchmarks/store_throughput.py`` measures size and speed).
+Compression: zstd, at mcap-python's own setting (``zstandard.compress``'s
+default level, 3). The writer takes no level and offers no hook for one;
+level 1 compresses these records faster for a few per cent more bytes
+(``benchmarks/store_throughput.py`` measures the levels side by side on the
+same messages), but choosing it meant swapping a name in the library's
+module while writing, which other writers in the process would see. Float
+records leave little for any level: the low mantissa bytes are noise.
 zstandard releases the GIL while compressing, as do hashlib, zlib.crc32,
-NumPy casts and file writes (about 80 % of the write time), so
+NumPy casts and file writes (most of the write time), so
 :func:`write_shard` in a background thread overlaps with JAX work.
+
+Validation on read: mcap's own readers. A whole-shard read is one pass of
+its ``StreamReader`` with CRCs on (the magic at both ends, the data-section
+CRC, every chunk's CRC, decoding as it goes); metadata-only reads seek with
+its ``SeekingReader``, which checks the CRC of each chunk it reads. The
+store adds only what the library lacks: neither reader checks the summary
+section's CRC (the footer's ``summary_crc``), so :func:`_check_summary` does,
+before the summary is parsed; and both report a file cut short or a foreign
+file as a bare end-of-file or bad-magic error, so :func:`_check_ends` looks
+at the magic at both ends first to say which it is.
 
 Writes are atomic: a shard goes to ``<name>.tmp``, is fsynced and renamed
 over the final name, so a kill at any moment leaves the complete shard or
@@ -53,9 +61,7 @@ clock anywhere, sorted JSON, fixed chunk size and level).
 from __future__ import annotations
 
 import collections
-import contextlib
 import copy
-import functools
 import hashlib
 import io
 import json
@@ -64,17 +70,16 @@ import os
 import pathlib
 import re
 import struct
-import threading
 import zlib
 from typing import Any, Iterator, NamedTuple, Sequence
 
 import mcap
 import numpy as np
 from mcap.exceptions import McapError
-from mcap.opcode import Opcode
-from mcap.reader import SeekingReader
-import mcap.writer
-from mcap.writer import CompressionType, Writer
+from mcap.reader import FOOTER_SIZE, SeekingReader
+from mcap.records import Channel, Footer, Message, Metadata, Statistics
+from mcap.stream_reader import MAGIC_SIZE, StreamReader
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 import jaxrace
 from jaxrace.data import format as F
@@ -86,13 +91,10 @@ TOPIC_CARS = "/jaxrace/car_steps"
 METADATA_NAME = "jaxrace"
 CHUNK_SIZE = 1 << 20  # bytes of uncompressed records per MCAP chunk (a chunk closes past this)
 MESSAGE_BYTES = 1 << 20  # target raw size of one CarSteps message
-ZSTD_LEVEL = 1  # chunk compression (mcap-python's writer alone would use level 3)
+ZSTD_LEVEL = 3  # chunk compression: mcap-python's writer calls zstandard.compress(chunk), its default level
 MANIFEST_NAME = "manifest.json"
 DATASET_FORMAT = "jaxrace-dataset"
 _SHARD_RE = re.compile(r"shard-(\d{5,})\.mcap")
-_MCAP_MAGIC = b"\x89MCAP0\r\n"
-_FOOTER_BYTES = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_start, crc
-_DATA_END_BYTES = 1 + 8 + 4  # opcode, length, data_section_crc
 
 
 class ShardInfo(NamedTuple):
@@ -261,37 +263,6 @@ def _fsync_dir(folder: pathlib.Path) -> None:
         os.close(fd)
 
 
-_LEVEL_LOCK = threading.Lock()
-
-
-class _ZstdAt:
-    """Stands in for the ``zstandard`` module in mcap-python's writer: ``compress`` at a set level."""
-
-    def __init__(self, module, level: int):
-        self.compress = functools.partial(module.compress, level=level)
-
-
-@contextlib.contextmanager
-def _chunk_level(level: int):
-    """Within the block, mcap-python's :class:`Writer` compresses zstd chunks at ``level``.
-
-    The writer calls ``zstandard.compress(data)`` from its own module's
-    globals; the block points that name at :class:`_ZstdAt` and restores it
-    (writes in several threads take turns). Without zstandard the writer
-    raises its own error.
-    """
-    module = getattr(mcap.writer, "zstandard", None)
-    if module is None:
-        yield
-        return
-    with _LEVEL_LOCK:
-        mcap.writer.zstandard = _ZstdAt(module, level)
-        try:
-            yield
-        finally:
-            mcap.writer.zstandard = module
-
-
 def write_shard(path, records: dict, race_meta: Sequence[dict], shared_meta: dict, *,
                 dt: float = 1.0 / F.SAMPLE_RATE_HZ) -> ShardInfo:
     """Writes one shard atomically (``path + ".tmp"``, fsync, rename).
@@ -396,7 +367,7 @@ def write_races(path, races: Sequence[dict[str, np.ndarray]], race_meta: Sequenc
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     try:
-        with open(tmp, "wb") as fh, _chunk_level(ZSTD_LEVEL):
+        with open(tmp, "wb") as fh:
             out = _HashingStream(fh)
             w = Writer(out, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD, enable_data_crcs=True)
             w.start(profile="", library=f"jaxrace {jaxrace.__version__}; mcap-python {mcap.__version__}")
@@ -433,58 +404,41 @@ def write_races(path, races: Sequence[dict[str, np.ndarray]], race_meta: Sequenc
 # Reading.
 
 
-def _check_ends(path, size: int, head: bytes, tail: bytes) -> int:
-    """Magic at both ends and the footer; ``tail`` ends the file. Returns the summary's start."""
-    if size < 8 or head[:8] != _MCAP_MAGIC:
+def _check_ends(path, size: int, head: bytes, tail: bytes) -> None:
+    """The MCAP magic at both ends (``head``, ``tail``: the file's first and last bytes).
+
+    The library reads the same bytes, but a file cut short and a foreign one
+    both end there in a bare EndOfFile or InvalidMagic; this says which.
+    """
+    if size < MAGIC_SIZE or head[:MAGIC_SIZE] != MCAP0_MAGIC:
         raise JaxraceError(f"{path}: not an MCAP file (no MCAP magic at the start)")
-    if size < 2 * 8 + _FOOTER_BYTES or tail[-8:] != _MCAP_MAGIC:
+    if size < 2 * MAGIC_SIZE + FOOTER_SIZE or tail[-MAGIC_SIZE:] != MCAP0_MAGIC:
         raise JaxraceError(f"{path}: truncated MCAP file (no MCAP magic at the end)")
-    opcode, length, summary_start, _, _ = struct.unpack_from("<BQQQI", tail, len(tail) - 8 - _FOOTER_BYTES)
-    if opcode != Opcode.FOOTER or length != _FOOTER_BYTES - 9:
+
+
+def _check_summary(path, fh, size: int) -> Footer:
+    """The footer (read by mcap's record reader) and the summary section's CRC, which no mcap reader checks.
+
+    ``fh``: the shard opened for reading, ``size`` bytes. The CRC covers the
+    summary section and the footer up to the CRC itself; it is checked
+    before the library parses the summary, so a damaged summary is named as
+    such rather than as whatever its parse trips over.
+    """
+    fh.seek(size - MAGIC_SIZE - FOOTER_SIZE)
+    footer = next(StreamReader(fh, skip_magic=True).records, None)
+    if not isinstance(footer, Footer):
         raise JaxraceError(f"{path}: corrupt MCAP file (bad footer)")
-    if not 8 + _DATA_END_BYTES <= summary_start <= size - 8 - _FOOTER_BYTES:
+    end = size - MAGIC_SIZE - 4  # (the footer's last field is the CRC)
+    if footer.summary_start == 0:
         raise JaxraceError(f"{path}: not a jaxrace shard (MCAP file without a summary section)")
-    return summary_start
-
-
-def _check_summary(path, tail) -> int:
-    """Summary CRC and the data-end record; ``tail`` runs from the data-end record to the file's end.
-
-    Returns the data-section CRC the file records (0: none).
-    """
-    summary_crc = struct.unpack_from("<I", tail, len(tail) - 8 - 4)[0]
-    if summary_crc and zlib.crc32(memoryview(tail)[_DATA_END_BYTES:len(tail) - 8 - 4]) != summary_crc:
-        raise JaxraceError(f"{path}: corrupt MCAP file (summary CRC mismatch)")
-    opcode, length, data_crc = struct.unpack_from("<BQI", tail, 0)
-    if opcode != Opcode.DATA_END or length != 4:
-        raise JaxraceError(f"{path}: corrupt MCAP file (no data-end record before the summary)")
-    return data_crc
-
-
-def _check_structure(path, data: bytes) -> None:
-    """Magic at both ends, footer, summary CRC and data-section CRC."""
-    summary_start = _check_ends(path, len(data), data[:8], data[-(8 + _FOOTER_BYTES):])
-    view = memoryview(data)
-    end = summary_start - _DATA_END_BYTES
-    data_crc = _check_summary(path, view[end:])
-    if data_crc and zlib.crc32(view[:end]) != data_crc:
-        raise JaxraceError(f"{path}: corrupt MCAP file (data section CRC mismatch)")
-
-
-def _open_for_metadata(path, fh, size: int) -> io.BufferedReader:
-    """``fh`` (``size`` bytes) checked as :func:`_check_structure` does, but for the data-section CRC.
-
-    That CRC covers the whole file; what :func:`_decode_meta` reads from it
-    (the metadata record, the summary and the chunks of the shared and race
-    channels) is checked by its own CRCs instead.
-    """
-    head = fh.read(8)
-    fh.seek(max(size - 8 - _FOOTER_BYTES, 0))
-    summary_start = _check_ends(path, size, head, fh.read())
-    fh.seek(summary_start - _DATA_END_BYTES)
-    _check_summary(path, fh.read())
+    if not MAGIC_SIZE < footer.summary_start < end:
+        raise JaxraceError(f"{path}: corrupt MCAP file (bad footer)")
+    if footer.summary_crc:
+        fh.seek(footer.summary_start)
+        if zlib.crc32(fh.read(end - footer.summary_start)) != footer.summary_crc:
+            raise JaxraceError(f"{path}: corrupt MCAP file (summary CRC mismatch)")
     fh.seek(0)
-    return fh
+    return footer
 
 
 def _open_shard(path):
@@ -504,6 +458,7 @@ def _check_size(path, size: int, listed: int) -> None:
 
 
 def _read_bytes(path, sha256: str | None = None, size: int | None = None) -> bytes:
+    """The shard's bytes, checked against the manifest's size and sha256 when given."""
     with _open_shard(path) as fh:
         try:
             data = fh.read()
@@ -515,12 +470,10 @@ def _read_bytes(path, sha256: str | None = None, size: int | None = None) -> byt
         actual = hashlib.sha256(data).hexdigest()
         if actual != sha256:
             raise JaxraceError(f"{path}: sha256 checksum mismatch (file {actual}, manifest {sha256})")
-    _check_structure(path, data)
     return data
 
 
 class _Opened(NamedTuple):
-    reader: SeekingReader
     header: dict[str, str]
     num_races: int
     num_steps: int
@@ -531,35 +484,30 @@ def _versions() -> str:
     return " and ".join(str(v) for v in F.READABLE_VERSIONS)
 
 
-def _open(path, data) -> _Opened:
-    """``data``: the shard's bytes or an open file (read by seeking)."""
-    stream = io.BytesIO(data) if isinstance(data, (bytes, bytearray, memoryview)) else data
-    reader = SeekingReader(stream, validate_crcs=True)
-    summary = reader.get_summary()
-    header = None
-    for m in reader.iter_metadata():
-        if m.name == METADATA_NAME:
-            header = dict(m.metadata)
-    if header is None or summary is None:
+def _check_header(path, header: dict[str, str] | None) -> _Opened:
+    """The shard's ``jaxrace`` metadata record: there, and of a version this package reads."""
+    if header is None:
         raise JaxraceError(f"{path}: an MCAP file but not a jaxrace shard (no '{METADATA_NAME}' metadata)")
     version = header.get("format_version")
     if version not in {str(v) for v in F.READABLE_VERSIONS}:
         raise JaxraceError(f"{path}: jaxrace shard of format version {version}, this jaxrace "
                            f"{jaxrace.__version__} reads versions {_versions()}")
-    topics = {c.topic: c for c in summary.channels.values()}
+    return _Opened(header, *(int(header[k]) for k in ("races", "steps", "cars")))
+
+
+def _check_counts(path, op: _Opened, topics: dict[str, int], statistics: Statistics | None) -> None:
+    """Every jaxrace channel is there with the number of messages the header implies."""
     for topic in (TOPIC_SHARED, TOPIC_RACES, TOPIC_CARS):
         if topic not in topics:
             raise JaxraceError(f"{path}: jaxrace shard without channel {topic}")
-    num_races, num_steps, num_cars = (int(header[k]) for k in ("races", "steps", "cars"))
-    counts = summary.statistics.channel_message_counts if summary.statistics else {}
-    block = int(header["steps_per_message"])
-    expect = {TOPIC_SHARED: 1, TOPIC_RACES: num_races,
-              TOPIC_CARS: num_races * math.ceil(num_steps / block)}
+    counts = statistics.channel_message_counts if statistics else {}
+    block = int(op.header["steps_per_message"])
+    expect = {TOPIC_SHARED: 1, TOPIC_RACES: op.num_races,
+              TOPIC_CARS: op.num_races * math.ceil(op.num_steps / block)}
     for topic, n in expect.items():
-        if counts.get(topics[topic].id, 0) != n:
-            raise JaxraceError(f"{path}: channel {topic} has {counts.get(topics[topic].id, 0)} "
+        if counts.get(topics[topic], 0) != n:
+            raise JaxraceError(f"{path}: channel {topic} has {counts.get(topics[topic], 0)} "
                                f"messages, expected {n}")
-    return _Opened(reader, header, num_races, num_steps, num_cars)
 
 
 def _wrap_errors(path, fn, *args):
@@ -577,52 +525,130 @@ def _wrap_errors(path, fn, *args):
         raise JaxraceError(f"{path}: corrupt jaxrace shard ({type(e).__name__}: {e})") from e
 
 
-def _decode_meta(path, data) -> tuple[dict[str, str], list[dict], list[dict], dict[str, Any]]:
-    """(header, race metadata, race stats, shared metadata) from a shard's bytes or open file."""
-    def run():
-        op = _open(path, data)
-        race_meta: list[Any] = [None] * op.num_races
-        race_stats: list[Any] = [None] * op.num_races
-        shared = None
-        for _, channel, message in op.reader.iter_messages(topics=[TOPIC_SHARED, TOPIC_RACES],
-                                                            log_time_order=False):
-            if channel.topic == TOPIC_SHARED:
-                shared = F.decode_shared(message.data)
-            else:
-                obj = json.loads(message.data)
-                k = obj["race"]
-                race_meta[k], race_stats[k] = obj["meta"], obj["stats"]
-        if shared is None or any(m is None for m in race_meta):
-            raise JaxraceError(f"{path}: shard lacks shared or per-race metadata")
-        return op.header, race_meta, race_stats, shared
-    return _wrap_errors(path, run)
+class _Metadata:
+    """Collects the shared and per-race metadata messages of one shard."""
+
+    def __init__(self, path, num_races: int):
+        self.path = path
+        self.race_meta: list[Any] = [None] * num_races
+        self.race_stats: list[Any] = [None] * num_races
+        self.shared = None
+
+    def add(self, topic: str, data) -> None:
+        if topic == TOPIC_SHARED:
+            self.shared = F.decode_shared(data)
+        else:
+            obj = json.loads(data)
+            k = obj["race"]
+            self.race_meta[k], self.race_stats[k] = obj["meta"], obj["stats"]
+
+    def result(self) -> tuple[list[dict], list[dict], dict[str, Any]]:
+        if self.shared is None or any(m is None for m in self.race_meta):
+            raise JaxraceError(f"{self.path}: shard lacks shared or per-race metadata")
+        return self.race_meta, self.race_stats, self.shared
 
 
-def _decode_records(path, data: bytes) -> dict[str, np.ndarray]:
-    def run():
-        op = _open(path, data)
+class _Records:
+    """Decodes the CarSteps messages of one shard into (R, T, C, *shape) arrays, checking each fits."""
+
+    def __init__(self, path, op: _Opened):
+        self.path, self.op = path, op
         R, T, C = op.num_races, op.num_steps, op.num_cars
-        out = {n: np.empty((R, T, C) + f.shape, f.np_dtype) for n, f in F.CAR_FIELDS.items()}
-        covered = np.zeros(R, np.int64)
-        for _, _, message in op.reader.iter_messages(topics=[TOPIC_CARS], log_time_order=False):
-            head, arrays = F.decode_car_steps(message.data)
-            k, t0, n, c = head["race"], head["step_start"], head["num_steps"], head["num_cars"]
-            if set(arrays) != set(F.CAR_FIELDS) or not (k < R and t0 + n <= T and c <= C):
-                raise JaxraceError(f"{path}: CarSteps message (race {k}, steps {t0}+{n}, {c} cars) does not "
-                                   f"fit the shard ({R} races, {T} steps, {C} cars, fields {sorted(arrays)})")
-            for name, a in arrays.items():
-                spec = F.CAR_FIELDS[name]
-                if a.dtype != spec.np_dtype or a.shape != (n, c) + spec.shape:
-                    raise JaxraceError(f"{path}: field {name!r} stored as {a.dtype.str}{a.shape}, format "
-                                       f"{F.FORMAT_VERSION} has {spec.dtype}{(n, c) + spec.shape}")
-                out[name][k, t0:t0 + n, :c] = a
-                out[name][k, t0:t0 + n, c:] = spec.fill  # slots without a car
-            covered[k] += n
-        if not np.all(covered == T):
-            bad = int(np.flatnonzero(covered != T)[0])
-            raise JaxraceError(f"{path}: race {bad} has {covered[bad]} of {T} steps")
-        return out
-    return _wrap_errors(path, run)
+        self.out = {n: np.empty((R, T, C) + f.shape, f.np_dtype) for n, f in F.CAR_FIELDS.items()}
+        self.covered = np.zeros(R, np.int64)
+
+    def add(self, data) -> None:
+        path, (R, T, C) = self.path, self.op[1:]
+        head, arrays = F.decode_car_steps(data)
+        k, t0, n, c = head["race"], head["step_start"], head["num_steps"], head["num_cars"]
+        if set(arrays) != set(F.CAR_FIELDS) or not (k < R and t0 + n <= T and c <= C):
+            raise JaxraceError(f"{path}: CarSteps message (race {k}, steps {t0}+{n}, {c} cars) does not "
+                               f"fit the shard ({R} races, {T} steps, {C} cars, fields {sorted(arrays)})")
+        for name, a in arrays.items():
+            spec = F.CAR_FIELDS[name]
+            if a.dtype != spec.np_dtype or a.shape != (n, c) + spec.shape:
+                raise JaxraceError(f"{path}: field {name!r} stored as {a.dtype.str}{a.shape}, format "
+                                   f"{F.FORMAT_VERSION} has {spec.dtype}{(n, c) + spec.shape}")
+            self.out[name][k, t0:t0 + n, :c] = a
+            self.out[name][k, t0:t0 + n, c:] = spec.fill  # slots without a car
+        self.covered[k] += n
+
+    def result(self) -> dict[str, np.ndarray]:
+        T = self.op.num_steps
+        if not np.all(self.covered == T):
+            bad = int(np.flatnonzero(self.covered != T)[0])
+            raise JaxraceError(f"{self.path}: race {bad} has {self.covered[bad]} of {T} steps")
+        return self.out
+
+
+class _Read(NamedTuple):
+    """What :func:`_read_all` found in a shard (metadata and records None when not decoded)."""
+
+    header: dict[str, str]
+    num_races: int
+    meta: tuple[list[dict], list[dict], dict[str, Any]] | None
+    records: dict[str, np.ndarray] | None
+
+
+def _read_all(path, data: bytes, decode: bool = True) -> _Read:
+    """One pass of mcap's StreamReader over a whole shard, every CRC it knows checked.
+
+    The reader checks the data-section CRC and, as it opens each chunk, the
+    chunk's CRC; :func:`_check_ends` and :func:`_check_summary` add what it
+    lacks. With ``decode`` the metadata and record messages are decoded as
+    they come; without, the chunks stay compressed (their bytes are still
+    covered by the data-section CRC).
+    """
+    _check_ends(path, len(data), data[:MAGIC_SIZE], data[-MAGIC_SIZE:])
+    stream = io.BytesIO(data)
+    _check_summary(path, stream, len(data))
+    op = meta = records = statistics = None
+    topics: dict[str, int] = {}
+    by_id: dict[int, str] = {}
+    for record in StreamReader(stream, validate_crcs=True, emit_chunks=not decode).records:
+        if isinstance(record, Metadata) and record.name == METADATA_NAME:
+            op = _check_header(path, dict(record.metadata))
+            meta, records = _Metadata(path, op.num_races), _Records(path, op)
+        elif isinstance(record, Channel):
+            topics[record.topic], by_id[record.id] = record.id, record.topic
+        elif isinstance(record, Message):
+            if op is None:  # (the jaxrace metadata record precedes every message of a shard)
+                _check_header(path, None)
+            topic = by_id.get(record.channel_id)
+            if topic == TOPIC_CARS:
+                records.add(record.data)
+            elif topic in (TOPIC_SHARED, TOPIC_RACES):
+                meta.add(topic, record.data)
+        elif isinstance(record, Statistics):
+            statistics = record
+    op = _check_header(path, None if op is None else op.header)
+    _check_counts(path, op, topics, statistics)
+    if not decode:
+        return _Read(op.header, op.num_races, None, None)
+    return _Read(op.header, op.num_races, meta.result(), records.result())
+
+
+def _read_metadata(path, fh, size: int) -> tuple[dict[str, str], list[dict], list[dict], dict[str, Any]]:
+    """(header, race metadata, race stats, shared metadata) by seeking in an open shard of ``size`` bytes.
+
+    mcap's SeekingReader reads the summary and only the chunks of the shared
+    and race channels, checking each chunk's CRC (by design not the
+    data-section CRC, which covers the whole file); the summary's CRC is
+    checked first (:func:`_check_summary`).
+    """
+    head = fh.read(MAGIC_SIZE)
+    fh.seek(max(size - MAGIC_SIZE, 0))
+    _check_ends(path, size, head, fh.read())
+    _check_summary(path, fh, size)
+    reader = SeekingReader(fh, validate_crcs=True)
+    summary = reader.get_summary()
+    header = next((dict(m.metadata) for m in reader.iter_metadata() if m.name == METADATA_NAME), None)
+    op = _check_header(path, header)
+    _check_counts(path, op, {c.topic: c.id for c in summary.channels.values()}, summary.statistics)
+    meta = _Metadata(path, op.num_races)
+    for _, channel, message in reader.iter_messages(topics=[TOPIC_SHARED, TOPIC_RACES], log_time_order=False):
+        meta.add(channel.topic, message.data)
+    return (op.header, *meta.result())
 
 
 def read_shard(path, *, sha256: str | None = None, size: int | None = None) -> Shard:
@@ -637,8 +663,8 @@ def read_shard(path, *, sha256: str | None = None, size: int | None = None) -> S
       not MCAP, not a jaxrace shard, another format version, corrupt.
     """
     data = _read_bytes(path, sha256, size)
-    header, race_meta, race_stats, shared = _decode_meta(path, data)
-    return Shard(_decode_records(path, data), race_meta, race_stats, shared, header)
+    got = _wrap_errors(path, _read_all, path, data)
+    return Shard(got.records, *got.meta, got.header)
 
 
 def shard_info(path, *, sha256: str | None = None) -> ShardInfo:
@@ -652,8 +678,8 @@ def shard_info(path, *, sha256: str | None = None) -> ShardInfo:
     digest = hashlib.sha256(data).hexdigest()
     if sha256 is not None and digest != sha256:
         raise JaxraceError(f"{path}: sha256 checksum mismatch (file {digest}, expected {sha256})")
-    op = _wrap_errors(path, _open, path, data)
-    return ShardInfo(str(path), op.num_races, int(op.header["samples"]), len(data), digest)
+    got = _wrap_errors(path, _read_all, path, data, False)
+    return ShardInfo(str(path), got.num_races, int(got.header["samples"]), len(data), digest)
 
 
 def complete_shards(folder) -> set[int]:
@@ -845,25 +871,22 @@ class Dataset:
         self._verified.add(i)
         return data
 
-    def _shard_meta(self, i: int, data: bytes | None = None):
+    def _shard_meta(self, i: int, meta=None):
+        """Shard ``i``'s (header, race metadata, race stats, shared): ``meta`` as a whole read decoded it,
+        or read by seeking (its chunks, not the whole file nor its sha256); kept once read."""
         if i not in self._meta:
             path = self.shard_file(i)
-            if data is None:  # only the metadata: its chunks, not the whole file (nor its sha256)
-                header, race_meta, race_stats, shared = self._read_meta(i)
-            else:
-                header, race_meta, race_stats, shared = _decode_meta(path, data)
+            if meta is None:
+                with _open_shard(path) as fh:
+                    size = os.fstat(fh.fileno()).st_size
+                    _check_size(path, size, self._entries[i]["bytes"])
+                    meta = _wrap_errors(path, _read_metadata, path, fh, size)
+            header = meta[0]
             if int(header["races"]) != self._entries[i]["races"]:
                 raise JaxraceError(f"{path}: holds {header['races']} races, the manifest lists "
                                    f"{self._entries[i]['races']}")
-            self._meta[i] = (header, race_meta, race_stats, shared)
+            self._meta[i] = meta
         return self._meta[i]
-
-    def _read_meta(self, i: int):
-        path = self.shard_file(i)
-        with _open_shard(path) as fh:
-            size = os.fstat(fh.fileno()).st_size
-            _check_size(path, size, self._entries[i]["bytes"])
-            return _decode_meta(path, _wrap_errors(path, _open_for_metadata, path, fh, size))
 
     def shard(self, i: int) -> Shard:
         """Decoded shard ``i`` (cached: the arrays are shared, do not modify them)."""
@@ -872,9 +895,10 @@ class Dataset:
         if self._cache is not None and self._cache[0] == i:
             return self._cache[1]
         self._cache = None  # drop the old shard before decoding the new one
-        data = self._data(i)
-        header, race_meta, race_stats, shared = self._shard_meta(i, data)
-        shard = Shard(_decode_records(self.shard_file(i), data), race_meta, race_stats, shared, header)
+        path = self.shard_file(i)
+        got = _wrap_errors(path, _read_all, path, self._data(i))
+        header, race_meta, race_stats, shared = self._shard_meta(i, (got.header, *got.meta))
+        shard = Shard(got.records, race_meta, race_stats, shared, header)
         self._cache = (i, shard)
         return shard
 
