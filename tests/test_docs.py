@@ -2,7 +2,8 @@
 
 ``docs/datasets.md`` is a specification a third party can write a reader
 from; its minimal reader (the Python block that defines ``read_shard``)
-uses only the ``mcap`` package and NumPy. Run on a shard that
+uses only the ``mcap`` package, its protobuf decoder (``mcap-protobuf-support``)
+and NumPy. Run on a shard that
 :func:`jaxrace.data.store.write_shard` wrote, with races that store fewer
 slots than the shard has (format version 2), it must give the same arrays,
 dtypes and fills as :func:`jaxrace.data.store.read_shard`.

@@ -14,7 +14,10 @@ A dataset shard is an MCAP file with three channels (layout in
 * The protobuf schemas (``jaxrace.v1.CarSteps`` for the car records,
   ``jaxrace.v1.SharedArrays`` for track geometry) as a serialized
   ``FileDescriptorSet`` with a comment on every field, so any MCAP reader can
-  list and decode the messages.
+  list and decode the messages. The same schemas are published as a
+  ``.proto`` file (:func:`proto_path`, shipped with the package) from which
+  protoc generates a reader in any language; a test compiles it and checks
+  it against the descriptor built here.
 * A wire codec written with NumPy. Protobuf's packed repeated fixed-width
   scalars (``float``, ``double``, ``sfixed32``...) are on the wire exactly
   ``key, varint(byte length), raw little-endian values``, the same bytes a
@@ -49,6 +52,7 @@ import dataclasses
 import functools
 import json
 import math
+import pathlib
 from typing import Any, Iterable
 
 import numpy as np
@@ -258,6 +262,11 @@ def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     _field(shared, "arrays", 2, _FD.TYPE_MESSAGE, label=rep, type_name=f".{PROTO_PACKAGE}.Array")
     _comment(sci, [4, 3, 2, 1], "the array entries, sorted by name")
     return fdp
+
+
+def proto_path() -> pathlib.Path:
+    """The published ``jaxrace/v1/dataset.proto`` (``protoc -I <its root> jaxrace/v1/dataset.proto``)."""
+    return pathlib.Path(__file__).resolve().parent / "proto" / PROTO_FILE
 
 
 def descriptor_set() -> bytes:
