@@ -246,8 +246,8 @@ def test_replay_writes_a_foxglove_mcap_and_pictures(reference, tmp_path, capsys)
         reader = make_reader(f)
         summary = reader.get_summary()
         topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-        assert topics == {"/scene": "foxglove.SceneUpdate", "/track": "foxglove.SceneUpdate",
-                          "/telemetry": "jaxrace.Telemetry"}
+        assert {"/scene": "foxglove.SceneUpdate", "/track": "foxglove.SceneUpdate",
+                "/tf": "foxglove.FrameTransforms"}.items() <= topics.items()  # (tests/test_replay.py: the rest)
         times = [m.log_time for _, _, m in reader.iter_messages(topics=["/scene"])]
     assert len(times) == 150 // 4 + 1  # 25 Hz from 100 Hz
     assert times == sorted(times) and times[1] - times[0] == 40_000_000

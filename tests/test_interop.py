@@ -70,7 +70,6 @@ def _comments(fdp) -> dict[tuple, str]:
 
 
 def test_the_published_proto_compiles_to_the_descriptor_shards_embed(tmp_path):
-    pytest.importorskip("grpc_tools")  # (protoc, from the test extra)
     proto_root = ROOT / "jaxrace" / "data" / "proto"
     assert (proto_root / F.PROTO_FILE).is_file() and F.proto_path() == proto_root / F.PROTO_FILE
     out = tmp_path / "fds.pb"

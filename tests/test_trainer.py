@@ -176,7 +176,6 @@ def _scalars(run_dir):
 
 
 def test_metrics_also_go_to_tensorboard_and_a_resume_purges_what_it_redoes(tmp_path):
-    pytest.importorskip("tensorboardX")  # (the optional tensorboard extra)
     T.fit(str(tmp_path / "a"), init(), loss_fn, batches, config=CFG, eval_fn=evaluate)
     recs = T.read_metrics(str(tmp_path / "a"))
     board = _scalars(str(tmp_path / "a"))
