@@ -13,6 +13,8 @@ occasional contacts and wall touches), writes them as one shard with
     {"bench": "store_read", read_s (first open: sha256 + decode), read_raw_MBps,
      read_file_MBps, read_samples_per_s, race_first_s, race_cached_s}
     {"bench": "zstd_level", level, ratio, MBps}   (same messages, levels side by side)
+    {"bench": "codec", codec, encode_MBps, decode_MBps, same_bytes}   (the NumPy
+     wire codec against google.protobuf's on the same messages)
     {"bench": "write_in_thread", write_s_alone, write_s_with_jax,
      write_thread_cpu_s_with_jax, jax_iters_per_s_alone,
      jax_iters_per_s_with_writer}   (unless --no-jax; jitted matmuls on all cores)
@@ -26,6 +28,7 @@ Usage: python benchmarks/store_throughput.py [--races 512] [--steps 1000] [--car
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import pathlib
 import shutil
@@ -173,6 +176,68 @@ def bench_levels(records, num_races=32, rounds=3) -> list[dict]:
              "MBps": round(total / best[lvl] / 1e6, 1), "used_by_writer": lvl == S.ZSTD_LEVEL} for lvl in best]
 
 
+def bench_codecs(records, num_races=16, rounds=3) -> list[dict]:
+    """The NumPy wire codec against protobuf's own (google.protobuf) on the same CarSteps messages.
+
+    Encode: :func:`~jaxrace.data.format.encode_car_steps` against filling a
+    message class built from the shards' descriptor (packed floats through
+    ``extend``, the other dtypes as bytes) and ``SerializeToString``. Decode:
+    :func:`~jaxrace.data.format.decode_car_steps` against ``FromString`` and
+    NumPy arrays from the fields. Best of ``rounds``, raw record MB/s; one
+    row per codec, ``same_bytes``: both wrote identical messages.
+    """
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    pool = descriptor_pool.DescriptorPool()
+    for fdp in descriptor_pb2.FileDescriptorSet.FromString(F.descriptor_set()).file:
+        pool.Add(fdp)
+    cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(F.CAR_STEPS_SCHEMA))
+    races = [{n: np.ascontiguousarray(a[k], F.CAR_FIELDS[n].np_dtype) for n, a in records.items()}
+             for k in range(min(num_races, records["x"].shape[0]))]
+    raw = sum(a.nbytes for race in races for a in race.values())
+
+    def pb_encode(k, race):
+        msg = cls(race=k, step_start=0, num_steps=race["x"].shape[0], num_cars=race["x"].shape[1], dt=DT)
+        for name, spec in F.CAR_FIELDS.items():
+            a = race[name]
+            msg.arrays.add(name=name, dtype=spec.dtype, shape=a.shape, unit=spec.unit, field_number=spec.number)
+            if spec.dtype in ("<f4",):
+                getattr(msg, name).extend(a.ravel().tolist())
+            else:
+                setattr(msg, name, a.tobytes())
+        return msg.SerializeToString(deterministic=True)
+
+    def pb_decode(data):
+        msg = cls.FromString(data)
+        out = {}
+        for info in msg.arrays:
+            value = getattr(msg, info.name)
+            a = np.frombuffer(value, info.dtype) if isinstance(value, bytes) else np.asarray(value, info.dtype)
+            out[info.name] = a.reshape(tuple(info.shape))
+        return out
+
+    codecs = {"numpy": (lambda k, r: F.encode_car_steps(k, 0, DT, r), F.decode_car_steps),
+              "protobuf": (pb_encode, pb_decode)}
+    best = {(c, op): float("inf") for c in codecs for op in ("encode", "decode")}
+    wire = {}
+    for _ in range(rounds):
+        for name, (encode, decode) in codecs.items():
+            gc.collect()  # (a collection inside one timing and not the other is noise)
+            t = time.perf_counter()
+            wire[name] = [encode(k, race) for k, race in enumerate(races)]
+            best[name, "encode"] = min(best[name, "encode"], time.perf_counter() - t)
+            gc.collect()
+            t = time.perf_counter()
+            decoded = [decode(data) for data in wire[name]]
+            best[name, "decode"] = min(best[name, "decode"], time.perf_counter() - t)
+            del decoded
+    same = wire["numpy"] == wire["protobuf"]
+    return [{"bench": "codec", "codec": name, "messages": len(races), "raw_MB": round(raw / 1e6, 2),
+             "encode_MBps": round(raw / best[name, "encode"] / 1e6, 1),
+             "decode_MBps": round(raw / best[name, "decode"] / 1e6, 1),
+             "same_bytes": same, "used_by_store": name == "numpy"} for name in codecs]
+
+
 def bench_thread_with_jax(records, shared, meta, folder, seconds=3.0) -> dict:
     """Writer in a background thread while the main thread runs jitted JAX work: one row."""
     import jax
@@ -281,6 +346,7 @@ def main():
         })
 
         results.print(*bench_levels(records))
+        results.print(*bench_codecs(records))
         if not args.no_jax:
             sub = min(num_races, 128)
             results.print(bench_thread_with_jax({k: v[:sub] for k, v in records.items()}, shared, meta[:sub],
