@@ -63,7 +63,10 @@ def main():
         "shards": totals["shards"], "devices": manifest["extra"]["devices_per_process"],
         "races_per_shard": args.races_per_shard, "episode_steps": args.episode_steps,
         "cold_cache": not args.warm_cache, "device": jax.devices()[0].platform, "cpu_count": os.cpu_count(),
-        "machine": platform.machine()})
+        "machine": platform.machine(),
+        # the command's own seconds per phase (setup, compile, simulate, write; jaxrace.data.generate);
+        # the rest of "seconds" is the process's start-up, imports and the manifest
+        "phases_s": manifest["extra"].get("phases_s")})
     if not args.keep:
         shutil.rmtree(out, ignore_errors=True)
 

@@ -1,7 +1,7 @@
 """Turns the results files into ``docs/results.md`` and the README's headline table.
 
-    python benchmarks/report.py            # write docs/results.md and the README block
-    python benchmarks/report.py --check    # exit 1, naming the file, if either is not what it would write
+    python benchmarks/report.py            # write docs/results.md, its figures and the README block
+    python benchmarks/report.py --check    # exit 1, naming the file, if one is not what it would write
 
 Reads every ``benchmarks/results/<name>.jsonl`` (the lines the benchmarks and
 evaluation commands append with ``--save``, :mod:`jaxrace.results`) and
@@ -12,7 +12,13 @@ writes one section per results file, its anchor the file's name
   each machine (device kind, CPU model, cores, backend) the file has results
   from, and the spread (min-max, n) of the repeated runs of that
   configuration on that machine where there are several;
-* the conditions once per machine, and the commands that made the rows.
+* the conditions once per machine, and the commands that made the rows;
+* the figures of :data:`FIGURES` (matplotlib, ``docs/figures/*.png``),
+  drawn by :mod:`jaxrace.viz.results_plots` from the same rows. Each PNG
+  carries the hash of the data it shows, and ``--check`` compares that hash
+  with the data the results files hold now (pixels differ between
+  matplotlib versions; the hash does not), so a stale picture fails the
+  check like a stale table.
 
 What is a configuration and what is a figure, with units and formatting, is
 :data:`SPECS`; a results file without a spec gets a generic table (text and
@@ -269,7 +275,35 @@ SPECS: dict[str, Spec] = {
                (Col("rmse_1s", "RMSE 1 s (m)", ".3f"), Col("rmse_1.5s", "RMSE 1.5 s (m)", ".3f"),
                 Col("nll_1s", "NLL 1 s", ".3f"), Col("nll_1.5s", "NLL 1.5 s", ".3f")),
                where={"table": "table3"}, title="Table III: input ablation"))),
+    "training_curves": Spec(
+        "The training runs of Table I (the TPP and the baselines): each run's train loss and validation metrics "
+        "by step, saved beside the tables (`jaxrace evaluate tables --save`).",
+        "jaxrace evaluate tables --json --save",
+        (Table((c("model"), c("preset")),
+               (Col("final_step", "steps", ",d"), Col("final_loss", "final train loss", ".4g"))),)),
 }
+
+
+@dataclasses.dataclass(frozen=True)
+class Figure:
+    """A picture of a results file: ``docs/figures/<name>.png``, drawn by ``jaxrace.viz.results_plots``.
+
+    ``bench``: the results file it is drawn from and whose section shows it.
+    """
+
+    name: str
+    bench: str
+    caption: str
+
+
+FIGURES: tuple[Figure, ...] = (
+    Figure("sim_throughput", "sim_throughput", "Race step throughput against the races per batch, per car count"),
+    Figure("generate_phases", "generate", "Wall time of `jaxrace generate` by phase"),
+    Figure("training_curves", "training_curves", "Training curves of the TPP and the baselines"),
+    Figure("table1", "tables", "Table I: RMSE and NLL per model, scene and horizon"),
+    Figure("closed_loop", "closed_loop", "Closed-loop results per driver"),
+)
+FIGURE_DIR = "figures"  # beside the results page
 
 
 @dataclasses.dataclass(frozen=True)
@@ -510,12 +544,15 @@ def render_table(table: Table, rows: Sequence[Mapping[str, Any]]) -> list[str]:
     return markdown_table(header, body, right)
 
 
-def render_section(name: str, spec: Spec | None, rows: Sequence[Mapping[str, Any]]) -> list[str]:
+def render_section(name: str, spec: Spec | None, rows: Sequence[Mapping[str, Any]],
+                   figures: Sequence[Figure] = ()) -> list[str]:
     lines = [f"## {name}", ""]
     if spec is not None:
         lines += [spec.what, ""]
     if not rows:
         return lines + [f"No results yet: `{spec.command if spec else name}`, then `{REPORT_COMMAND}`.", ""]
+    for fig in figures:
+        lines += [f"![{fig.caption}]({FIGURE_DIR}/{fig.name}.png)", ""]
     tables = spec.tables if spec is not None else (generic_table(rows),)
     machines = list(dict.fromkeys(machine(r) for r in rows))
     for m in machines:
@@ -613,8 +650,10 @@ def results_markdown(results: Mapping[str, Sequence[Mapping[str, Any]]]) -> str:
              "them.", "",
              "Sections: " + ", ".join(f"[{n}](#{n})" for n in names) + ".", ""]
     lines += render_targets(results)
+    drawn = figure_data(results)
     for name in names:
-        lines += render_section(name, SPECS.get(name), results.get(name, ()))
+        figures = [f for f in FIGURES if f.bench == name and f.name in drawn]
+        lines += render_section(name, SPECS.get(name), results.get(name, ()), figures)
     while lines and not lines[-1]:
         lines.pop()
     return "\n".join(line.rstrip() for line in lines) + "\n"
@@ -663,6 +702,35 @@ def read_results(folder: pathlib.Path | str) -> dict[str, list[dict]]:
     return {p.stem: [{**r, "bench": p.stem} for r in load(p)] for p in sorted(folder.glob("*.jsonl"))}
 
 
+def figure_data(results: Mapping[str, Sequence[Mapping[str, Any]]]) -> dict[str, Any]:
+    """{figure name: the data it draws} for every figure whose results file holds something to draw."""
+    from jaxrace.viz.results_plots import FIGURES as PLOTS
+
+    out = {}
+    for fig in FIGURES:
+        data = PLOTS[fig.name][0](results.get(fig.bench, ()))
+        if data is not None:
+            out[fig.name] = data
+    return out
+
+
+def figure_outputs(results_dir: pathlib.Path | str, docs: pathlib.Path | str) -> dict[pathlib.Path, tuple]:
+    """What the report draws: {png path: (figure name, data)}, in ``figures/`` beside the results page."""
+    folder = pathlib.Path(docs).parent / FIGURE_DIR
+    return {folder / f"{name}.png": (name, data) for name, data in figure_data(read_results(results_dir)).items()}
+
+
+def stale_figures(figures: Mapping[pathlib.Path, tuple]) -> list[pathlib.Path]:
+    """The pictures that are missing or were drawn from other data than the results hold now.
+
+    Compared by the data hash each PNG carries (``jaxrace.viz.results_plots``),
+    not by its pixels, which differ between matplotlib versions.
+    """
+    from jaxrace.viz.results_plots import data_hash, png_data_hash
+
+    return [path for path, (_, data) in figures.items() if png_data_hash(path) != data_hash(data)]
+
+
 def outputs(results_dir: pathlib.Path | str, docs: pathlib.Path | str,
             readme: pathlib.Path | str) -> dict[pathlib.Path, str]:
     """What the report writes: {path: text} for the results page and the README."""
@@ -683,18 +751,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         files = outputs(args.results, args.docs, args.readme)
+        figures = figure_outputs(args.results, args.docs)
     except JaxraceError as e:
         print(f"report: error: {e}", file=sys.stderr)
         return 2
     stale = [path for path, text in files.items() if not path.is_file() or path.read_text() != text]
+    stale_pictures = stale_figures(figures)
     if args.check:
-        for path in stale:
+        for path in stale + stale_pictures:
             print(f"{path} is not what `{REPORT_COMMAND}` makes from the results files; run it", file=sys.stderr)
-        return 1 if stale else 0
+        return 1 if stale or stale_pictures else 0
     for path in stale:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(files[path])
         print(f"wrote {path}")
+    if stale_pictures:
+        from jaxrace.viz.results_plots import FIGURES as PLOTS
+
+        for path in stale_pictures:
+            name, data = figures[path]
+            PLOTS[name][1](data, path)
+            print(f"wrote {path}")
     return 0
 
 

@@ -388,6 +388,8 @@ def _add_evaluate(sub) -> None:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--json", action="store_true", help="print the result as JSON instead of markdown")
     t.add_argument("--quiet", action="store_true", help="no progress output")
+    t.add_argument("--png", action="store_true",
+                   help="also draw Table I and the training curves to WORK/table1.png and WORK/training_curves.png")
     _add_save(t, "tables")
     t.set_defaults(func=_cmd_evaluate_tables)
     c = esub.add_parser("closed-loop", help="an ego driver racing ten expert opponents: positions, overtakes, "
@@ -404,13 +406,16 @@ def _add_evaluate(sub) -> None:
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--json", action="store_true", help="print JSON lines instead of markdown")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.add_argument("--png", help="also draw the results per driver to this .png file")
     _add_save(c, "closed_loop")
     c.set_defaults(func=_cmd_evaluate_closed_loop)
 
 
 def _cmd_evaluate_tables(args) -> int:
-    from jaxrace.eval.tables import TablesConfig, make_tables, to_markdown
+    from jaxrace.eval.tables import TablesConfig, make_tables, to_markdown, training_curves
 
+    if args.save:  # (the training curves go to their own results file)
+        check_writable("training_curves")
     cfg = TablesConfig(preset=args.preset, hours=args.hours, seed=args.seed, tpp_steps=args.tpp_steps,
                        baseline_steps=args.baseline_steps, ablation_steps=args.ablation_steps,
                        eval_batches=args.eval_batches, rcp_laps=args.rcp_laps,
@@ -418,8 +423,18 @@ def _cmd_evaluate_tables(args) -> int:
     log = (lambda *a, **k: None) if args.quiet else (lambda *a, **k: print(*a, file=sys.stderr, **k))
     result = make_tables(args.work, cfg, data_dir=args.data, progress=not args.quiet, log=log)
     print(json.dumps(result, indent=1, default=str) if args.json else to_markdown(result))
-    _save(args, _tables_rows(result))
+    rows, curves = _tables_rows(result), training_curves(args.work, args.preset)
+    _save(args, rows)
+    if args.save and curves:
+        save("training_curves", curves, argv=args.command_line)
     log(f"saved {os.path.join(args.work, 'tables.json')} and tables.md ({result['seconds']:.0f} s)")
+    if args.png:
+        from jaxrace.viz import results_plots as P
+
+        for name, data, plot in (("table1", P.table1_data(rows), P.plot_table1),
+                                 ("training_curves", P.training_curves_data(curves), P.plot_training_curves)):
+            if data is not None:
+                log(f"wrote {plot(data, os.path.join(args.work, name + '.png'))}")
     return 0
 
 
@@ -454,6 +469,8 @@ def _cmd_evaluate_closed_loop(args) -> int:
         options[key] = _option_value(value)
     if args.races < 1:
         raise JaxraceError(f"--races must be >= 1, got {args.races}")
+    if args.png and not args.png.lower().endswith(".png"):
+        raise JaxraceError(f"--png must name a .png file, got {args.png!r}")
     slot = int(args.grid_slot) if args.grid_slot.isdigit() else args.grid_slot
     track = get_track(args.track)
     config = ClosedLoopConfig(num_cars=args.cars, laps=args.laps, grid_slot=slot)
@@ -470,6 +487,11 @@ def _cmd_evaluate_closed_loop(args) -> int:
     context = {"ego": args.ego, "track": track.name, "races": args.races, "laps": args.laps, "cars": args.cars}
     print(json_rows(rows, **context) if args.json else markdown_table(rows))
     _save(args, [{**r, **context} for r in rows])
+    if args.png:
+        from jaxrace.viz import results_plots as P
+
+        path = P.plot_closed_loop(P.closed_loop_data([{**r, **context} for r in rows]), args.png)
+        print(f"wrote {path}", file=sys.stderr)
     return 0
 
 

@@ -284,6 +284,38 @@ def table2(work_dir: str, cfg: TablesConfig, *, checkpoints: dict | None = None,
 # Formatting.
 
 
+def training_runs(work_dir: str) -> dict[str, str]:
+    """Table I's training run folders under ``work_dir`` that hold metrics: model name -> run folder."""
+    from jaxrace.learn import baselines as LB
+
+    runs = {"tpp": os.path.join(work_dir, "tpp")}
+    runs.update({name: os.path.join(work_dir, "baselines", name, LB.RUN_DIR) for name in BASELINES})
+    return {name: path for name, path in runs.items() if os.path.isfile(os.path.join(path, "metrics.jsonl"))}
+
+
+def curve_row(model: str, records, **context) -> dict:
+    """A results row of one training run from its metrics.jsonl records: the train loss and the
+    validation metrics by step (``steps``, ``loss``, ``val_steps``, ``val`` {metric: values})."""
+    def number(x):
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+    train = [r for r in records if r.get("split", "train") == "train" and number(r.get("loss"))]
+    val = [r for r in records if r.get("split") == "val"]
+    metrics = sorted({k for r in val for k, v in r.items() if k not in ("step", "split") and number(v)})
+    return {"model": model, **context, "steps": [int(r["step"]) for r in train],
+            "loss": [float(r["loss"]) for r in train], "val_steps": [int(r["step"]) for r in val],
+            "val": {k: [r[k] if number(r.get(k)) else None for r in val] for k in metrics},
+            "final_step": int(train[-1]["step"]) if train else 0,
+            "final_loss": float(train[-1]["loss"]) if train else None}
+
+
+def training_curves(work_dir: str, preset: str) -> list[dict]:
+    """One :func:`curve_row` per Table I training run under ``work_dir`` (for the results file and the figure)."""
+    from jaxrace.learn.trainer import read_metrics
+
+    return [curve_row(name, read_metrics(path), preset=preset) for name, path in training_runs(work_dir).items()]
+
+
 def _fmt(v) -> str:
     return "-" if not isinstance(v, (int, float)) or not math.isfinite(v) else f"{v:.2f}"
 
