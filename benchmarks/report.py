@@ -190,7 +190,7 @@ SPECS: dict[str, Spec] = {
                where={"row": "loader"}, spread="samples_per_s"),)),
     "store_throughput": Spec(
         "Dataset shards on synthetic racing records: size per sample, write and read rates, zstd levels side by "
-        "side, and the writer in a thread beside JAX work.",
+        "side, the NumPy wire codec against protobuf's own, and the writer in a thread beside JAX work.",
         "python benchmarks/store_throughput.py --save",
         (Table((c("races"), c("steps"), c("cars"), c("zstd_level", "zstd level")),
                (Col("bytes_per_sample", "bytes per sample", ".1f"),
@@ -207,6 +207,10 @@ SPECS: dict[str, Spec] = {
                (Col("ratio", "compression ratio", ".2f"), Col("bytes_per_sample", "bytes per sample", ".1f"),
                 Col("MBps", "MB/s", ".0f"), Col("used_by_writer", "used")),
                where={"row": "zstd_level"}, spread="MBps", title="zstd levels"),
+         Table((c("codec"),),
+               (Col("encode_MBps", "encode (MB/s)", ",.0f"), Col("decode_MBps", "decode (MB/s)", ",.0f"),
+                Col("same_bytes", "same bytes"), Col("used_by_store", "used")),
+               where={"row": "codec"}, spread="encode_MBps", title="wire codec: NumPy against google.protobuf"),
          Table((c("samples"),),
                (Col("write_s_alone", "write alone (s)", ".2f"), Col("write_s_with_jax", "write beside JAX (s)", ".2f"),
                 Col("jax_iters_per_s_alone", "JAX it/s alone", ".1f"),

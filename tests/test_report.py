@@ -37,6 +37,15 @@ def test_the_committed_results_page_and_readme_block_are_what_the_report_makes(r
         assert path.read_text() == text, f"{path.relative_to(ROOT)} differs: run python benchmarks/report.py"
 
 
+def test_the_committed_figures_are_drawn_from_the_committed_results(report):
+    from jaxrace.viz.results_plots import data_hash, png_data_hash
+
+    figures = report.figure_outputs(ROOT / "benchmarks" / "results", ROOT / "docs" / "results.md")
+    assert figures, "the committed results draw no figure"
+    for path, (name, data) in figures.items():
+        assert png_data_hash(path) == data_hash(data), f"{path.relative_to(ROOT)} is stale: run python benchmarks/report.py"
+
+
 def test_check_names_the_file_that_differs(report, tmp_path, capsys):
     results, docs, readme = _synthetic(tmp_path)
     args = ["--results", str(results), "--docs", str(docs), "--readme", str(readme)]
@@ -229,3 +238,75 @@ def test_a_bar_set_by_another_row_is_read_from_the_same_run(report, tmp_path):
     targets = _section(report.outputs(results, docs, readme)[docs], "Targets")
     line = next(r for r in _table_rows(targets) if r[0] == "learned driver: courtesy at least the experts'")
     assert line[1:5] == [">= the opponents' score", "60.0", "+10.0", "met"]
+
+
+# ---------------------------------------------------------------------------
+# The figures, on a small synthetic results folder.
+
+
+def _figure_rows(results):
+    gen = "python benchmarks/generate.py --hours 2 --save"
+    _write(results, "generate", [_row("generate", CPU_A, gen, hours_requested=2.0, seconds=50.0, devices=2,
+                                      races_per_shard=512, episode_steps=1000, cold_cache=True,
+                                      phases_s={"setup": 5.0, "compile": 20.0, "simulate": 15.0, "write": 2.0})])
+    tables = "jaxrace evaluate tables --json --save"
+    run = dict(preset="cpu", dataset_sha256="ab" * 32, seconds=900.0, conditions={**CPU_A, "command": tables})
+    _write(results, "tables", [{"bench": "tables", "table": "table1", "scene": scene, "model": model,
+                                "rmse_1s": 0.4 + k / 10, "rmse_1.5s": 0.9 + k / 10, "nll_1s": -1.0 + k,
+                                "nll_1.5s": -0.5 + k, **run}
+                               for scene in ("solo", "four_player") for k, model in enumerate(("bc", "tpp"))])
+    _write(results, "training_curves", [
+        {"bench": "training_curves", "model": model, "preset": "cpu", "steps": [50, 100, 150], "loss": [3.0, 2.0, 1.5],
+         "val_steps": [150], "val": {"rmse_1s": [0.7]}, "final_step": 150, "final_loss": 1.5,
+         "conditions": {**CPU_A, "command": tables}} for model in ("bc", "tpp")])
+    closed = "jaxrace evaluate closed-loop --ego expert --races 16 --laps 5 --json --save"
+    _write(results, "closed_loop", [
+        _row("closed_loop", CPU_A, closed, ego="expert", driver=driver, track="lvms", races=16, laps=5, cars=11,
+             clean_finish_rate=1.0, position_change=0.2, overtakes_made=0.4, overtakes_suffered=0.3,
+             contacts_caused=0.0, courtesy=85.0) for driver in ("expert", "builtin_ai (opponents)")])
+
+
+def test_the_figures_are_drawn_shown_and_checked(report, tmp_path, capsys):
+    from jaxrace.viz import results_plots as P
+
+    results, docs, readme = _synthetic(tmp_path)
+    _figure_rows(results)
+    args = ["--results", str(results), "--docs", str(docs), "--readme", str(readme)]
+    assert report.main(args) == 0
+    folder = docs.parent / "figures"
+    names = {f.name for f in report.FIGURES}
+    assert {p.stem for p in folder.glob("*.png")} == names
+    page = docs.read_text()
+    for fig in report.FIGURES:
+        path = folder / f"{fig.name}.png"
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size < 200_000
+        # the picture sits in the section of the file it is drawn from
+        assert f"![{fig.caption}](figures/{fig.name}.png)" in _section(page, fig.bench)
+    assert report.main(args + ["--check"]) == 0
+    capsys.readouterr()
+
+    # new data: the picture of it is stale, and --check names it (drawn data, not pixels, decide)
+    _write(results, "sim_throughput", [_row("sim_throughput", CPU_A, SIM_COMMAND, races=1024, cars=11,
+                                            car_steps_per_s=5.0e6, steps=200, devices=2, block=256, ratio=30.0)])
+    assert report.main(args + ["--check"]) == 1
+    err = capsys.readouterr().err
+    assert str(folder / "sim_throughput.png") in err and str(folder / "closed_loop.png") not in err
+    assert report.main(args) == 0 and report.main(args + ["--check"]) == 0
+    # the latest run of each configuration, in order of races (the load is not in these synthetic rows)
+    assert P.sim_throughput_data(report.read_results(results)["sim_throughput"])["cars"]["11"] == [
+        [1024, 5.0, None], [4096, 6.0, None]]
+    # a picture without the hash (say, redrawn by hand) does not pass for the data's
+    (folder / "table1.png").write_bytes((folder / "closed_loop.png").read_bytes())
+    assert report.main(args + ["--check"]) == 1
+    assert str(folder / "table1.png") in capsys.readouterr().err
+
+
+def test_a_results_file_with_nothing_to_draw_draws_nothing(report, tmp_path):
+    from jaxrace.viz import results_plots as P
+
+    results, docs, readme = _synthetic(tmp_path)  # generate without phases, no tables, curves or closed loop
+    assert report.main(["--results", str(results), "--docs", str(docs), "--readme", str(readme)]) == 0
+    assert {p.stem for p in (docs.parent / "figures").glob("*.png")} == {"sim_throughput"}
+    assert "figures/generate_phases.png" not in docs.read_text()
+    for data_fn, _ in P.FIGURES.values():
+        assert data_fn([]) is None

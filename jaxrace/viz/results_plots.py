@@ -107,14 +107,17 @@ def _number(x) -> bool:
 
 
 def sim_throughput_data(rows: Rows) -> dict | None:
-    """{"cars": {n: [[races, M car-steps/s], ...]}} of the latest runs (one line per car count)."""
+    """{"cars": {n: [[races, M car-steps/s, load average or None], ...]}} of the latest runs (one line per
+    car count; the host's load when the timing started, as the program recorded it)."""
     picked = _latest([r for r in rows if _number(r.get("car_steps_per_s")) and r.get("races") and r.get("cars")],
                      ("races", "cars", "devices", "block", "steps"))
     if not picked:
         return None
     lines: dict[str, list] = {}
     for r in sorted(picked, key=lambda r: (r["cars"], r["races"])):
-        lines.setdefault(str(r["cars"]), []).append([r["races"], round(r["car_steps_per_s"] / 1e6, 4)])
+        load = r.get("loadavg_1min")
+        lines.setdefault(str(r["cars"]), []).append([r["races"], round(r["car_steps_per_s"] / 1e6, 4),
+                                                     round(load, 1) if _number(load) else None])
     return {"cars": lines, "device": _machine(picked[-1])[0] or picked[-1].get("device")}
 
 
@@ -122,18 +125,21 @@ def plot_sim_throughput(data: dict, path) -> pathlib.Path:
     fig = _figure(6.0, 3.6)
     ax = fig.add_subplot()
     for cars, points in data["cars"].items():
-        races, rate = zip(*points)
+        races, rate, load = zip(*points)
         ax.plot(races, rate, marker="o", label=f"{cars} car{'s' if cars != '1' else ''}")
+        for x, y, z in points:
+            if z is not None:  # (the host's load beside each timing: a shared host slows them all)
+                ax.annotate(f"load {z:g}", (x, y), textcoords="offset points", xytext=(4, 6), fontsize="x-small")
     ax.set_xscale("log", base=2)
-    ax.set_xticks(sorted({r for points in data["cars"].values() for r, _ in points}))
+    ax.set_xticks(sorted({r for points in data["cars"].values() for r, *_ in points}))
     ax.xaxis.set_major_formatter("{x:,.0f}")
     ax.xaxis.set_minor_formatter("")
     ax.set_xlabel("races in one batch")
     ax.set_ylabel("M car-steps per second")
     ax.set_title("Race step throughput" + (f" ({data['device']})" if data.get("device") else ""))
-    ax.set_ylim(bottom=0)
+    ax.set_ylim(0, 1.2 * max(y for points in data["cars"].values() for _, y, _ in points))
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(loc="lower right")
     return save(fig, path, data)
 
 
