@@ -16,8 +16,8 @@ import jax
 from jaxrace._cache import enable_compilation_cache
 from jaxrace.drivers import make_driver
 from jaxrace.eval.closed_loop import ClosedLoopConfig, markdown_table, report_rows, run_closed_loop
+from jaxrace.race.tracks import race_track
 from jaxrace.results import Rows, add_save_option, run_program
-from jaxrace.track import builtin_track
 
 
 def main(argv=None):
@@ -34,7 +34,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     results = Rows("closed_loop", args.save)
     enable_compilation_cache()
-    track = builtin_track(args.track)
+    track = race_track(args.track)
     slot = int(args.grid_slot) if args.grid_slot.isdigit() else args.grid_slot
     config = ClosedLoopConfig(num_cars=args.cars, laps=args.laps, grid_slot=slot, opponents=args.opponents)
     rows = []

@@ -50,12 +50,12 @@ def _track_files(paths) -> list[str]:
 def _cmd_tracks_list(args) -> int:
     import dataclasses
 
-    from jaxrace.track.io import get_track
+    from jaxrace.race.tracks import race_track
 
     names = _track_files(args.files) if args.files else ["lvms"] + [f"procedural:{k}" for k in range(args.procedural)]
     rows = []
     for name in names:
-        track = get_track(name, crossover=args.allow_crossover)
+        track = race_track(name, crossover=args.allow_crossover)
         rows.append({"name": track.name if args.files else name, "length_m": round(float(track.length), 1),
                      "lap_time_s": round(track.lap_time_estimate(), 2),
                      "direction": "CCW" if track.direction() > 0 else "CW",
@@ -76,12 +76,12 @@ def _cmd_tracks_list(args) -> int:
 
 
 def _cmd_tracks_show(args) -> int:
-    from jaxrace.track.io import get_track
+    from jaxrace.race.tracks import race_track
     from jaxrace.viz.track_plot import save_track_png
 
     if not args.out.lower().endswith(".png"):
         raise JaxraceError(f"--out must name a .png file, got {args.out!r}")
-    track = get_track(args.track, crossover=args.allow_crossover)
+    track = race_track(args.track, crossover=args.allow_crossover)
     path = save_track_png(track, args.out)
     print(f"wrote {path} ({track.name}: {float(track.length):.0f} m, "
           f"race line lap {track.lap_time_estimate():.2f} s)")
@@ -90,9 +90,10 @@ def _cmd_tracks_show(args) -> int:
 
 
 def _cmd_tracks_export(args) -> int:
-    from jaxrace.track.io import export_track, get_track
+    from jaxrace.race.tracks import race_track
+    from jaxrace.track.io import export_track
 
-    track = get_track(args.track, crossover=args.allow_crossover)
+    track = race_track(args.track, crossover=args.allow_crossover)
     track_path, line_path = export_track(track, args.out)
     print(f"wrote {track_path}")
     if line_path is not None:
@@ -148,11 +149,11 @@ def _race_table(out: dict) -> str:
 
 def _cmd_race(args) -> int:
     from jaxrace.eval.races import run_races
-    from jaxrace.track.io import get_track
+    from jaxrace.race.tracks import race_track
 
     if args.png and not args.png.lower().endswith(".png"):
         raise JaxraceError(f"--png must name a .png file, got {args.png!r}")
-    track = get_track(args.track, crossover=args.allow_crossover)
+    track = race_track(args.track, crossover=args.allow_crossover)
     out, _ = run_races(track, driver=args.driver, num_races=args.races, num_cars=args.cars, laps=args.laps,
                        start=args.start, seed=args.seed, randomize=args.randomize,
                        progress=not (args.json or args.quiet))
@@ -284,9 +285,10 @@ def _add_data(sub):
 
 
 def _cmd_replay(args) -> int:
+    from jaxrace.data.features import track_from_shared
     from jaxrace.data.store import Dataset
     from jaxrace.viz.race_plot import save_race_png
-    from jaxrace.viz.replay import _track_from_shared, write_replay_gif, write_replay_mcap
+    from jaxrace.viz.replay import write_replay_gif, write_replay_mcap
 
     if not (args.out or args.png or args.gif):
         raise JaxraceError("give --out RACE.mcap, --png PATH.png and/or --gif PATH.gif")
@@ -304,7 +306,7 @@ def _cmd_replay(args) -> int:
 
         rec = SimpleNamespace(x=race["x"], y=race["y"], active=race["active"].astype(bool),
                               contact=race["contact"])
-        save_race_png(_track_from_shared(shared), rec, args.png,
+        save_race_png(track_from_shared(shared), rec, args.png,
                       title=f"{args.folder} race {args.race}: {race['x'].shape[0] / 100:.0f} s, x = contact")
         print(f"wrote {args.png}")
     if args.gif:
@@ -329,7 +331,8 @@ def _add_replay(sub):
 def _cmd_evaluate_rcp(args) -> int:
     import os
 
-    from jaxrace.eval.rcp_eval import LapConfig, TableConfig, rcp_table, to_markdown
+    from jaxrace.control.laps import LapConfig
+    from jaxrace.eval.rcp_eval import TableConfig, rcp_table, to_markdown
 
     checkpoints = None
     if args.checkpoint:
@@ -459,7 +462,7 @@ def _cmd_evaluate_closed_loop(args) -> int:
     from jaxrace.drivers.registry import make_driver
     from jaxrace.eval.closed_loop import ClosedLoopConfig, json_rows, markdown_table, report_rows, run_closed_loop
     from jaxrace.progress import bar as progress_bar
-    from jaxrace.track.io import get_track
+    from jaxrace.race.tracks import race_track
 
     options = {}
     for item in args.ego_option:
@@ -472,7 +475,7 @@ def _cmd_evaluate_closed_loop(args) -> int:
     if args.png and not args.png.lower().endswith(".png"):
         raise JaxraceError(f"--png must name a .png file, got {args.png!r}")
     slot = int(args.grid_slot) if args.grid_slot.isdigit() else args.grid_slot
-    track = get_track(args.track)
+    track = race_track(args.track)
     config = ClosedLoopConfig(num_cars=args.cars, laps=args.laps, grid_slot=slot)
     ego = make_driver(args.ego, track, **options)
     with progress_bar(1, "racing", enabled=not args.quiet, unit="chunk") as bar:

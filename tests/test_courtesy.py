@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from jaxrace.errors import JaxraceError
+from jaxrace.eval.closed_loop import score_drivers
 from jaxrace.eval.courtesy import (
     RULES,
     CourtesyConfig,
@@ -19,9 +20,8 @@ from jaxrace.eval.courtesy import (
     courtesy_from_records,
     courtesy_score,
     records_from_mapping,
-    score_drivers,
 )
-from jaxrace.track import builtin_track
+from jaxrace.race.tracks import race_track
 from jaxrace.track.frenet import interp_periodic
 
 T, C, DT = 800, 3, 0.01
@@ -32,7 +32,7 @@ CONFIG = CourtesyConfig()
 
 @functools.lru_cache(maxsize=None)
 def _track():
-    return builtin_track("lvms")
+    return race_track("lvms")
 
 
 def _raceline(s):

@@ -66,6 +66,7 @@ import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 
+from jaxrace.config import integer, number
 from jaxrace.control.forward import (
     RCP_LOOKAHEADS_M,
     ForwardConfig,
@@ -93,7 +94,7 @@ from jaxrace.race.grid import random_pack
 from jaxrace.race.rollout import params_axes
 from jaxrace.race.state import RaceConfig, RaceParams
 from jaxrace.race.step import race_step
-from jaxrace.track.io import get_track
+from jaxrace.race.tracks import race_track
 from jaxrace.vehicle.params import av21, broadcast, randomize
 
 
@@ -116,14 +117,11 @@ class GenerateConfig:
     speed_range: tuple[float, float] = (45.0, 80.0)
 
     def validate(self):
-        if not self.hours > 0:
-            raise JaxraceError(f"--hours must be positive, got {self.hours}")
-        if not 1 <= self.max_cars <= 32:
-            raise JaxraceError(f"--cars must be between 1 and 32, got {self.max_cars}")
+        number("--hours", self.hours, 0, low_open=True, what="positive")
+        integer("--cars", self.max_cars, 1, 32, what="between 1 and 32")
         if self.races_per_shard < 1 or self.episode_steps < 10:
             raise JaxraceError("races per shard must be >= 1 and episode steps >= 10")
-        if not 0.0 <= self.solo_fraction <= 1.0:
-            raise JaxraceError(f"solo fraction must be in [0, 1], got {self.solo_fraction}")
+        number("solo fraction", self.solo_fraction, 0.0, 1.0)
 
     @property
     def expected_cars(self) -> float:
@@ -590,7 +588,7 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     # one builds the track and its race line; the drivers built below (in
     # make_chunk_fn) then find it compiled.
     pool.submit(expert_controller)
-    track = get_track(config.track)
+    track = race_track(config.track)
     num_shards = config.num_shards()
     pid, nproc = jax.process_index(), jax.process_count()
     mine = [k for k in range(num_shards) if k % nproc == pid]

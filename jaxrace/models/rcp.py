@@ -32,7 +32,9 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from jaxrace.config import int_tuple, one_of
 from jaxrace.errors import JaxraceError
+from jaxrace.models.checkpoint import load_params, save_params
 
 NUM_INPUTS = 8  # RCP_INPUTS
 NUM_OUTPUTS = 2  # steer rad, accel m/s^2
@@ -57,13 +59,9 @@ class RCPModelConfig:
     zero_init_output: bool = True
 
     def __post_init__(self):
-        hidden = tuple(self.hidden) if isinstance(self.hidden, (list, tuple)) else self.hidden
-        if not isinstance(hidden, tuple) or not hidden or any(
-                isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in hidden):
-            raise JaxraceError(f"RCPModelConfig.hidden must be a non-empty tuple of positive ints, got {self.hidden!r}")
-        object.__setattr__(self, "hidden", hidden)
-        if self.activation not in ACTIVATIONS:
-            raise JaxraceError(f"RCPModelConfig.activation must be one of {ACTIVATIONS}, got {self.activation!r}")
+        object.__setattr__(self, "hidden", int_tuple("RCPModelConfig.hidden", self.hidden,
+                                                     what="a non-empty tuple of positive ints"))
+        one_of("RCPModelConfig.activation", self.activation, ACTIVATIONS, what=f"one of {ACTIVATIONS}")
 
 
 class Normalization(nnx.Variable):
@@ -129,8 +127,6 @@ def apply_residual(graphdef, params, stats, inputs):
 
 def save_rcp(path: str, model: ResidualMLP) -> None:
     """Writes ``model`` (config, weights and statistics) to the folder ``path``."""
-    from jaxrace.learn.trainer import save_params
-
     os.makedirs(path, exist_ok=True)
     pure = nnx.to_pure_dict(nnx.state(model))
     save_params(os.path.join(path, WEIGHTS_DIR), pure)
@@ -145,8 +141,6 @@ def load_rcp(path: str) -> ResidualMLP:
     Raises:
       JaxraceError: ``path`` is not an RCP model folder or does not match its config.
     """
-    from jaxrace.learn.trainer import load_params
-
     cfg_path = os.path.join(path, MODEL_FILE)
     if not os.path.isfile(cfg_path):
         raise JaxraceError(f"{path}: not an RCP model folder (no {MODEL_FILE})")

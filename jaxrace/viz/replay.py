@@ -29,10 +29,18 @@ import os
 import pathlib
 
 import numpy as np
+from foxglove_schemas_protobuf import (Color_pb2, CubePrimitive_pb2, FrameTransforms_pb2, LinePrimitive_pb2, Point3_pb2,
+                                       Pose_pb2, Quaternion_pb2, SceneEntity_pb2, SceneEntityDeletion_pb2,
+                                       SceneUpdate_pb2, TextPrimitive_pb2, Vector3_pb2)
+from mcap.writer import Writer
+from mcap_protobuf.schema import register_schema
 
+from jaxrace.data.features import track_from_shared
 from jaxrace.errors import JaxraceError
+from jaxrace.vehicle.params import av21
+from jaxrace.viz.track_plot import _mpl, draw_track
 
-CAR_LENGTH_M, CAR_WIDTH_M, CAR_HEIGHT_M = 4.9, 1.8, 1.0
+CAR_HEIGHT_M = 1.0  # the box drawn for a car; its length and width are the AV-21's
 WORLD_FRAME = "world"
 TELEMETRY_SCHEMA = {
     "title": "jaxrace.CarTelemetry",
@@ -71,19 +79,6 @@ def telemetry_topic(car: int) -> str:
     return f"/cars/{car}/telemetry"
 
 
-def _messages():
-    """Foxglove's message classes (imported on use: the package is needed for replays only)."""
-    from foxglove_schemas_protobuf import (Color_pb2, CubePrimitive_pb2, FrameTransforms_pb2, LinePrimitive_pb2,
-                                           Point3_pb2, Pose_pb2, Quaternion_pb2, SceneEntity_pb2,
-                                           SceneEntityDeletion_pb2, SceneUpdate_pb2, TextPrimitive_pb2,
-                                           Vector3_pb2)
-
-    return (Color_pb2.Color, CubePrimitive_pb2.CubePrimitive, FrameTransforms_pb2.FrameTransforms,
-            LinePrimitive_pb2.LinePrimitive, Point3_pb2.Point3, Pose_pb2.Pose, Quaternion_pb2.Quaternion,
-            SceneEntity_pb2.SceneEntity, SceneEntityDeletion_pb2.SceneEntityDeletion, SceneUpdate_pb2.SceneUpdate,
-            TextPrimitive_pb2.TextPrimitive, Vector3_pb2.Vector3)
-
-
 def write_replay_mcap(race: dict, shared: dict, path, *, rate_hz: float = 25.0, dt: float = 0.01) -> pathlib.Path:
     """Writes the Foxglove replay of one race.
 
@@ -97,11 +92,13 @@ def write_replay_mcap(race: dict, shared: dict, path, *, rate_hz: float = 25.0, 
     Returns:
       The path written.
     """
-    from mcap.writer import Writer
-    from mcap_protobuf.schema import register_schema
-
-    (Color, Cube, FrameTransforms, Line, Point3, Pose, Quaternion, SceneEntity, Deletion, SceneUpdate, Text,
-     Vector3) = _messages()
+    Color, Cube, Line, Point3 = Color_pb2.Color, CubePrimitive_pb2.CubePrimitive, LinePrimitive_pb2.LinePrimitive, \
+        Point3_pb2.Point3
+    Pose, Quaternion, Vector3, Text = Pose_pb2.Pose, Quaternion_pb2.Quaternion, Vector3_pb2.Vector3, \
+        TextPrimitive_pb2.TextPrimitive
+    SceneEntity, Deletion, SceneUpdate = SceneEntity_pb2.SceneEntity, SceneEntityDeletion_pb2.SceneEntityDeletion, \
+        SceneUpdate_pb2.SceneUpdate
+    FrameTransforms = FrameTransforms_pb2.FrameTransforms
     if not 1.0 <= rate_hz <= 100.0:
         raise JaxraceError(f"--rate must be between 1 and 100 Hz, got {rate_hz}")
     path = pathlib.Path(path)
@@ -114,6 +111,8 @@ def write_replay_mcap(race: dict, shared: dict, path, *, rate_hz: float = 25.0, 
     left = xy + np.asarray(shared["w_left"])[:, None] * normal
     right = xy - np.asarray(shared["w_right"])[:, None] * normal
     line = xy + np.asarray(shared["raceline_ey"])[:, None] * normal
+    body = av21()  # the dataset does not record body sizes; every car has the AV-21's (randomize leaves it)
+    size = Vector3(x=float(body.length), y=float(body.width), z=CAR_HEIGHT_M)
 
     def turn(yaw):  # a rotation by yaw about +z
         return Quaternion(z=float(np.sin(yaw / 2)), w=float(np.cos(yaw / 2)))
@@ -161,8 +160,7 @@ def write_replay_mcap(race: dict, shared: dict, path, *, rate_hz: float = 25.0, 
                     color = Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
                     entity = update.entities.add(frame_id=WORLD_FRAME, id=f"car{c}")
                     entity.timestamp.FromNanoseconds(ns)
-                    entity.cubes.append(Cube(pose=pose(x, y, yaw, CAR_HEIGHT_M / 2), color=color,
-                                             size=Vector3(x=CAR_LENGTH_M, y=CAR_WIDTH_M, z=CAR_HEIGHT_M)))
+                    entity.cubes.append(Cube(pose=pose(x, y, yaw, CAR_HEIGHT_M / 2), color=color, size=size))
                     entity.texts.append(Text(pose=pose(x, y, 0.0, 2.5), billboard=True, font_size=14.0,
                                              scale_invariant=True, color=color,
                                              text=f"{c}: {float(race['vx'][t, c]) * 3.6:.0f} km/h"))
@@ -191,11 +189,8 @@ def write_replay_gif(race: dict, shared: dict, path, *, rate_hz: float = 10.0, d
     """An animated GIF of one race (matplotlib + Pillow), the cars as dots on the track."""
     from matplotlib.animation import FuncAnimation, PillowWriter
 
-    from jaxrace.track.track import Track
-    from jaxrace.viz.track_plot import _mpl, draw_track
-
     plt = _mpl()
-    track = _track_from_shared(shared)
+    track = track_from_shared(shared)
     step = max(1, int(round(1.0 / (rate_hz * dt))))
     active = race["active"].astype(bool)
     cars = np.flatnonzero(active.any(axis=0))
@@ -217,19 +212,4 @@ def write_replay_gif(race: dict, shared: dict, path, *, rate_hz: float = 10.0, d
     anim.save(tmp, writer=PillowWriter(fps=rate_hz))
     plt.close(fig)
     os.replace(tmp, path)
-    assert isinstance(track, Track)
     return path
-
-
-def _track_from_shared(shared: dict):
-    import jax.numpy as jnp
-
-    from jaxrace.track.track import Track
-
-    f = lambda k: jnp.asarray(np.asarray(shared[k]), jnp.float32)  # noqa: E731
-    n = np.asarray(shared["xy"]).shape[0]
-    length = float(shared["length_m"])
-    return Track(xy=f("xy"), heading=f("heading"), curvature=f("curvature"), w_left=f("w_left"),
-                 w_right=f("w_right"), bank=f("bank"), raceline_ey=f("raceline_ey"), raceline_v=f("raceline_v"),
-                 raceline_ax=jnp.zeros(n, jnp.float32), length=jnp.asarray(length, jnp.float32),
-                 ds=jnp.asarray(length / n, jnp.float32), name=str(shared.get("name", "track")))

@@ -41,6 +41,8 @@ from jaxrace.control.forward import (
 from jaxrace.data.features import DEFAULT_LOOKAHEAD_INDEX
 from jaxrace.errors import JaxraceError
 from jaxrace.models import rcp as M
+from jaxrace.models.checkpoint import load_params, save_params
+from jaxrace.race.rollout import Driver
 from jaxrace.track.frenet import interp_periodic
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import CarState, Controls
@@ -91,8 +93,6 @@ def residual_fn(graphdef, params, stats) -> ResidualFn:
 def policy_driver(track: Track, residual: ResidualFn | None, ctrl: ForwardController,
                   ref: Reference, config: ForwardConfig = ForwardConfig()):
     """A :class:`~jaxrace.race.rollout.Driver` where every car runs :func:`policy_controls`."""
-    from jaxrace.race.rollout import Driver
-
     def init(key, params, state):
         return ()
 
@@ -114,8 +114,6 @@ class Policy(NamedTuple):
 
 def save_policy(path: str, policy: Policy, info: dict | None = None) -> None:
     """Writes a policy folder (replacing what is there)."""
-    from jaxrace.learn.trainer import save_params
-
     if policy.model is None and policy.q is None:
         raise JaxraceError("a policy needs a residual model, learned Q/R, or both")
     if (policy.q is None) != (policy.r is None):
@@ -138,8 +136,6 @@ def load_policy(path: str) -> Policy:
     Raises:
       JaxraceError: the folder holds neither.
     """
-    from jaxrace.learn.trainer import load_params
-
     meta_path = os.path.join(path, POLICY_FILE)
     if not os.path.isfile(meta_path):
         if os.path.isfile(os.path.join(path, M.MODEL_FILE)):
@@ -180,16 +176,3 @@ def rcp_driver(track: Track, vehicle: VehicleParams | None = None, *, checkpoint
     if policy.model is not None:
         res = residual_fn(*M.split_model(policy.model))
     return policy_driver(track, res, ctrl, ref, forward_config)
-
-
-def _registered(track, vehicle=None, **options):
-    return rcp_driver(track, vehicle, **options)
-
-
-def _register():
-    from jaxrace.drivers.registry import register
-
-    register("rcp", _registered, "forward controller + learned residual (needs checkpoint=<policy folder>)")
-
-
-_register()
