@@ -25,6 +25,10 @@ A dataset shard is an MCAP file with three channels (layout in
   buffer, and decoding is ``np.frombuffer`` on a slice. Types protobuf lacks
   (float16, int8, uint8, int16) travel as ``bytes``; their dtype and shape
   are in the schema comments and in each message's ``arrays`` companion list.
+  The bytes are those protobuf's own serializer writes for the same message
+  (``tests/test_interop.py``); encoding this way is many times faster than
+  filling a message through protobuf's Python API, and decoding about as
+  fast (``benchmarks/store_throughput.py``, its ``codec`` rows).
 
 Precision. float32 keeps ~7 significant digits: positions and progress are
 float32 because they are km-scale (spacing 0.24 mm at 2 km, 8 mm at 100 km of
