@@ -82,7 +82,10 @@ def main():
         "races_per_shard": args.races_per_shard, "episode_steps": args.episode_steps,
         "episodes_per_start": config.get("episodes_per_start", 1), "track": config["track"],
         "cold_cache": not args.warm_cache, "device": jax.devices()[0].platform, "cpu_count": os.cpu_count(),
-        "machine": platform.machine()}
+        "machine": platform.machine(),
+        # the command's own seconds per phase (setup, compile, simulate, write; jaxrace.data.generate);
+        # the rest of "seconds" is the process's start-up, imports and the manifest
+        "phases_s": manifest["extra"].get("phases_s")}
     summary = Dataset(out).summary()
     row["starts"] = summary["starts"]
     racing = next(iter(summary["interactions"].values()))  # (one track per generated dataset)

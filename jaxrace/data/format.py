@@ -14,7 +14,10 @@ A dataset shard is an MCAP file with three channels (layout in
 * The protobuf schemas (``jaxrace.v1.CarSteps`` for the car records,
   ``jaxrace.v1.SharedArrays`` for track geometry) as a serialized
   ``FileDescriptorSet`` with a comment on every field, so any MCAP reader can
-  list and decode the messages.
+  list and decode the messages. The same schemas are published as a
+  ``.proto`` file (:func:`proto_path`, shipped with the package) from which
+  protoc generates a reader in any language; a test compiles it and checks
+  it against the descriptor built here.
 * A wire codec written with NumPy. Protobuf's packed repeated fixed-width
   scalars (``float``, ``double``, ``sfixed32``...) are on the wire exactly
   ``key, varint(byte length), raw little-endian values``, the same bytes a
@@ -22,6 +25,10 @@ A dataset shard is an MCAP file with three channels (layout in
   buffer, and decoding is ``np.frombuffer`` on a slice. Types protobuf lacks
   (float16, int8, uint8, int16) travel as ``bytes``; their dtype and shape
   are in the schema comments and in each message's ``arrays`` companion list.
+  The bytes are those protobuf's own serializer writes for the same message
+  (``tests/test_interop.py``); encoding this way is many times faster than
+  filling a message through protobuf's Python API, and decoding about as
+  fast (``benchmarks/store_throughput.py``, its ``codec`` rows).
 
 Precision. float32 keeps ~7 significant digits: positions and progress are
 float32 because they are km-scale (spacing 0.24 mm at 2 km, 8 mm at 100 km of
@@ -49,6 +56,7 @@ import dataclasses
 import functools
 import json
 import math
+import pathlib
 from typing import Any, Iterable
 
 import numpy as np
@@ -261,6 +269,11 @@ def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     _field(shared, "arrays", 2, _FD.TYPE_MESSAGE, label=rep, type_name=f".{PROTO_PACKAGE}.Array")
     _comment(sci, [4, 3, 2, 1], "the array entries, sorted by name")
     return fdp
+
+
+def proto_path() -> pathlib.Path:
+    """The published ``jaxrace/v1/dataset.proto`` (``protoc -I <its root> jaxrace/v1/dataset.proto``)."""
+    return pathlib.Path(__file__).resolve().parent / "proto" / PROTO_FILE
 
 
 def descriptor_set() -> bytes:
