@@ -93,7 +93,7 @@ def assert_records_equal(got, want):
 
 
 def test_field_table():
-    assert F.FORMAT_VERSION == 2 and F.READABLE_VERSIONS == (1, 2)
+    assert F.FORMAT_VERSION == 3 and F.READABLE_VERSIONS == (1, 2, 3)
     fields = F.CAR_FIELDS
     for name in ("x", "y", "s"):
         assert fields[name].dtype == "<f4"
@@ -181,7 +181,8 @@ def test_deterministic_bytes(tmp_path):
     assert m1 == m2
 
 
-def test_chunks_are_zstd_at_the_store_level_and_the_writer_is_left_as_it_was(tmp_path):
+def test_chunks_are_zstd_at_the_mcap_writers_own_level(tmp_path):
+    """The store compresses through mcap-python's writer as it is: no module of the library swapped."""
     import mcap.writer
     import zstandard
     from mcap.records import Chunk
@@ -189,31 +190,14 @@ def test_chunks_are_zstd_at_the_store_level_and_the_writer_is_left_as_it_was(tmp
 
     path = tmp_path / "z.mcap"
     S.write_shard(path, make_records(2, 400, 3), make_meta(2), make_shared())
-    assert mcap.writer.zstandard is zstandard  # restored after the write
+    assert mcap.writer.zstandard is zstandard
     with open(path, "rb") as fh:
         chunks = [r for r in StreamReader(fh, emit_chunks=True).records if isinstance(r, Chunk)]
     assert chunks and all(c.compression == "zstd" for c in chunks)
     for c in chunks:
         raw = zstandard.ZstdDecompressor().decompress(c.data, max_output_size=c.uncompressed_size)
         assert len(raw) == c.uncompressed_size
-        assert c.data == zstandard.compress(raw, level=S.ZSTD_LEVEL)
-    if S.ZSTD_LEVEL != 3:  # (the writer's own level gives other bytes on these records)
-        assert any(c.data != zstandard.compress(zstandard.ZstdDecompressor().decompress(
-            c.data, max_output_size=c.uncompressed_size)) for c in chunks)
-    # a plain mcap Writer outside write_shard keeps its own level
-    plain = tmp_path / "plain.mcap"
-    with open(plain, "wb") as fh:
-        w = Writer(fh)
-        w.start()
-        sid = w.register_schema("s", "jsonschema", b"{}")
-        ch = w.register_channel("/t", "json", sid)
-        data = bytes(range(256)) * 200 + b"x" * 5000
-        w.add_message(ch, log_time=0, data=data, publish_time=0)
-        w.finish()
-    with open(plain, "rb") as fh:
-        (chunk,) = [r for r in StreamReader(fh, emit_chunks=True).records if isinstance(r, Chunk)]
-    raw = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
-    assert chunk.data == zstandard.compress(raw)
+        assert c.data == zstandard.compress(raw) == zstandard.compress(raw, level=S.ZSTD_LEVEL)
 
 
 def test_any_mcap_reader_and_google_protobuf_decode(tmp_path):
@@ -314,8 +298,42 @@ def test_dataset_access_and_summary(tmp_path):
     assert summ["metrics"]["metrics.lap_time_s"] == pytest.approx(sum(20.25 + k for k in (0, 1, 2, 0, 1)))
     assert summ["metrics"]["num_active_cars"] == sum(m["num_active_cars"] for m in meta)
     assert not any("seed" in k for k in summ["metrics"])
+    # The racing per track, summed from the stats the writer counted (the race's own records).
+    from jaxrace.data import interactions as I
+
+    assert set(summ["interactions"]) == {"lvms", "oval"}
+    lvms = summ["interactions"]["lvms"]
+    want = sum(I.race_counts({n: a[k] for n, a in recs[0].items()}, dt=0.01)["overtakes"]
+               for k in range(3))
+    assert lvms["races"] == 3 and lvms["overtakes"]["count"] == want
+    assert lvms["car_hours"] == pytest.approx(sum(i.samples for i in infos[:1]) / 360000)
+    assert summ["starts"] == {"fresh": 5}
     with pytest.raises(JaxraceError, match="out of range"):
         ds.race(5)
+
+
+def test_stats_are_recounted_and_checked_against_the_records(tmp_path, monkeypatch):
+    from jaxrace.data import interactions as I
+
+    write_dataset(tmp_path)
+    want = S.Dataset(tmp_path).summary()
+    assert S.Dataset(tmp_path).check_stats() == 5
+    # Shards of format versions 1 and 2 hold no interaction counts: the summary counts them from the records.
+    counts = I.race_counts
+    monkeypatch.setattr(I, "race_counts", lambda race, **kw: {})
+    old = tmp_path / "old"
+    write_dataset(old)
+    assert "overtakes" not in S.Dataset(old).shard(0).race_stats[0]
+    monkeypatch.setattr(I, "race_counts", counts)
+    got = S.Dataset(old).summary()
+    assert got["interactions"] == want["interactions"]
+    # Stats that are not what the records hold are found, naming the shard and the race.
+    monkeypatch.setattr(I, "race_counts", lambda race, **kw: dict(counts(race, **kw), defends=99))
+    bad = tmp_path / "bad"
+    write_dataset(bad)
+    monkeypatch.setattr(I, "race_counts", counts)
+    with pytest.raises(JaxraceError, match=r"shard-00000.mcap: race 0: .*defends 99 stored, \d+ counted"):
+        S.Dataset(bad).check_stats()
 
 
 def test_metadata_reads_seek_past_the_records(tmp_path, monkeypatch):
@@ -356,6 +374,26 @@ def test_metadata_reads_seek_past_the_records(tmp_path, monkeypatch):
     path.write_bytes(good[:8] + b"\0" * (len(good) - 8))  # same size, no footer
     with pytest.raises(JaxraceError, match=f"{path}.*truncated"):
         S.Dataset(tmp_path).summary()
+
+
+def test_the_data_section_crc_covers_what_no_chunk_crc_does(tmp_path):
+    """A byte of a message index (between the chunks, covered by no chunk CRC) changed: a whole read
+    and the resume check name the shard through mcap's data-section CRC check."""
+    path = tmp_path / "s.mcap"
+    S.write_shard(path, make_records(2, 30, 3), make_meta(2), make_shared())
+    good = path.read_bytes()
+    with open(path, "rb") as fh:
+        index = make_reader(fh).get_summary().chunk_indexes[0]
+    offset = min(index.message_index_offsets.values()) + 17  # (a log time: opcode 1, length 8, channel 2, size 4 bytes)
+    bad = bytearray(good)
+    bad[offset] ^= 0x01
+    path.write_bytes(bytes(bad))
+    with pytest.raises(JaxraceError, match=f"{path}: corrupt jaxrace shard \\(CRCValidationError"):
+        S.read_shard(path)
+    with pytest.raises(JaxraceError, match=f"{path}: corrupt jaxrace shard \\(CRCValidationError"):
+        S.shard_info(path)
+    path.write_bytes(good)
+    assert S.shard_info(path).races == 2
 
 
 def test_split_by_race():
@@ -437,8 +475,8 @@ def test_errors_name_the_file(tmp_path):
     # Manifest of another format version.
     mpath = tmp_path / "manifest.json"
     manifest = json.loads(mpath.read_text())
-    mpath.write_text(json.dumps({**manifest, "format_version": 3}))
-    with pytest.raises(JaxraceError, match=f"{mpath}.*format version 3, .* reads versions 1 and 2"):
+    mpath.write_text(json.dumps({**manifest, "format_version": 4}))
+    with pytest.raises(JaxraceError, match=f"{mpath}.*format version 4, .* reads versions 1, 2 and 3"):
         S.Dataset(tmp_path)
     mpath.write_text("{not json")
     with pytest.raises(JaxraceError, match=str(mpath)):
@@ -446,11 +484,11 @@ def test_errors_name_the_file(tmp_path):
 
 
 def test_shard_of_another_format_version(tmp_path, monkeypatch):
-    monkeypatch.setattr(F, "FORMAT_VERSION", 3)
-    S.write_shard(tmp_path / "v3.mcap", make_records(1, 5, 2), make_meta(1), {})
+    monkeypatch.setattr(F, "FORMAT_VERSION", 4)
+    S.write_shard(tmp_path / "v4.mcap", make_records(1, 5, 2), make_meta(1), {})
     monkeypatch.undo()
-    with pytest.raises(JaxraceError, match="v3.mcap.*format version 3, .* reads versions 1 and 2"):
-        S.read_shard(tmp_path / "v3.mcap")
+    with pytest.raises(JaxraceError, match="v4.mcap.*format version 4, .* reads versions 1, 2 and 3"):
+        S.read_shard(tmp_path / "v4.mcap")
     assert S.complete_shards(tmp_path) == set()
 
 
@@ -472,6 +510,8 @@ def _fielded_records(sizes, num_steps=30, num_cars=5):
     rec["active"][:] = 1
     for k, n in enumerate(sizes):
         rec["active"][k, num_steps // 2:, n - 1] = 0  # a car that retires stays stored
+        contact = rec["contact"][k]
+        contact[contact >= n] = -1  # (a partner is a car of the race)
         for name, spec in F.CAR_FIELDS.items():
             rec[name][k, :, n:] = spec.fill
     return rec
@@ -629,7 +669,7 @@ def test_no_wall_clock_in_the_file(tmp_path):
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert header.library == f"jaxrace {jaxrace.__version__}; mcap-python {mcap.__version__}"
     assert (stats.message_start_time, stats.message_end_time) == (0, 0)
-    assert meta["jaxrace"]["format_version"] == "2" and meta["jaxrace"]["samples"] == str(
+    assert meta["jaxrace"]["format_version"] == "3" and meta["jaxrace"]["samples"] == str(
         int(make_records(1, 5, 2)["active"].sum()))
 
 

@@ -48,6 +48,7 @@ from jaxrace.eval.rcp_eval import TableConfig, rcp_table
 from jaxrace.eval.rcp_eval import to_markdown as rcp_md
 from jaxrace.learn import baselines as LB
 from jaxrace.learn import tpp as L
+from jaxrace.learn.trainer import read_metrics
 from jaxrace.models.planner import ConstantVelocity
 from jaxrace.models.registry import jit_planner
 from jaxrace.models.tpp import TPPPlanner
@@ -221,7 +222,7 @@ def table1(data_dir: str, work_dir: str, cfg: TablesConfig, *, progress: bool = 
         raise JaxraceError(f"{data_dir}: the validation races hold no solo or four-player scene")
     log(f"Table I: evaluating {len(planners)} planners on {', '.join(scenes)}")
     ordered = {k: planners[k] for k in TABLE1_MODELS if k in planners}
-    rows = open_loop_table(ordered, scenes, max_batches=cfg.eval_batches or None)
+    rows = open_loop_table(ordered, scenes, max_batches=cfg.eval_batches or None, progress=progress)
     return rows, ids
 
 
@@ -264,6 +265,34 @@ def table2(work_dir: str, cfg: TablesConfig, *, checkpoints: dict | None = None,
 
 # ---------------------------------------------------------------------------
 # Formatting.
+
+
+def training_runs(work_dir: str) -> dict[str, str]:
+    """Table I's training run folders under ``work_dir`` that hold metrics: model name -> run folder."""
+    runs = {"tpp": os.path.join(work_dir, "tpp")}
+    runs.update({name: os.path.join(work_dir, "baselines", name, LB.RUN_DIR) for name in BASELINES})
+    return {name: path for name, path in runs.items() if os.path.isfile(os.path.join(path, "metrics.jsonl"))}
+
+
+def curve_row(model: str, records, **context) -> dict:
+    """A results row of one training run from its metrics.jsonl records: the train loss and the
+    validation metrics by step (``steps``, ``loss``, ``val_steps``, ``val`` {metric: values})."""
+    def number(x):
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+    train = [r for r in records if r.get("split", "train") == "train" and number(r.get("loss"))]
+    val = [r for r in records if r.get("split") == "val"]
+    metrics = sorted({k for r in val for k, v in r.items() if k not in ("step", "split") and number(v)})
+    return {"model": model, **context, "steps": [int(r["step"]) for r in train],
+            "loss": [float(r["loss"]) for r in train], "val_steps": [int(r["step"]) for r in val],
+            "val": {k: [r[k] if number(r.get(k)) else None for r in val] for k in metrics},
+            "final_step": int(train[-1]["step"]) if train else 0,
+            "final_loss": float(train[-1]["loss"]) if train else None}
+
+
+def training_curves(work_dir: str, preset: str) -> list[dict]:
+    """One :func:`curve_row` per Table I training run under ``work_dir`` (for the results file and the figure)."""
+    return [curve_row(name, read_metrics(path), preset=preset) for name, path in training_runs(work_dir).items()]
 
 
 def _fmt(v) -> str:
