@@ -271,6 +271,30 @@ def test_circle_speed_is_the_cornering_limit():
     assert prof.lap_time_s == pytest.approx(2 * np.pi * radius / v, rel=1e-9)
 
 
+def test_grip_margin_comes_off_the_grip_radius():
+    """A margin a_m plans the turn at mu a_n - a_m, and brakes within what is left of that radius."""
+    radius, margin = 60.0, 3.0
+    lim = NO_DRAG._replace(grip_margin=margin)
+    down = lim.downforce_coeff / lim.mass
+    v = np.sqrt((lim.mu * lim.g - margin) * radius / (1 - lim.mu * down * radius))
+    np.testing.assert_allclose(speed_profile(*_ring(radius), lim).v, v, rtol=1e-9)
+    assert v < speed_profile(*_ring(radius), NO_DRAG).v[0]
+    kappa, ds = _kidney()
+    planned = speed_profile(kappa, ds, GGVLimits(grip_margin=margin))
+    full = speed_profile(kappa, ds, GGVLimits())
+    assert np.all(planned.v <= full.v + 1e-9) and planned.lap_time_s > full.lap_time_s
+    with pytest.raises(JaxraceError, match="GGVLimits.grip_margin"):
+        speed_profile(kappa, ds, GGVLimits(grip_margin=-1.0))
+
+
+def test_brakes_are_a_force_limit_not_a_grip_share():
+    """At speed the downforce raises the grip, not the brake system's force: braking stays at its limit plus drag."""
+    n = 4001
+    lim = GGVLimits(v_max=200.0, downforce_coeff=5.0, drag_coeff=0.0)
+    prof = speed_profile(np.zeros(n), np.full(n - 1, 0.5), lim, closed=False, v_end=10.0)
+    assert -prof.ax.min() == pytest.approx(lim.max_brake_accel, rel=1e-6)
+
+
 def test_circle_speed_with_drag_balances_thrust_and_grip():
     # Steady state on the ellipse (p = 2): (c_d v^2/m)^2 + (v^2/R)^2 = (mu (g + c_l v^2/m))^2.
     lim, radius = GGVLimits(), 60.0
@@ -328,7 +352,7 @@ def test_drivetrain_drag_in_the_profile():
     v_next = np.roll(braked.v, -1)
     cd, cl = engine.drag_coeff / engine.mass, engine.downforce_coeff / engine.mass
     a_n = engine.g + cl * v_next**2
-    brake = np.minimum(engine.mu * a_n, engine.max_brake_accel / engine.g * a_n
+    brake = np.minimum(engine.mu * a_n, engine.max_brake_accel
                        + engine.engine_brake_power_w / (engine.mass * v_next)) + cd * v_next**2
     assert np.all(-braked.ax <= brake + 1e-9)
     # Brakes that already reach the grip leave the engine nothing to add.
@@ -369,7 +393,8 @@ def test_profile_respects_the_limits():
     assert np.all(v <= cornering_speed(kappa, lim) + 1e-9)
     cd, cl = lim.drag_coeff / lim.mass, lim.downforce_coeff / lim.mass
     drive = np.minimum(lim.max_drive_accel, lim.power_w / lim.mass / v) - cd * v**2
-    brake = min(lim.mu, lim.max_brake_accel / lim.g) * (lim.g + cl * v_next**2) + cd * v_next**2
+    # The brake system's limit is a force: it does not grow with downforce as the grip does.
+    brake = np.minimum(lim.mu * (lim.g + cl * v_next**2), lim.max_brake_accel) + cd * v_next**2
     assert np.all(prof.ax <= drive + 1e-9)
     assert np.all(-prof.ax <= brake + 1e-9)
     assert prof.ax.min() < -0.8 * lim.max_brake_accel  # it does brake hard somewhere

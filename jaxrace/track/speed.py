@@ -21,14 +21,23 @@ mu a_n in any direction, on a friction "ellipse" of exponent p:
    a_f = min(mu a_n e(v), max_drive_accel, power / (m v)) - (c_d v^2 + c_v v) / m,
    e = (1 - (|a_lat| / (mu a_n))^p)^(1/p) the share of grip left over.
 3. Backward pass (braking), the same on the reversed path with
-   a_b = min(mu a_n e(v), mu_b a_n e(v) + P_eb / (m v)) + (c_d v^2 + c_v v) / m,
-   where the brake's friction share mu_b = min(mu, max_brake_accel / g) *
-   mu_i / limits.mu (so max_brake_accel is the deceleration on a flat road
-   with no downforce, and it grows with downforce and banking like the
-   tyres' grip); engine braking adds to the brakes through the tyres, so
-   together they stay within the grip.
+   a_b = min(mu a_n e(v), a_brake + P_eb / (m v)) + (c_d v^2 + c_v v) / m,
+   where a_brake = max_brake_accel is the brake system's force limit per
+   unit mass (a force: it does not grow with downforce, as the tyres' grip
+   does); engine braking adds to the brakes through the tyres, so together
+   they stay within the grip.
+
 4. Closed track: both passes run over two laps and the consistent lap is
    kept, so the profile is periodic.
+
+The grip margin a_m (m/s^2) is taken off the tyres' grip radius in every
+direction, mu a_n becomes mu a_n - a_m, in the cornering limit and in both
+passes: a profile planned at the very edge of the friction ellipse leaves
+a tracking controller no acceleration to correct its errors with, so the
+car either runs wide or spins. A loop that corrects a lateral error e
+with a closed-loop bandwidth w needs about w^2 e of lateral acceleration
+(w ~ 4 rad/s and e ~ 0.3 m give ~ 5 m/s^2); the callers that plan for a
+car choose it (:mod:`jaxrace.race.tracks`).
 
 ax_i = (v_{i+1}^2 - v_i^2) / (2 ds_i); lap time = sum 2 ds_i / (v_i + v_{i+1}).
 """
@@ -64,10 +73,13 @@ class GGVLimits(NamedTuple):
         engine_brake_power_w / v), in the braking pass.
       power_w: power at the wheels, W.
       max_drive_accel: traction/torque-limited acceleration at low speed, m/s^2.
-      max_brake_accel: braking deceleration on a flat road with no
-        downforce (friction limited), m/s^2, positive.
+      max_brake_accel: the brake system's deceleration limit (its force
+        over the mass), m/s^2, positive; the tyres' grip caps it further.
       v_max: top speed cap, m/s.
       p: friction-ellipse exponent (1 diamond, 2 ellipse).
+      grip_margin: m/s^2 taken off the tyres' grip radius mu a_n in every
+        direction (module docstring: what a tracking controller needs to
+        correct its errors); 0 plans at the limit.
     """
 
     mass: float = 800.0
@@ -82,6 +94,7 @@ class GGVLimits(NamedTuple):
     p: float = 2.0
     drag_linear: float = 0.0
     engine_brake_power_w: float = 0.0
+    grip_margin: float = 0.0
 
 
 class SpeedProfile(NamedTuple):
@@ -107,7 +120,7 @@ def _check_limits(limits: GGVLimits) -> GGVLimits:
         value = getattr(limits, name)
         if not (np.isfinite(value) and value > 0):
             raise JaxraceError(f"GGVLimits.{name} must be a positive number, got {value}")
-    for name in ("drag_coeff", "downforce_coeff", "drag_linear", "engine_brake_power_w"):
+    for name in ("drag_coeff", "downforce_coeff", "drag_linear", "engine_brake_power_w", "grip_margin"):
         value = getattr(limits, name)
         if not (np.isfinite(value) and value >= 0):
             raise JaxraceError(f"GGVLimits.{name} must be a non-negative number, got {value}")
@@ -149,21 +162,23 @@ def cornering_speed(kappa, limits: GGVLimits, bank=None, mu=None) -> np.ndarray:
 
 
 def _cornering_speed(kappa, b, mu_i, lim: GGVLimits) -> np.ndarray:
-    # With x = v^2: |A x - B| <= mu (C + E x), A = kappa cos b, B = g sin b,
-    # C = g cos b, E = kappa sin b + c_l / m. Both sides of the absolute value
-    # are linear in x; each with a positive slope gives an upper bound.
+    # With x = v^2: |A x - B| <= mu (C + E x) - a_m, A = kappa cos b,
+    # B = g sin b, C = g cos b, E = kappa sin b + c_l / m. Both sides of the
+    # absolute value are linear in x; each with a positive slope gives an
+    # upper bound.
     a = kappa * np.cos(b)
     bb = lim.g * np.sin(b)
     c = lim.g * np.cos(b)
     e = kappa * np.sin(b) + lim.downforce_coeff / lim.mass
     x_max = np.full(len(kappa), lim.v_max**2)
-    for slope, rhs in ((a - mu_i * e, mu_i * c + bb), (-a - mu_i * e, mu_i * c - bb)):
+    a_m = lim.grip_margin
+    for slope, rhs in ((a - mu_i * e, mu_i * c + bb - a_m), (-a - mu_i * e, mu_i * c - bb - a_m)):
         bound = np.where(slope > 0, np.maximum(rhs, 0.0) / np.where(slope > 0, slope, 1.0), np.inf)
         x_max = np.minimum(x_max, bound)
     return np.sqrt(x_max)
 
 
-def _pass(v, kappa, cos_b, sin_b, mu_i, mu_brake, ds, lim: GGVLimits, braking: bool):
+def _pass(v, kappa, cos_b, sin_b, mu_i, ds, lim: GGVLimits, braking: bool):
     """One forward sweep: v[i+1] = min(v[i+1], sqrt(v[i]^2 + 2 a(v[i]) ds[i])).
 
     Arrays are Python lists (scalar math is faster there than on NumPy scalars).
@@ -172,6 +187,7 @@ def _pass(v, kappa, cos_b, sin_b, mu_i, mu_brake, ds, lim: GGVLimits, braking: b
     m, g, p = lim.mass, lim.g, lim.p
     cd_m, cl_m, cv_m = lim.drag_coeff / m, lim.downforce_coeff / m, lim.drag_linear / m
     drive_max, power_m, engine_m = lim.max_drive_accel, lim.power_w / m, lim.engine_brake_power_w / m
+    brake_max, margin = lim.max_brake_accel, lim.grip_margin
     inv_p = 1.0 / p
     out = list(v)
     vi = out[0]
@@ -180,13 +196,13 @@ def _pass(v, kappa, cos_b, sin_b, mu_i, mu_brake, ds, lim: GGVLimits, braking: b
         k = kappa[i]
         a_n = g * cos_b[i] + v2 * (k * sin_b[i] + cl_m)
         a_lat = v2 * k * cos_b[i] - g * sin_b[i]
-        grip = (mu_brake[i] if braking else mu_i[i]) * a_n
-        use = abs(a_lat) / (mu_i[i] * a_n) if a_n > 0.0 else 1.0
+        grip = mu_i[i] * a_n - margin  # the grip radius planned for
+        use = abs(a_lat) / grip if grip > 0.0 else 1.0
         left = (1.0 - use**p) ** inv_p if use < 1.0 else 0.0
         resist = cd_m * v2 + cv_m * vi
         if braking:
             engine = engine_m / vi if vi > 1.0 else engine_m
-            a = min(mu_i[i] * a_n * left, grip * left + engine) + resist
+            a = min(grip * left, brake_max + engine) + resist
         else:
             a = min(grip * left, drive_max, power_m / vi if vi > 1e-3 else drive_max) - resist
         reach = v2 + 2.0 * a * ds[i]
@@ -197,7 +213,7 @@ def _pass(v, kappa, cos_b, sin_b, mu_i, mu_brake, ds, lim: GGVLimits, braking: b
     return out
 
 
-def _closed_sweep(v_lim, kappa, cos_b, sin_b, mu_i, mu_brake, ds, lim, braking,
+def _closed_sweep(v_lim, kappa, cos_b, sin_b, mu_i, ds, lim, braking,
                   max_laps: int = 100):
     """Sweeps a closed lap until the speed carried across the start line repeats.
 
@@ -207,7 +223,7 @@ def _closed_sweep(v_lim, kappa, cos_b, sin_b, mu_i, mu_brake, ds, lim, braking,
     """
     n = len(v_lim)
     cap = np.append(v_lim, v_lim[0]).tolist()
-    args = [np.append(x, x[0]).tolist() for x in (kappa, cos_b, sin_b, mu_i, mu_brake)]
+    args = [np.append(x, x[0]).tolist() for x in (kappa, cos_b, sin_b, mu_i)]
     ds_list = np.append(ds, ds[0]).tolist()
     v0 = cap[0]
     for _ in range(max_laps):
@@ -230,8 +246,8 @@ def speed_profile(kappa, ds, limits: GGVLimits, bank=None, mu=None, closed: bool
         i + 1, the last closing the loop), (N - 1,) for an open one.
       limits: :class:`GGVLimits`.
       bank: (N,) or scalar banking, rad, > 0 left side lower; None for flat.
-      mu: (N,) or scalar friction coefficient replacing ``limits.mu`` (the
-        brake's share scales with it); None keeps ``limits.mu``.
+      mu: (N,) or scalar friction coefficient replacing ``limits.mu`` (it
+        scales the tyres' grip, not the brake system's limit); None keeps ``limits.mu``.
       closed: the path is a lap (periodic profile) or open.
       v_start, v_end: open path only: the speed at the first / last point is at
         most this (None: only the cornering limit), m/s.
@@ -262,15 +278,14 @@ def speed_profile(kappa, ds, limits: GGVLimits, bank=None, mu=None, closed: bool
     if np.any(mu_i <= 0):
         k = int(np.argmax(mu_i <= 0))
         raise JaxraceError(f"mu must be positive, got {mu_i[k]} at index {k}")
-    mu_brake = np.minimum(lim.mu, lim.max_brake_accel / lim.g) * mu_i / lim.mu
 
     v_lim = _cornering_speed(kappa, b, mu_i, lim)
     cos_b, sin_b = np.cos(b), np.sin(b)
     if closed:
-        v = _closed_sweep(v_lim, kappa, cos_b, sin_b, mu_i, mu_brake, ds, lim, braking=False)
+        v = _closed_sweep(v_lim, kappa, cos_b, sin_b, mu_i, ds, lim, braking=False)
         # Backward: the reversed lap, where the segment into point i is ds[i - 1].
         r = slice(None, None, -1)
-        v = _closed_sweep(v[r], kappa[r], cos_b[r], sin_b[r], mu_i[r], mu_brake[r],
+        v = _closed_sweep(v[r], kappa[r], cos_b[r], sin_b[r], mu_i[r],
                           np.roll(ds[r], -1), lim, braking=True)[r]
     else:
         cap = v_lim.copy()
@@ -279,9 +294,9 @@ def speed_profile(kappa, ds, limits: GGVLimits, bank=None, mu=None, closed: bool
                 if not (np.isfinite(value) and value >= 0):
                     raise JaxraceError(f"{name} must be a non-negative speed, got {value}")
                 cap[k] = min(cap[k], float(value))
-        args = [x.tolist() for x in (kappa, cos_b, sin_b, mu_i, mu_brake)]
+        args = [x.tolist() for x in (kappa, cos_b, sin_b, mu_i)]
         v = np.asarray(_pass(cap.tolist(), *args, ds.tolist(), lim, braking=False))
-        args = [x[::-1].tolist() for x in (kappa, cos_b, sin_b, mu_i, mu_brake)]
+        args = [x[::-1].tolist() for x in (kappa, cos_b, sin_b, mu_i)]
         v = np.asarray(_pass(v[::-1].tolist(), *args, ds[::-1].tolist(), lim, braking=True))[::-1]
 
     v_next = np.roll(v, -1) if closed else v[1:]
