@@ -236,20 +236,40 @@ def lqr_steer(ctrl: ForwardController, car: CarState, x, kappa, kappa_tyre, max_
     much, ``(L + K_us vx^2) a / vx^2``: a skilled driver corrects within the
     grip the turn leaves instead of yanking the wheel.
     """
-    sched = ctrl.schedule
-    k = gain_at(sched, car.vx)
-    vx2 = car.vx * car.vx
-    k_us = jnp.interp(car.vx, sched.speeds, ctrl.understeer_at_speed)
-    delta_ss = sched.wheelbase * kappa + k_us * vx2 * kappa_tyre
-    epsi_ss = -sched.lr * kappa + jnp.interp(car.vx, sched.speeds, ctrl.epsi_ss_gradient_at_speed) * vx2 * kappa_tyre
+    k = gain_at(ctrl.schedule, car.vx)
+    delta_ss, epsi_ss, k_us = steady_turn(ctrl, car.vx, kappa, kappa_tyre)
     u = delta_ss - jnp.dot(k[:4], x) + k[2] * epsi_ss
     if k.shape[-1] == 5:
         u = u - k[4] * (car.steer - delta_ss)
     if max_correction_accel is not None:
-        limit = ((sched.wheelbase + k_us * vx2) * max_correction_accel
-                 / jnp.maximum(vx2, 25.0))
-        u = delta_ss + jnp.clip(u - delta_ss, -limit, limit)
+        u = delta_ss + clip_correction(ctrl, car.vx, k_us, u - delta_ss, max_correction_accel)
     return u
+
+
+def steady_turn(ctrl: ForwardController, vx, kappa, kappa_tyre):
+    """The steady turn at speed ``vx`` (m/s, any shape): ``(delta*, e_psi*, K_us(vx))``.
+
+    ``delta* = L kappa + K_us(vx) vx^2 kappa_tyre`` (rad) and ``e_psi* =
+    -lr kappa + (lf m / (cr L))(vx) vx^2 kappa_tyre`` (rad), with the
+    understeer gradient and the heading-error gradient at the loads of
+    steady running at that speed, linear between the grid speeds and
+    clamped at the ends. The one feed-forward of every LQR steer (the
+    forward controller's and the experts').
+    """
+    sched = ctrl.schedule
+    vx2 = vx * vx
+    k_us = jnp.interp(vx, sched.speeds, ctrl.understeer_at_speed)
+    delta_ss = sched.wheelbase * kappa + k_us * vx2 * kappa_tyre
+    epsi_ss = -sched.lr * kappa + jnp.interp(vx, sched.speeds, ctrl.epsi_ss_gradient_at_speed) * vx2 * kappa_tyre
+    return delta_ss, epsi_ss, k_us
+
+
+def clip_correction(ctrl: ForwardController, vx, k_us, correction, max_correction_accel):
+    """``correction`` (rad) clipped to the steer that changes the lateral acceleration by at most
+    ``max_correction_accel`` (m/s^2) at speed ``vx``: ``(L + K_us vx^2) a / vx^2``."""
+    vx2 = vx * vx
+    limit = (ctrl.schedule.wheelbase + k_us * vx2) * max_correction_accel / jnp.maximum(vx2, 25.0)
+    return jnp.clip(correction, -limit, limit)
 
 
 def grip_budget(vehicle: VehicleParams, vx, ay, bank=0.0, usage=0.95):

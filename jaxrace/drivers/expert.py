@@ -97,9 +97,11 @@ from flax import struct
 from jaxrace.constants import GRAVITY
 from jaxrace.control.forward import (
     ForwardConfig,
+    clip_correction,
     grip_budget_banked,
     make_forward_controller,
     raceline_reference,
+    steady_turn,
 )
 from jaxrace.race.collision import sincos
 from jaxrace.race.rollout import Driver
@@ -730,7 +732,13 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
 
 
 def steer_at(ctrl, vx, steer, x, kappa, kappa_tyre, max_correction_accel=None):
-    """:func:`jaxrace.control.forward.lqr_steer` on arrays of cars (any shape; x a list of 4 arrays)."""
+    """:func:`jaxrace.control.forward.lqr_steer` on arrays of cars (any shape; x a list of 4 arrays).
+
+    The same steer: the feed-forward and the correction bound are the
+    forward controller's own functions; only the gain lookup differs (a
+    compare-all search instead of a binary one, which XLA:CPU runs as
+    scalar code on a batch).
+    """
     sched = ctrl.schedule
     speeds, gains = sched.speeds, sched.gains
     # Linear between grid speeds, clamped at the ends (gain_at with a compare-all search).
@@ -742,16 +750,12 @@ def steer_at(ctrl, vx, steer, x, kappa, kappa_tyre, max_correction_accel=None):
     g0 = jnp.take(gains, idx, axis=0)
     g1 = jnp.take(gains, idx + 1, axis=0)
     k = [(1.0 - w) * g0[..., m] + w * g1[..., m] for m in range(gains.shape[-1])]
-    vx2 = vx * vx
-    delta_ss = sched.wheelbase * kappa + sched.understeer_gradient * vx2 * kappa_tyre
-    epsi_ss = -sched.lr * kappa + sched.epsi_ss_gradient * vx2 * kappa_tyre
+    delta_ss, epsi_ss, k_us = steady_turn(ctrl, vx, kappa, kappa_tyre)
     u = delta_ss - (k[0] * x[0] + k[1] * x[1] + k[2] * x[2] + k[3] * x[3]) + k[2] * epsi_ss
     if len(k) == 5:
         u = u - k[4] * (steer - delta_ss)
     if max_correction_accel is not None:
-        limit = ((sched.wheelbase + sched.understeer_gradient * vx2) * max_correction_accel
-                 / jnp.maximum(vx2, 25.0))
-        u = delta_ss + jnp.clip(u - delta_ss, -limit, limit)
+        u = delta_ss + clip_correction(ctrl, vx, k_us, u - delta_ss, max_correction_accel)
     return u
 
 
