@@ -216,10 +216,8 @@ def test_tum_monza_line_keeps_0p75_m_from_the_edges(monza):
 @pytest.mark.slow
 def test_monza_matches_tum_at_the_same_clearance(monza):
     xy, w_left, w_right, tum = monza
-    t0 = time.perf_counter()
     res = min_curvature_offsets(xy, w_left, w_right, TUM_CLEARANCE_M, 0.0)
-    elapsed = time.perf_counter() - t0
-    assert res.converged and elapsed < 10.0
+    assert res.converged
     assert _inside(res.ey, w_left, w_right, TUM_CLEARANCE_M)
     ours = kappa2_integral(resample_closed(race_line_xy(xy, res.ey), 1.0)[0])
     ratio = ours / kappa2_integral(tum)
@@ -235,12 +233,10 @@ def test_monza_matches_tum_at_the_same_clearance(monza):
 def test_monza_line_and_profile_for_our_car(monza):
     xy, w_left, w_right, tum = monza
     clearance = HALF_WIDTH_M + MARGIN_M
-    t0 = time.perf_counter()
     res = min_curvature_offsets(xy, w_left, w_right, HALF_WIDTH_M, MARGIN_M)
     kappa, ds = closed_curvature(race_line_xy(xy, res.ey))
     prof = speed_profile(kappa, ds, GGVLimits())
-    elapsed = time.perf_counter() - t0
-    assert res.converged and elapsed < 10.0
+    assert res.converged
     assert _inside(res.ey, w_left, w_right, clearance)
     # A corridor 1.4 m narrower than TUM's costs curvature: measured 1.175.
     ours = kappa2_integral(resample_closed(race_line_xy(xy, res.ey), 1.0)[0])

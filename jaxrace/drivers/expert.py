@@ -63,6 +63,11 @@ approaches at lateral speed v_lat moves in by v_lat^2 / (2 a) (a =
 reaches the edge instead of at the clip, where the race line sweeping to the
 edge at 5-7 m/s would leave the steering's lag and feedback bound to stop it
 in the edge margin (it hit the wall and bounced off into the car alongside).
+The moved edge stops at the race line: a car on the line follows the line
+(whose own drift toward the edge slows before it gets there; a margin on
+it made the experts leave the line and weave at every turn exit, which the
+residual policy then learned), and a car held outside the line toward the
+edge (by a car alongside or a pass) keeps the margin down to the line.
 
 Personality (per car, traced arrays): aggression, courtesy, precision,
 reaction_s, speed_margin, noise (steer noise std, rad; an AR(1) process with
@@ -786,8 +791,15 @@ def skilled_control(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleP
         m_r = jnp.square(jnp.minimum(ey_dot, 0.0)) * (0.5 / config.edge_approach_accel)
 
     def path_ey(at, off):  # the followed path: race line + offset, kept inside the track
-        hi = at["w_left"] - half - m_l
-        return jnp.clip(at["rl"] + off, jnp.minimum(-(at["w_right"] - half) + m_r, hi), hi)
+        # The drift margin never moves the path inside the race line: the
+        # line is a path the car can follow (its own sweep to the edge
+        # slows down before it gets there), and a car on it that kept
+        # v_lat^2 / (2 a) from the edge left the line at every turn exit.
+        hi_edge, lo_edge = at["w_left"] - half, -(at["w_right"] - half)
+        rl = at["rl"]
+        hi = jnp.maximum(hi_edge - m_l, jnp.minimum(rl, hi_edge))
+        lo = jnp.minimum(lo_edge + m_r, jnp.maximum(rl, lo_edge))
+        return jnp.clip(rl + off, jnp.minimum(lo, hi), hi)
 
     ey_la, ey_here = path_ey(la, offset), path_ey(here, offset_here)
     # Heading of the followed path (the chord to the look-ahead point):

@@ -16,6 +16,11 @@ Positions are given in Frenet coordinates and placed with the track's exact
   speed drawn in [speed_min, speed_max] m/s with +-2 m/s per car (capped at
   90 % of the race line's speed there); this puts drafting, overtaking and
   side-by-side situations into short episodes.
+* Lapping: car 0 at the back on the race line, the rest of the field a
+  lap down (their progress one lap less) spread ahead of it, every car at
+  the rolling speed, and the cars a lap down with ``LAPPED_POWER`` of the
+  engine's power and torque: the leader comes up to lap each of them within
+  a few laps, which puts the being-lapped rules (yielding) into a short race.
 * :func:`place_ego` swaps car slot 0 (the ego of the closed-loop harness
   and the RL environment) with a given grid position.
 """
@@ -91,6 +96,28 @@ def rolling_grid(params: RaceParams, num_cars, max_cars: int, speed=40.0) -> Rac
     return init_state(params, s, _clip_ey(params, s, ey), jnp.full(max_cars, speed, jnp.float32), active)
 
 
+LAPPED_POWER = 0.8  # share of the engine's power and torque of the cars a lap down in a lapping start
+
+
+def lapping_grid(params: RaceParams, num_cars, max_cars: int, speed=60.0, lead_m=80.0, spacing_m=35.0) -> RaceState:
+    """Lapping start: car 0 on the race line, the others a lap down from ``lead_m`` m ahead of it.
+
+    The cars a lap down run ``spacing_m`` apart, alternately 2.5 m either
+    side of the race line; all start at ``speed`` m/s. Progress counts laps,
+    so the cars ahead of car 0 on the road are a lap behind it in the race
+    (the rules for being lapped apply, not those for a car ahead).
+    """
+    i = jnp.arange(max_cars)
+    track = params.track
+    road = jnp.where(i == 0, -20.0, lead_m - 20.0 + spacing_m * (i - 1))
+    s = jnp.where(i == 0, road, road - track.length)
+    base = interp_periodic(track, track.raceline_ey, s)
+    ey = base + jnp.where(i == 0, 0.0, jnp.where(i % 2 == 1, 2.5, -2.5))
+    active = _active(num_cars, max_cars)
+    s, ey = _parked(track, active, s, ey)
+    return init_state(params, s, _clip_ey(params, s, ey), jnp.full(max_cars, speed, jnp.float32), active)
+
+
 def _clip_ey(params: RaceParams, s, ey, margin=0.5):
     track = params.track
     half = 0.5 * params.vehicle.width + margin
@@ -141,7 +168,7 @@ def place_ego(params: RaceParams, state: RaceState, slot):
     return params.replace(vehicle=veh, mu_scale=swap(params.mu_scale)), state
 
 
-START_KINDS = ("rolling", "standing", "pack", "solo")
+START_KINDS = ("rolling", "standing", "pack", "solo", "lapping")
 
 
 def race_batch(key, track: Track, num_races: int, num_cars, max_cars: int, start: str = "rolling", *,
@@ -154,8 +181,10 @@ def race_batch(key, track: Track, num_races: int, num_cars, max_cars: int, start
       num_races: B.
       num_cars: active cars per race, an int or a (B,) array (the rest are inactive).
       max_cars: car slots C.
-      start: "rolling", "standing", "pack" (random spawn in a pack) or "solo"
-        (one car at a random place on the race line at its profile speed).
+      start: "rolling", "standing", "pack" (random spawn in a pack), "solo"
+        (one car at a random place on the race line at its profile speed)
+        or "lapping" (:func:`lapping_grid`; the cars a lap down get
+        ``LAPPED_POWER`` of the engine).
       vehicle: VehicleParams of one car (AV-21 default).
       randomize: relative jitter of the vehicle parameters (0 = identical cars).
       mu_range: road friction multiplier range, drawn per race.
@@ -169,6 +198,10 @@ def race_batch(key, track: Track, num_races: int, num_cars, max_cars: int, start
     base = broadcast(vehicle, max_cars)
     veh = jax.vmap(lambda k: jitter(k, base, randomize))(jr.split(k_veh, num_races)) if randomize > 0 else \
         jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (num_races,) + x.shape), base)
+    if start == "lapping":
+        down = jnp.arange(max_cars) > 0
+        veh = veh.replace(max_power_w=jnp.where(down, LAPPED_POWER, 1.0) * veh.max_power_w,
+                          max_torque_nm=jnp.where(down, LAPPED_POWER, 1.0) * veh.max_torque_nm)
     mu = jr.uniform(k_mu, (num_races, 1), minval=mu_range[0], maxval=mu_range[1]) * jnp.ones((1, max_cars))
     params = RaceParams(track=track, vehicle=veh, mu_scale=mu)
 
@@ -180,6 +213,8 @@ def race_batch(key, track: Track, num_races: int, num_cars, max_cars: int, start
             return standing_grid(p, nc, max_cars)
         if start == "pack":
             return random_pack(k, p, nc, max_cars)
+        if start == "lapping":
+            return lapping_grid(p, nc, max_cars, rolling_speed)
         s0 = jr.uniform(k, ()) * track.length
         s = jnp.where(jnp.arange(max_cars) == 0, s0, 0.0)
         ey = interp_periodic(track, track.raceline_ey, s)
