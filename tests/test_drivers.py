@@ -90,12 +90,24 @@ def test_forward_controller_tracks_the_race_line(track_name, mean_bound):
     assert not rec.wall.any()
 
 
-def test_expert_is_more_precise_and_faster_than_the_forward_controller_on_the_oval():
+def test_expert_is_more_precise_than_the_forward_controller_on_the_oval():
+    # Both run flat out on the oval (the car is power-limited there), so the
+    # skill shows in the tracking, not in the progress.
     track = _track()
-    err_f, carry_f, _ = _tracking(track, "forward", steps=3000, speed=80.0)
-    err_e, carry_e, _ = _tracking(track, "expert", steps=3000, speed=80.0)
+    err_f, _, _ = _tracking(track, "forward", steps=3000, speed=80.0)
+    err_e, _, _ = _tracking(track, "expert", steps=3000, speed=80.0)
     assert err_e.mean() < 0.75 * err_f.mean()
-    assert float(carry_e.race.s[0]) > float(carry_f.race.s[0]) + 10.0  # more progress in 30 s
+
+
+def test_expert_is_faster_than_the_forward_controller_on_a_road_course():
+    # Braking zones and corners: the expert drives its own grip profile with
+    # the skilled controller, the forward controller the race line's profile,
+    # which leaves grip for its corrections (PROFILE_GRIP_MARGIN).
+    track = _track("procedural:1")
+    _, carry_f, rec_f = _tracking(track, "forward", steps=3000, speed=57.0)
+    _, carry_e, rec_e = _tracking(track, "expert", steps=3000, speed=57.0)
+    assert not rec_f.wall.any() and not rec_e.wall.any()
+    assert float(carry_e.race.s[0]) > float(carry_f.race.s[0]) + 15.0  # more progress in 30 s
 
 
 def _two_car_personality(margin_other):

@@ -56,12 +56,12 @@ from flax import struct
 from jaxrace.constants import GRAVITY
 from jaxrace.control.lqr import GainSchedule, build_gain_schedule, gain_at, understeer_gradient
 from jaxrace.race.rollout import Driver
-from jaxrace.race.tracks import require_raceline
+from jaxrace.race.tracks import profile_limits, require_raceline
 from jaxrace.track.frenet import interp_periodic
 from jaxrace.track.speed import speed_profile
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import CarState, Controls
-from jaxrace.vehicle.params import VehicleParams, av21, cornering_stiffness, ggv_from_vehicle, resistance_accel
+from jaxrace.vehicle.params import VehicleParams, av21, cornering_stiffness, resistance_accel
 
 RCP_LOOKAHEADS_M = (4.0, 10.0, 15.0, 24.0)
 
@@ -109,7 +109,7 @@ def centerline_reference(track: Track, vehicle: VehicleParams | None = None) -> 
     """The centre line with its own forward-backward speed profile."""
     kappa = np.asarray(track.curvature, np.float64)
     ds = np.full(track.num_points, float(track.ds))
-    profile = speed_profile(kappa, ds, ggv_from_vehicle(vehicle), bank=np.asarray(track.bank, np.float64))
+    profile = speed_profile(kappa, ds, profile_limits(vehicle), bank=np.asarray(track.bank, np.float64))
     return make_reference(track, np.zeros(track.num_points), profile.v, profile.ax)
 
 

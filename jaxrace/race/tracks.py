@@ -21,13 +21,18 @@ import numpy as np
 from jaxrace.errors import JaxraceError
 from jaxrace.track.builtin import BUILTIN, PROCEDURAL_PREFIX
 from jaxrace.track.io import get_track
-from jaxrace.track.lines import RACELINE_MARGIN_M, with_raceline
+from jaxrace.track.lines import PROFILE_GRIP_MARGIN, RACELINE_MARGIN_M, with_raceline
 from jaxrace.track.track import Track
 from jaxrace.vehicle.params import VehicleParams, av21, ggv_from_vehicle
 
 
+def profile_limits(vehicle: VehicleParams | None = None):
+    """The g-g-v limits a tracked speed profile is planned on: the car's, less ``PROFILE_GRIP_MARGIN``."""
+    return ggv_from_vehicle(vehicle)._replace(grip_margin=PROFILE_GRIP_MARGIN)
+
+
 def _with_raceline(track: Track, vehicle: VehicleParams, margin: float) -> Track:
-    return with_raceline(track, ggv_from_vehicle(vehicle), float(np.asarray(vehicle.width)) / 2, margin)
+    return with_raceline(track, profile_limits(vehicle), float(np.asarray(vehicle.width)) / 2, margin)
 
 
 @functools.lru_cache(maxsize=16)

@@ -21,6 +21,13 @@ from jaxrace.track.speed import GGVLimits, speed_profile
 from jaxrace.track.track import Track
 
 RACELINE_MARGIN_M = 1.0  # kept between the car's side and the track edge (walls are hard)
+# Grip (m/s^2) a race line's speed profile leaves for the tracking controller's
+# corrections (`jaxrace.track.speed.GGVLimits.grip_margin`): a lateral loop of
+# bandwidth w ~ 3-4 rad/s correcting e ~ 0.2 m needs about w^2 e ~ 2-3 m/s^2.
+# Planned at the limit, the forward controller runs wide on road courses (it
+# enters corners with no grip left to correct); power-limited ovals never
+# reach the margin, so their profiles do not change.
+PROFILE_GRIP_MARGIN = 2.5
 
 
 def with_raceline(track: Track, limits: GGVLimits, half_width: float, margin: float = RACELINE_MARGIN_M) -> Track:
