@@ -241,6 +241,52 @@ SPECS: dict[str, Spec] = {
                where={"scheme": PRESENT}, spread="ns_per_car_step"),
          Table((), (Col("chosen.scheme", "scheme"), Col("chosen.substeps", "substeps", "d")),
                where={"chosen": PRESENT}, title="The simulator's default"))),
+    "vehicle_validation": Spec(
+        "The vehicle model against the AV-21's published identification and logs: cornering stiffness at static "
+        "load per axle (BrianN92's identified fit), the tyre curve's peak, the understeer gradient from a slow "
+        "steering ramp, the coast-down deceleration, step-steer responses beside the identified single-track model "
+        "(`jaxrace.vehicle.identified`), and the top speed with and without the drivetrain drag.",
+        "python benchmarks/vehicle_validation.py --save",
+        (Table((c("axle"),), (Col("value_n_per_rad", "model (N/rad)", ",.0f"),
+                              Col("identified_at_zero_force_n_per_rad", "identified (N/rad)", ",.0f"),
+                              Col("rel_diff", "difference", "+.1%"), Col("bound_rel", "bound", ".0%"),
+                              Col("within_bound", "within")),
+               where={"quantity": "cornering_stiffness"}, title="Cornering stiffness at static load"),
+         Table((c("axle"),), (Col("peak_slip_deg", "peak slip (deg)", ".1f"),
+                              Col("slip_at_90pct_of_peak_deg", "90 % of peak at (deg)", ".1f"),
+                              Col("force_at_90deg_of_peak", "force at 90 deg / peak", ".2f"),
+                              Col("identified_peak_slip_deg", "identified fit's peak slip (deg)", ".1f")),
+               where={"quantity": "tyre_peak_slip"}, title="Lateral tyre curve"),
+         Table((c("speed_mps", "speed (m/s)"),), (Col("value_rad_per_mps2", "model (rad per m/s^2)", ".2e"),
+                                                  Col("linear_bicycle_rad_per_mps2", "linear bicycle", ".2e"),
+                                                  Col("identified_rad_per_mps2", "identified model", ".2e")),
+               where={"quantity": "understeer_gradient"}, title="Understeer gradient"),
+         Table((c("speed_band_mps", "speed band (m/s)"),), (Col("mean_decel_mps2", "model (m/s^2)", ".2f"),
+                                                             Col("real_car_mps2", "real car (m/s^2)", ".1f"),
+                                                             Col("bound_mps2", "bound (m/s^2)"),
+                                                             Col("within_bound", "within")),
+               where={"quantity": "coast_down_band"}, title="Coast-down"),
+         Table((c("speed_mps", "speed (m/s)"), c("kind", "step")),
+               (Col("yaw_rate_end_rad_s", "yaw rate (rad/s)", ".4f"),
+                Col("identified_yaw_rate_end_rad_s", "identified (rad/s)", ".4f"),
+                Col("lateral_velocity_end_mps", "lateral velocity (m/s)", ".3f"),
+                Col("identified_lateral_velocity_end_mps", "identified (m/s)", ".3f")),
+               where={"quantity": "step_steer"}, title="Step steer, after 2 s"),
+         Table((), (Col("value_mps", "top speed (m/s)", ".2f"),
+                    Col("without_drivetrain_drag_mps", "without drivetrain drag (m/s)", ".2f"),
+                    Col("rel_diff", "change", "+.1%"), Col("within_bound", "within 2 %")),
+               where={"quantity": "top_speed"}, title="Top speed"))),
+    "tracks": Spec(
+        "Solo laps on every road course (`benchmarks/tracks.py`): the expert and the forward controller alone, "
+        "4 races of 2 laps from random points of the race line; the bars are every lap, no spin and, for the "
+        "expert, no time off track, at most 0.3 m from the race line and a mean lap within 3 % of the race line's "
+        "estimate.",
+        "python benchmarks/tracks.py --save",
+        (Table((c("track"), c("driver")),
+               (Col("laps_completed", "laps", ".0f"), Col("laps_asked", "of", "d"), Col("spins", "spins", "d"),
+                Col("off_track_s", "off track (s)", ".2f"), Col("tracking_error_m", "tracking error (m)", ".3f"),
+                Col("mean_lap_s", "mean lap (s)", ".2f"), Col("lap_vs_estimate_pct", "vs estimate (%)", "+.1f"),
+                Col("meets_bars", "meets the bars"), Col("error", "error"))),)),
     "race": Spec(
         "`jaxrace race`: batches of races on one track, every car the same driver.",
         "jaxrace race --track lvms --cars 11 --laps 5 --races 256 --json --save",
