@@ -313,8 +313,14 @@ def test_sharded_over_two_host_devices_equals_one_device(reference, tmp_path):
             np.testing.assert_array_equal(a[field], b[field], err_msg=field)
         for field in ("x", "y", "s", "ey", "vx"):
             np.testing.assert_allclose(a[field], b[field], rtol=0, atol=1e-3, err_msg=field)
-        for field in ("steer_cmd", "accel_cmd", "fwd_steer", "fwd_accel"):
+        for field in ("steer_cmd", "fwd_steer"):
             np.testing.assert_allclose(a[field], b[field], rtol=1e-3, atol=1e-3, err_msg=field)
+        # The speed loops amplify those drifts: the command is clipped to the
+        # grip the yaw rate leaves and follows the profile's acceleration at
+        # the car's progress, so a sub-mm, sub-mrad/s difference moves it by
+        # up to ~0.01 m/s^2 (the states above stay within 1e-3).
+        for field in ("accel_cmd", "fwd_accel"):
+            np.testing.assert_allclose(a[field], b[field], rtol=1e-3, atol=3e-2, err_msg=field)
     manifest = json.loads((target / "manifest.json").read_text())
     assert manifest["extra"]["devices_per_process"] == 2
 
