@@ -172,10 +172,10 @@ def test_input_is_cast_and_checked(tmp_path):
 
 def test_deterministic_bytes(tmp_path):
     rec, meta, shared = make_records(), make_meta(3), make_shared()
-    a = S.write_shard(tmp_path / "a.mcap", rec, meta, shared)
+    a = S.write_shard(S.shard_path(tmp_path, 0), rec, meta, shared)
     b = S.write_shard(tmp_path / "b.mcap", {k: v.copy() for k, v in rec.items()}, meta, shared)
-    assert (tmp_path / "a.mcap").read_bytes() == (tmp_path / "b.mcap").read_bytes()
-    assert a.sha256 == b.sha256 == hashlib.sha256((tmp_path / "a.mcap").read_bytes()).hexdigest()
+    assert S.shard_path(tmp_path, 0).read_bytes() == (tmp_path / "b.mcap").read_bytes()
+    assert a.sha256 == b.sha256 == hashlib.sha256((tmp_path / "b.mcap").read_bytes()).hexdigest()
     m1 = S.write_manifest(tmp_path, {"seed": 1}, [a]).read_bytes()
     m2 = S.write_manifest(tmp_path, {"seed": 1}, [a]).read_bytes()
     assert m1 == m2

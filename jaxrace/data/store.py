@@ -11,8 +11,10 @@ A dataset is a folder::
 Shard layout (MCAP, zstd chunk compression, chunks of ``CHUNK_SIZE``):
 
 * metadata record ``jaxrace``: format and package version, races, steps,
-  cars, samples, dt, the record field table (JSON). It comes first, so a
-  foreign MCAP file is told apart by its summary alone.
+  cars, samples, dt, the record field table (JSON), and, for a shard made by
+  the generator, the identity of the configuration that made it
+  (``config``: canonical JSON; ``config_sha256``: its SHA-256). It comes
+  first, so a foreign MCAP file is told apart by its summary alone.
 * ``/jaxrace/shared`` (protobuf ``jaxrace.v1.SharedArrays``): one message,
   the track geometry arrays and JSON scalars shared by the shard's races.
 * ``/jaxrace/races`` (JSON, JSON schema ``jaxrace.v1.Race``): one small
@@ -48,6 +50,15 @@ Writes are atomic: a shard goes to ``<name>.tmp``, is fsynced and renamed
 over the final name, so a kill at any moment leaves the complete shard or
 nothing under the final name. Same inputs give byte-identical shards (no
 clock anywhere, sorted JSON, fixed chunk size and level).
+
+What a reader trusts. The manifest names its shards by file name only, as
+the writer names them (``shard-00042.mcap``, in the dataset folder: no path,
+nothing outside the folder), with integer counts and hex checksums; its
+totals must be the sums of its entries. :meth:`Dataset.verify` reads every
+shard and compares what the shards hold (races, samples, bytes, checksums,
+the configuration identity) with what the manifest says. A resumed
+generation (:func:`complete_shards` with ``config``) refuses a shard that a
+different configuration made, naming the shard and the settings that differ.
 """
 
 from __future__ import annotations
@@ -90,6 +101,7 @@ ZSTD_LEVEL = 1  # chunk compression (mcap-python's writer alone would use level 
 MANIFEST_NAME = "manifest.json"
 DATASET_FORMAT = "jaxrace-dataset"
 _SHARD_RE = re.compile(r"shard-(\d{5,})\.mcap")
+_SHA256_RE = re.compile(r"[0-9a-f]{64}")
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
 _FOOTER_BYTES = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_start, crc
 _DATA_END_BYTES = 1 + 8 + 4  # opcode, length, data_section_crc
@@ -129,6 +141,34 @@ def shard_path(folder, index: int) -> pathlib.Path:
     if index < 0:
         raise JaxraceError(f"shard index must be >= 0, got {index}")
     return pathlib.Path(folder) / f"shard-{index:05d}.mcap"
+
+
+def config_sha256(config: dict) -> str:
+    """SHA-256 of the canonical JSON of a shard's configuration identity (:func:`write_races`'s ``config``)."""
+    return hashlib.sha256(F.dumps(config).encode()).hexdigest()
+
+
+def _flat(obj, prefix: str = "") -> dict[str, Any]:
+    if isinstance(obj, dict):
+        out = {}
+        for key, value in obj.items():
+            out.update(_flat(value, f"{prefix}{key}."))
+        return out
+    return {prefix[:-1]: obj}
+
+
+def config_differences(stored: dict | None, wanted: dict, where: str = "the shard", other: str = "this run") -> str:
+    """The settings in which two configuration identities differ, as one phrase.
+
+    Nested keys are joined with '.' (``GenerateConfig.seed``):
+    ``"GenerateConfig.seed 0 in the shard, 7 in this run"``.
+    """
+    if stored is None:
+        return f"{where} carries no configuration (written by an older jaxrace or by hand)"
+    a, b = _flat(stored), _flat(wanted)
+    diffs = [f"{k} {a.get(k, '(none)')} in {where}, {b.get(k, '(none)')} in {other}"
+             for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+    return "; ".join(diffs) or "the same settings, another encoding"
 
 
 # ---------------------------------------------------------------------------
@@ -293,7 +333,7 @@ def _chunk_level(level: int):
 
 
 def write_shard(path, records: dict, race_meta: Sequence[dict], shared_meta: dict, *,
-                dt: float = 1.0 / F.SAMPLE_RATE_HZ) -> ShardInfo:
+                dt: float = 1.0 / F.SAMPLE_RATE_HZ, config: dict | None = None) -> ShardInfo:
     """Writes one shard atomically (``path + ".tmp"``, fsync, rename).
 
     Args:
@@ -312,6 +352,10 @@ def write_shard(path, records: dict, race_meta: Sequence[dict], shared_meta: dic
         ``w_left``, ``w_right``, ``bank``, ``raceline_ey``, ``raceline_v``,
         stored with their own dtype) or a JSON-able value (e.g. the track name).
       dt: simulation step, s (message log times are ``step * dt`` in ns).
+      config: the identity of the configuration that made the shard (a
+        JSON-able dict, e.g. the generator's settings and the format
+        version), stored in the shard's metadata with its SHA-256, so a
+        resumed run or a verifying reader can tell whose shard it is.
 
     Returns:
       ShardInfo(path, races, samples = active car-steps, bytes, sha256).
@@ -319,7 +363,7 @@ def write_shard(path, records: dict, race_meta: Sequence[dict], shared_meta: dic
     rec = _prepare_records(records)
     cars = _stored_cars(rec)
     races = [{n: a[k, :, :cars[k]] for n, a in rec.items()} for k in range(len(cars))]
-    return write_races(path, races, race_meta, shared_meta, num_cars=rec["x"].shape[2], dt=dt)
+    return write_races(path, races, race_meta, shared_meta, num_cars=rec["x"].shape[2], dt=dt, config=config)
 
 
 def _check_races(races, num_cars: int) -> int:
@@ -349,7 +393,7 @@ def _check_races(races, num_cars: int) -> int:
 
 
 def write_races(path, races: Sequence[dict[str, np.ndarray]], race_meta: Sequence[dict], shared_meta: dict, *,
-                num_cars: int, dt: float = 1.0 / F.SAMPLE_RATE_HZ) -> ShardInfo:
+                num_cars: int, dt: float = 1.0 / F.SAMPLE_RATE_HZ, config: dict | None = None) -> ShardInfo:
     """Writes one shard of races given race by race, as :func:`write_shard` stores them.
 
     ``races``: per race, every field name -> array (T, c, *shape) of the
@@ -391,6 +435,11 @@ def write_races(path, races: Sequence[dict[str, np.ndarray]], race_meta: Sequenc
         "dt": repr(float(dt)),
         "fields": F.dumps(F.field_table()),
     }
+    if config is not None:
+        if not isinstance(config, dict):
+            raise JaxraceError(f"config must be a dict, got {type(config).__name__}")
+        header["config"] = F.dumps(config)
+        header["config_sha256"] = config_sha256(config)
     schema_data = F.descriptor_set()
 
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -656,12 +705,55 @@ def shard_info(path, *, sha256: str | None = None) -> ShardInfo:
     return ShardInfo(str(path), op.num_races, int(op.header["samples"]), len(data), digest)
 
 
-def complete_shards(folder) -> set[int]:
+def shard_header(path) -> dict[str, str]:
+    """The ``jaxrace`` metadata record of a shard (read by seeking; checked by the summary's CRC)."""
+    with _open_shard(path) as fh:
+        size = os.fstat(fh.fileno()).st_size
+        return _wrap_errors(path, lambda: _open(path, _open_for_metadata(path, fh, size)).header)
+
+
+def shard_config(header: dict[str, str]) -> dict | None:
+    """The configuration identity a shard's header carries (None: it carries none)."""
+    text = header.get("config")
+    if text is None:
+        return None
+    try:
+        config = json.loads(text)
+    except ValueError:
+        return None
+    return config if isinstance(config, dict) else None
+
+
+def check_shard_config(path, config: dict) -> None:
+    """Refuses the shard ``path`` unless it carries the configuration identity ``config``.
+
+    Raises:
+      JaxraceError: naming the shard, its folder and the settings that differ.
+    """
+    header = shard_header(path)
+    if header.get("config_sha256") != config_sha256(config):
+        raise JaxraceError(f"{path}: made with another configuration than this run "
+                           f"({config_differences(shard_config(header), config)}); {pathlib.Path(path).parent} "
+                           "holds another dataset: choose another --out or delete it")
+
+
+def complete_shards(folder, config: dict | None = None) -> set[int]:
     """Indices of shards that exist under their final name and check out.
 
     A shard counts when :func:`shard_info` accepts it and, if ``manifest.json``
     lists it, its sha256 matches. Stale ``.tmp`` files are ignored (the next
-    :func:`write_shard` overwrites them).
+    :func:`write_shard` overwrites them), and so is a shard that does not
+    check out (a rerun writes it again).
+
+    Args:
+      folder: the dataset folder.
+      config: the configuration identity of the run that resumes here (as
+        :func:`write_shard` takes it): a complete shard made with another one
+        (or with none) is refused, not reused.
+
+    Raises:
+      JaxraceError: naming the shard, the folder and the settings that
+        differ, for a complete shard of another configuration.
     """
     folder = pathlib.Path(folder)
     expected: dict[str, str] = {}
@@ -679,6 +771,8 @@ def complete_shards(folder) -> set[int]:
             shard_info(p, sha256=expected.get(p.name))
         except JaxraceError:
             continue
+        if config is not None:
+            check_shard_config(p, config)
         done.add(int(m.group(1)))
     return done
 
@@ -697,16 +791,21 @@ def _atomic_write_text(path: pathlib.Path, text: str) -> None:
     _fsync_dir(path.parent)
 
 
-def write_manifest(folder, config: dict, shards: Sequence[ShardInfo], extra: dict | None = None) -> pathlib.Path:
+def write_manifest(folder, config: dict, shards: Sequence[ShardInfo], extra: dict | None = None, *,
+                   shard_config: dict | None = None) -> pathlib.Path:
     """Writes ``manifest.json`` atomically.
 
     Args:
       folder: the dataset folder.
       config: the full generation configuration (JSON-able).
-      shards: ShardInfo of every shard, in order.
+      shards: ShardInfo of every shard, in order: files in ``folder`` named
+        as :func:`shard_path` names them.
       extra: anything else to keep (under ``"extra"``); ``extra["seeds"]``,
         else ``config["seeds"]`` or ``config["seed"]``, is also stored as
         ``"seeds"``.
+      shard_config: the configuration identity every shard carries
+        (:func:`write_shard`'s ``config``), kept with its SHA-256 so that
+        :meth:`Dataset.verify` checks each shard against it.
 
     Returns:
       The manifest path.
@@ -716,7 +815,11 @@ def write_manifest(folder, config: dict, shards: Sequence[ShardInfo], extra: dic
     entries = []
     for s in shards:
         s = ShardInfo(*s)
-        entries.append({"file": pathlib.Path(s.path).name, "races": int(s.races), "samples": int(s.samples),
+        p = pathlib.Path(s.path)
+        if _SHARD_RE.fullmatch(p.name) is None or os.path.abspath(p.parent) != os.path.abspath(folder):
+            raise JaxraceError(f"manifest for {folder}: shard {s.path} is not a file of the folder named as "
+                               "shard_path names it (shard-00000.mcap)")
+        entries.append({"file": p.name, "races": int(s.races), "samples": int(s.samples),
                         "bytes": int(s.bytes), "sha256": s.sha256})
     names = [e["file"] for e in entries]
     if len(set(names)) != len(names):
@@ -740,6 +843,9 @@ def write_manifest(folder, config: dict, shards: Sequence[ShardInfo], extra: dic
         "fields": F.field_table(),
         "extra": extra,
     }
+    if shard_config is not None:
+        manifest["shard_config"] = shard_config
+        manifest["shard_config_sha256"] = config_sha256(shard_config)
     path = folder / MANIFEST_NAME
     folder.mkdir(parents=True, exist_ok=True)
     _atomic_write_text(path, F.dumps(manifest, indent=1) + "\n")
@@ -761,13 +867,73 @@ def load_manifest(folder) -> dict:
     if version not in F.READABLE_VERSIONS:
         raise JaxraceError(f"{path}: dataset format version {version}, this jaxrace "
                            f"{jaxrace.__version__} reads versions {_versions()}")
-    try:
-        for s in manifest["shards"]:
-            s["file"], s["races"], s["samples"], s["bytes"], s["sha256"]  # noqa: B018
-        manifest["totals"]["samples"], manifest["totals"]["car_hours"], manifest["totals"]["bytes"]  # noqa: B018
-    except (KeyError, TypeError) as e:
-        raise JaxraceError(f"{path}: malformed manifest, missing {e}") from e
+    _check_manifest(path, manifest)
     return manifest
+
+
+def _count(value, low: int) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= low
+
+
+# What each manifest shard entry holds: name -> (check, what it must be).
+_ENTRY_FIELDS = {
+    "file": (lambda v: isinstance(v, str) and _SHARD_RE.fullmatch(v) is not None,
+             "a shard file name as the writer gives it (shard-00000.mcap: no folder, nothing outside the dataset)"),
+    "races": (lambda v: _count(v, 1), "an integer >= 1"),
+    "samples": (lambda v: _count(v, 0), "an integer >= 0"),
+    "bytes": (lambda v: _count(v, 1), "an integer >= 1"),
+    "sha256": (lambda v: isinstance(v, str) and _SHA256_RE.fullmatch(v) is not None, "64 lower-case hex digits"),
+}
+
+
+def _totals_of(entries) -> dict[str, Any]:
+    samples = sum(e["samples"] for e in entries)
+    return {"shards": len(entries), "races": sum(e["races"] for e in entries), "samples": samples,
+            "car_hours": samples / F.SAMPLES_PER_CAR_HOUR, "bytes": sum(e["bytes"] for e in entries)}
+
+
+def _compare_totals(path, totals: dict, want: dict, what: str) -> None:
+    """``totals`` (a manifest's) against ``want`` (recomputed); an error names each total that differs."""
+    bad = []
+    for key, value in want.items():
+        got = totals.get(key)
+        same = (isinstance(got, (int, float)) and not isinstance(got, bool)
+                and (math.isclose(got, value, rel_tol=1e-9, abs_tol=1e-12) if key == "car_hours" else got == value))
+        if not same:
+            bad.append(f"{key} {got!r} (the {what} give {value!r})")
+    if bad:
+        raise JaxraceError(f"{path}: the manifest's totals do not match: {', '.join(bad)}")
+
+
+def _check_manifest(path, manifest: dict) -> None:
+    """Types and names of a manifest's shard entries, and totals equal to their sums."""
+    entries = manifest.get("shards")
+    if not isinstance(entries, list):
+        raise JaxraceError(f"{path}: malformed manifest, 'shards' must be a list, got {type(entries).__name__}")
+    for i, e in enumerate(entries):
+        if not isinstance(e, dict):
+            raise JaxraceError(f"{path}: malformed manifest, shard entry {i} must be an object, got "
+                               f"{type(e).__name__}")
+        for key, (ok, what) in _ENTRY_FIELDS.items():
+            if key not in e:
+                raise JaxraceError(f"{path}: malformed manifest, shard entry {i} has no {key!r}")
+            if not ok(e[key]):
+                raise JaxraceError(f"{path}: malformed manifest, shard entry {i}: {key!r} must be {what}, "
+                                   f"got {e[key]!r}")
+    names = [e["file"] for e in entries]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise JaxraceError(f"{path}: malformed manifest, shards listed twice: {', '.join(twice)}")
+    totals = manifest.get("totals")
+    if not isinstance(totals, dict):
+        raise JaxraceError(f"{path}: malformed manifest, 'totals' must be an object, got {type(totals).__name__}")
+    _compare_totals(path, totals, _totals_of(entries), "shard entries")
+    sha = manifest.get("shard_config_sha256")
+    if sha is not None and not (isinstance(sha, str) and _SHA256_RE.fullmatch(sha)
+                                and isinstance(manifest.get("shard_config"), dict)
+                                and config_sha256(manifest["shard_config"]) == sha):
+        raise JaxraceError(f"{path}: malformed manifest, 'shard_config_sha256' is not the SHA-256 of its "
+                           "'shard_config'")
 
 
 # ---------------------------------------------------------------------------
@@ -785,9 +951,11 @@ def _numeric_leaves(obj: dict, prefix: str = "") -> Iterator[tuple[str, float]]:
 class Dataset:
     """A dataset folder opened for reading.
 
-    Opening reads and checks the manifest and that every listed shard exists
-    with the listed size; a shard's sha256 is checked when its records are
-    first read (or all at once with ``verify=True``). Metadata alone
+    Opening reads and checks the manifest (its entries' names and types, its
+    totals against their sums) and that every listed shard exists with the
+    listed size; a shard's sha256 is checked when its records are first read.
+    ``verify=True`` runs :meth:`verify` (every shard read and compared with
+    the manifest) before anything else. Metadata alone
     (:meth:`summary`, :meth:`race_meta`, :meth:`track`) is read by seeking:
     the footer, the summary section and the chunks of the shared and race
     channels, each checked by its MCAP CRC (about 1 % of the file). Races are numbered 0..len-1 across
@@ -809,8 +977,7 @@ class Dataset:
         self._meta: dict[int, tuple[dict, list, list, dict]] = {}
         self._cache: tuple[int, Shard] | None = None
         if verify:
-            for i in range(self.num_shards):
-                self._data(i)
+            self.verify()
 
     @property
     def num_races(self) -> int:
@@ -837,6 +1004,48 @@ class Dataset:
         race %= self.num_races
         shard = int(np.searchsorted(self._first_race, race, side="right") - 1)
         return shard, race - int(self._first_race[shard])
+
+    def verify(self) -> dict[str, Any]:
+        """Reads every shard and checks the manifest against what they hold.
+
+        Per shard: its size and sha256, its MCAP structure and CRCs, its races
+        and samples (counted from the decoded records: the active car-steps)
+        against its manifest entry and its own header, and the configuration
+        identity it carries against the manifest's ``shard_config_sha256``
+        (where the manifest has one). Then the manifest's totals against the
+        sums over the shards.
+
+        Returns:
+          The totals recomputed from the shards (shards, races, samples,
+          car_hours, bytes).
+
+        Raises:
+          JaxraceError: naming the shard (or the manifest) and what differs.
+        """
+        mpath = self.folder / MANIFEST_NAME
+        want_config = self.manifest.get("shard_config_sha256")
+        counted = []
+        for i, e in enumerate(self._entries):
+            path = self.shard_file(i)
+            data = self._data(i)
+            header, race_meta, race_stats, shared = self._shard_meta(i, data)
+            records = _decode_records(path, data)
+            samples = int(np.count_nonzero(records["active"]))
+            races = int(records["active"].shape[0])
+            del records
+            if samples != e["samples"] or races != e["races"]:
+                raise JaxraceError(f"{path}: holds {races} races and {samples} samples, {mpath} lists "
+                                   f"{e['races']} and {e['samples']}")
+            if str(samples) != header.get("samples") or sum(st["active_samples"] for st in race_stats) != samples:
+                raise JaxraceError(f"{path}: its header and race statistics do not count the {samples} samples "
+                                   "its records hold")
+            if want_config is not None and header.get("config_sha256") != want_config:
+                raise JaxraceError(f"{path}: made with another configuration than {mpath} records "
+                                   f"({config_differences(shard_config(header), self.manifest['shard_config'], other='the manifest')})")
+            counted.append({"races": races, "samples": samples, "bytes": len(data)})
+        totals = _totals_of(counted)
+        _compare_totals(mpath, self.manifest["totals"], totals, "shards")
+        return totals
 
     def _data(self, i: int) -> bytes:
         e = self._entries[i]
