@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 from jaxrace.cli import main
 from jaxrace.data import Dataset
 from jaxrace.data.format import decode_car_steps
-from jaxrace.data.store import TOPIC_CARS, write_shard
+from jaxrace.data.store import TOPIC_CARS, shard_config, write_shard
 from jaxrace.data.generate import GenerateConfig, generate
 
 # Two small shards: 6 races x 150 steps each.
@@ -81,7 +81,8 @@ def test_shards_store_each_races_own_cars_as_write_shard_does(reference, tmp_pat
             cars = [decode_car_steps(m.data)[0]["num_cars"] for _, _, m in make_reader(fh).iter_messages(
                 topics=[TOPIC_CARS], log_time_order=False)]
         assert cars == [m["cars"] for m in shard.race_meta]
-        again = write_shard(tmp_path / f"{i}.mcap", shard.records, shard.race_meta, shard.shared)
+        again = write_shard(tmp_path / f"{i}.mcap", shard.records, shard.race_meta, shard.shared,
+                            config=shard_config(shard.header))
         assert again.sha256 == entry["sha256"] and again.samples == entry["samples"]
 
 

@@ -57,7 +57,9 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import functools
+import hashlib
 import math
+import numbers
 import pathlib
 import sys
 import time
@@ -75,7 +77,7 @@ from jaxrace.control.forward import (
     raceline_reference,
 )
 from jaxrace.data import store
-from jaxrace.data.format import CAR_FIELDS, SAMPLES_PER_CAR_HOUR
+from jaxrace.data.format import CAR_FIELDS, FORMAT_VERSION, RAW_BYTES_PER_SAMPLE, SAMPLES_PER_CAR_HOUR
 from jaxrace.drivers.expert import (
     expert_controller,
     expert_driver,
@@ -86,6 +88,7 @@ from jaxrace.drivers.expert import (
 )
 from jaxrace.race.collision import sincos
 from jaxrace.vehicle.params import resistance_accel
+from jaxrace import paths, resources
 from jaxrace.errors import JaxraceError
 from jaxrace.race.devices import AXIS as RACE_AXIS
 from jaxrace.race.devices import over_devices, race_mesh
@@ -93,11 +96,25 @@ from jaxrace.race.grid import random_pack
 from jaxrace.race.rollout import params_axes
 from jaxrace.race.state import RaceConfig, RaceParams
 from jaxrace.race.step import race_step
+from jaxrace.track.builtin import BUILTIN, PROCEDURAL_PREFIX
 from jaxrace.track.io import get_track
 from jaxrace.vehicle.params import av21, broadcast, randomize
 
 
 RETIRE_MARGIN = 0.005
+SEED_MAX = 2**63 - 1  # jax.random.PRNGKey takes an int64 seed
+# Bytes a sample takes on disk at least: zstd takes about a fifth off the raw
+# records (jaxrace.data.format); half of them is a bound no shard goes below,
+# so a request refused for its disk space could never have fit.
+MIN_STORED_BYTES_PER_SAMPLE = RAW_BYTES_PER_SAMPLE / 2
+
+
+def _real(x) -> bool:
+    return isinstance(x, numbers.Real) and not isinstance(x, (bool, np.bool_)) and math.isfinite(x)
+
+
+def _whole(x) -> bool:
+    return isinstance(x, numbers.Integral) and not isinstance(x, (bool, np.bool_))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,14 +133,29 @@ class GenerateConfig:
     speed_range: tuple[float, float] = (45.0, 80.0)
 
     def validate(self):
-        if not self.hours > 0:
-            raise JaxraceError(f"--hours must be positive, got {self.hours}")
-        if not 1 <= self.max_cars <= 32:
-            raise JaxraceError(f"--cars must be between 1 and 32, got {self.max_cars}")
-        if self.races_per_shard < 1 or self.episode_steps < 10:
-            raise JaxraceError("races per shard must be >= 1 and episode steps >= 10")
-        if not 0.0 <= self.solo_fraction <= 1.0:
-            raise JaxraceError(f"solo fraction must be in [0, 1], got {self.solo_fraction}")
+        """Checks every setting on the host; messages name the ``jaxrace generate`` flags."""
+        if not (_real(self.hours) and self.hours > 0):
+            raise JaxraceError(f"--hours must be positive and finite, got {self.hours!r}")
+        if not (_whole(self.max_cars) and 1 <= self.max_cars <= 32):
+            raise JaxraceError(f"--cars must be between 1 and 32, got {self.max_cars!r}")
+        if not (_whole(self.races_per_shard) and self.races_per_shard >= 1):
+            raise JaxraceError(f"--races-per-shard must be an integer >= 1, got {self.races_per_shard!r}")
+        if not (_whole(self.episode_steps) and self.episode_steps >= 10):
+            raise JaxraceError(f"--episode-steps must be an integer >= 10, got {self.episode_steps!r}")
+        if not (_whole(self.seed) and 0 <= self.seed <= SEED_MAX):
+            raise JaxraceError(f"--seed must be an integer in 0..{SEED_MAX} (64 bits), got {self.seed!r}")
+        # vehicle.params.randomize's scale: U(1 - r, 1 + r) factors, positive for r < 1.
+        if not (_real(self.randomize) and 0.0 <= self.randomize < 1.0):
+            raise JaxraceError(f"--randomize must be in [0, 1), got {self.randomize!r}")
+        if not isinstance(self.track, str) or not self.track:
+            raise JaxraceError(f"--track must name a track, got {self.track!r}")
+        if not (_real(self.solo_fraction) and 0.0 <= self.solo_fraction <= 1.0):
+            raise JaxraceError(f"solo fraction must be in [0, 1], got {self.solo_fraction!r}")
+        for name in ("mu_range", "speed_range"):
+            lo_hi = getattr(self, name)
+            if not (isinstance(lo_hi, (tuple, list)) and len(lo_hi) == 2 and all(_real(v) for v in lo_hi)
+                    and 0 < lo_hi[0] <= lo_hi[1]):
+                raise JaxraceError(f"GenerateConfig.{name} must be two finite numbers 0 < lo <= hi, got {lo_hi!r}")
 
     @property
     def expected_cars(self) -> float:
@@ -563,31 +595,108 @@ def _mesh_put(tree, num_races: int):
     return jax.tree_util.tree_map(put, tree)
 
 
+def shard_identity(config: GenerateConfig, track_source: str | None = None) -> dict:
+    """What makes a shard's bytes: the sized configuration, the format version and the track file.
+
+    Every shard carries it (:func:`jaxrace.data.store.write_races`'s
+    ``config``) and a resumed run compares it, so a folder never mixes the
+    shards of two configurations. ``track_source``: the track file's path when
+    ``config.track`` names one (its SHA-256 is part of the identity: an edited
+    file is another track); None for a built-in track, which the name and the
+    package define.
+    """
+    identity = {"format_version": FORMAT_VERSION, "GenerateConfig": _config_dict(config)}
+    if track_source is not None:
+        identity["track_file_sha256"] = hashlib.sha256(pathlib.Path(track_source).read_bytes()).hexdigest()
+    return identity
+
+
+def _track_file(name: str) -> str | None:
+    """The file ``name`` is, when :func:`~jaxrace.track.io.get_track` reads the track from one."""
+    if name in BUILTIN or name.startswith(PROCEDURAL_PREFIX):
+        return None
+    return name if pathlib.Path(name).is_file() else None
+
+
+def check_resources(config: GenerateConfig, out: pathlib.Path, num_todo: int | None = None) -> None:
+    """Refuses a request whose shards cannot fit the memory or the disk, before anything is allocated.
+
+    Memory: a shard's records, (worlds, steps, car slots) x 70 bytes, exist
+    once on the device and, while the writer encodes one shard and the next
+    is simulated, twice on the host. Disk: the shards still to write, at
+    :data:`MIN_STORED_BYTES_PER_SAMPLE`. Both are lower bounds (see
+    :mod:`jaxrace.resources`). ``config`` need not be sized: a shard holds at
+    most the races the hours need.
+    """
+    target = config.hours * SAMPLES_PER_CAR_HOUR * (1.0 + RETIRE_MARGIN)
+    races = min(config.races_per_shard,
+                math.ceil(target / (config.episode_steps * config.expected_cars)) + config.max_cars)
+    shard_bytes = races * config.expected_cars * config.episode_steps * RAW_BYTES_PER_SAMPLE
+    what = (f"a shard of {races} races x {config.episode_steps} steps (--races-per-shard, --episode-steps, "
+            f"--cars {config.max_cars})")
+    have, where = resources.device_memory_available()
+    if where != "host":
+        resources.check_memory(what, shard_bytes, have, where)
+    resources.check_memory(what, 2 * shard_bytes, resources.host_memory_available(), "host")
+    if num_todo is not None:
+        samples = num_todo * config.episode_steps * int(config.field_sizes(config.races_per_shard).sum())
+        resources.check_disk(f"--hours {config.hours:g} ({num_todo} shards still to write, {samples:.3g} samples)",
+                             samples * MIN_STORED_BYTES_PER_SAMPLE, out)
+
+
 def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=print) -> dict:
-    """Generates (or resumes) a dataset in ``out_dir``; returns the manifest dict."""
+    """Generates (or resumes) a dataset in ``out_dir``; returns the manifest dict.
+
+    Everything is checked before the folder is made: the settings, the output
+    path, the track, the memory a shard needs and the disk the dataset needs
+    (:func:`check_resources`), and that the shards and manifest already in the
+    folder were made with this configuration (:func:`shard_identity`). A run
+    stopped before its first shard (an error, Ctrl-C, SIGTERM through the
+    ``jaxrace`` command) removes the folders it made; one stopped later
+    finishes the shard being written and keeps the complete ones, and a
+    rerun resumes from them.
+
+    Raises:
+      JaxraceError: a bad setting, path or track, a request too large for
+        the machine, or a folder holding a dataset of another configuration.
+    """
     config.validate()
+    out = paths.output_folder(out_dir, "--out")
+    # The cheap bound first: plan() below sizes arrays by races_per_shard.
+    check_resources(config, out)
     config = config.sized()
-    out = pathlib.Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise JaxraceError(f"{out}: exists and is not a folder")
     manifest_path = out / "manifest.json"
+    old_config = None
     if manifest_path.exists():
-        old = store.load_manifest(out)
-        if old.get("config") != _config_dict(config):
-            raise JaxraceError(f"{out}: holds a dataset made with another configuration; "
+        old_config = store.load_manifest(out).get("config")
+        if old_config != _config_dict(config):
+            diffs = store.config_differences({"GenerateConfig": old_config} if isinstance(old_config, dict)
+                                             else None, {"GenerateConfig": _config_dict(config)}, "its manifest")
+            raise JaxraceError(f"{out}: holds a dataset made with another configuration ({diffs}); "
                                "choose another --out or delete it")
-    out.mkdir(parents=True, exist_ok=True)
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
-    # The gain schedule's program compiles in the writer's thread while this
-    # one builds the track and its race line; the drivers built below (in
-    # make_chunk_fn) then find it compiled.
-    pool.submit(expert_controller)
-    track = get_track(config.track)
+    try:
+        # The gain schedule's program compiles in the writer's thread while
+        # this one builds the track and its race line; the drivers built below
+        # (in make_chunk_fn) then find it compiled.
+        pool.submit(expert_controller)
+        track = get_track(config.track)
+        identity = shard_identity(config, _track_file(config.track))
+        num_shards = config.num_shards()
+        done = store.complete_shards(out, identity) if out.is_dir() else set()
+        check_resources(config, out, num_shards - len(done))
+        with paths.made_folder(out):
+            return _generate(out, config, track, identity, done, pool, progress)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)  # a write under way finishes; queued ones do not start
+
+
+def _generate(out: pathlib.Path, config: GenerateConfig, track, identity: dict, done: set[int], pool,
+              progress: bool) -> dict:
+    """:func:`generate` once everything is checked and the folder exists."""
     num_shards = config.num_shards()
     pid, nproc = jax.process_index(), jax.process_count()
-    mine = [k for k in range(num_shards) if k % nproc == pid]
-    done = store.complete_shards(out)
-    todo = [k for k in mine if k not in done]
+    todo = [k for k in range(pid, num_shards, nproc) if k not in done]
     t0 = time.perf_counter()
     arrays = _shard_arrays(config)
     base_key = jr.PRNGKey(config.seed)
@@ -597,7 +706,7 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
 
     def write(k, races, metas):
         return store.write_races(store.shard_path(out, k), races, metas, _shared_meta(track),
-                                 num_cars=config.max_cars)
+                                 num_cars=config.max_cars, config=identity)
 
     def shard(k):
         return _shard_races(config, track, jr.fold_in(base_key, k), arrays)
@@ -637,7 +746,6 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
                   f"{samples_done / SAMPLES_PER_CAR_HOUR:6.2f} car-h  {rate / 1e3:7.1f} k samples/s  "
                   f"ETA {left:5.0f} s", end="", file=sys.stderr, flush=True)
     written = {k: f.result() for k, f in zip(todo, pending)}
-    pool.shutdown()
     if progress and todo:
         print(file=sys.stderr)
     if nproc > 1:
@@ -645,14 +753,18 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     manifest = None
     if pid == 0:
         # This run's shards as their writer hashed them (no second pass over
-        # the files); the others' (a resumed run, other processes) read.
-        infos = [written[k] if k in written else store.shard_info(store.shard_path(out, k))
-                 for k in range(num_shards)]
+        # the files); the others' (a resumed run, other processes) read, and
+        # checked to carry this configuration.
+        infos = []
+        for k in range(num_shards):
+            if k not in written:
+                store.check_shard_config(store.shard_path(out, k), identity)
+            infos.append(written[k] if k in written else store.shard_info(store.shard_path(out, k)))
         store.write_manifest(out, _config_dict(config), infos, extra={
             "seeds": {"base": config.seed, "shard_key": "fold_in(PRNGKey(seed), shard)"},
             "target_samples": int(target), "processes": nproc,
             "devices_per_process": len(jax.local_devices()),
-            "generation_s": round(time.perf_counter() - t0, 2)})
+            "generation_s": round(time.perf_counter() - t0, 2)}, shard_config=identity)
         manifest = store.load_manifest(out)
     return manifest
 
