@@ -1,20 +1,126 @@
 """The ``jaxrace`` command.
 
 Subcommands are registered in :data:`COMMANDS`; each adds its arguments and a
-handler that returns an exit code. A :class:`~jaxrace.errors.JaxraceError`
-(a user mistake) prints one line, ``jaxrace: error: ...``, and exits 2; no
-traceback. The JAX persistent compilation cache is on unless
-``JAXRACE_CACHE_DIR=off``.
+handler that returns an exit code. A user mistake, a
+:class:`~jaxrace.errors.JaxraceError` or an argument argparse refuses, prints
+one line, ``jaxrace: error: ...``, and exits 2; no traceback, and nothing
+written: every argument is checked before any work starts (numbers finite and
+in range, seeds within 64 bits, output paths writable: :mod:`jaxrace.paths`),
+and sizes that cannot fit the machine are refused before they are allocated
+(:mod:`jaxrace.resources`). A message from a configuration names the flag the
+user typed, not the field (:data:`CONFIG_FLAGS`). SIGTERM stops a command as
+Ctrl-C does (exit 130; a shard being written is finished or removed). The JAX
+persistent compilation cache is on unless ``JAXRACE_CACHE_DIR=off``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import math
 import os
+import re
+import signal
 import sys
 
 from jaxrace.errors import JaxraceError
+from jaxrace.paths import input_folder, output_file, output_folder
+
+SEED_MAX = 2**63 - 1  # seeds are int64 (jax.random.PRNGKey)
+
+# Configuration fields as the user types them, per command: a JaxraceError
+# from a configuration names its field ("ClosedLoopConfig.laps must be ...",
+# or the bare field), the command's message names the flag instead.
+CONFIG_FLAGS: dict[str, dict[str, str]] = {
+    "race": {"num_races": "--races", "num_cars": "--cars", "randomize": "--randomize"},
+    "generate": {"GenerateConfig.hours": "--hours", "GenerateConfig.max_cars": "--cars",
+                 "GenerateConfig.seed": "--seed", "GenerateConfig.races_per_shard": "--races-per-shard",
+                 "GenerateConfig.episode_steps": "--episode-steps", "GenerateConfig.randomize": "--randomize"},
+    "evaluate rcp": {"LapConfig.num_laps": "--laps", "hours": "--hours", "references": "--reference"},
+    "evaluate tables": {"hours": "--hours", "seed": "--seed", "tpp_steps": "--tpp-steps",
+                        "baseline_steps": "--baseline-steps", "ablation_steps": "--ablation-steps",
+                        "eval_batches": "--eval-batches", "rcp_laps": "--rcp-laps", "tables": "--table",
+                        "LapConfig.num_laps": "--rcp-laps"},
+    "evaluate closed-loop": {"ClosedLoopConfig.num_cars": "--cars", "ClosedLoopConfig.laps": "--laps",
+                             "ClosedLoopConfig.grid_slot": "--grid-slot", "num_races": "--races"},
+}
+
+
+def flag_message(message: str, flags: dict[str, str]) -> str:
+    """``message`` with the configuration fields of ``flags`` named by their flags.
+
+    A qualified name (``ClosedLoopConfig.laps``) is replaced wherever it
+    stands; a bare field name (``hours``) only where it starts the message,
+    the place a configuration's check puts the name of what it refuses.
+    """
+    for name, flag in flags.items():
+        if "." in name:
+            message = re.sub(rf"(?<![\w.]){re.escape(name)}(?![\w])", flag, message)
+        elif re.match(rf"{re.escape(name)}(?![\w.])", message):
+            message = flag + message[len(name):]
+    return message
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, with its errors as one ``jaxrace: error:`` line (no usage block) and exit 2."""
+
+    def error(self, message):
+        raise JaxraceError(f"{message} (see {self.prog} --help)")
+
+
+def _type(name: str, parse):
+    """An argparse type: ``parse(text)`` with its ValueError / JaxraceError as argparse's message."""
+    def convert(text):
+        try:
+            return parse(text)
+        except ValueError as e:  # (JaxraceError is one)
+            raise argparse.ArgumentTypeError(str(e)) from None
+
+    convert.__name__ = name
+    return convert
+
+
+def _finite(text):
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"must be a finite number, got {text!r}")
+    return value
+
+
+# A float flag: a finite number (its range is the library's to check, and its message names the flag).
+FINITE = _type("number", _finite)
+
+
+def integer(low: int | None = None, high: int | None = None):
+    """An int flag: a whole number within the bounds given (inclusive)."""
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise ValueError(f"expected a whole number, got {text!r}") from None
+        if (low is not None and value < low) or (high is not None and value > high):
+            what = (f"in {low}..{high}" if low is not None and high is not None
+                    else f">= {low}" if low is not None else f"<= {high}")
+            raise ValueError(f"must be {what}, got {text!r}")
+        return value
+
+    return _type("integer", parse)
+
+
+SEED = integer(0, SEED_MAX)
+
+
+def out_file(suffix: str):
+    """An output file flag, checked writable before any work (:func:`jaxrace.paths.output_file`)."""
+    return _type("path", lambda text: str(output_file(text, suffix=suffix)))
+
+
+OUT_FOLDER = _type("folder", lambda text: str(output_folder(text)))
+IN_FOLDER = _type("folder", lambda text: str(input_folder(text)))
 
 
 def _track_files(paths) -> list[str]:
@@ -66,8 +172,6 @@ def _cmd_tracks_show(args) -> int:
     from jaxrace.track.io import get_track
     from jaxrace.viz.track_plot import save_track_png
 
-    if not args.out.lower().endswith(".png"):
-        raise JaxraceError(f"--out must name a .png file, got {args.out!r}")
     track = get_track(args.track, crossover=args.allow_crossover)
     path = save_track_png(track, args.out)
     print(f"wrote {path} ({track.name}: {float(track.length):.0f} m, "
@@ -95,18 +199,18 @@ def _add_tracks(sub):
     tsub = p.add_subparsers(dest="tracks_cmd", metavar="{list,show,export}", required=True)
     p_list = tsub.add_parser("list", help="tracks with length, lap-time estimate and what their preparation changed")
     p_list.add_argument("files", nargs="*", help="track files or folders of them (default: the built-in tracks)")
-    p_list.add_argument("--procedural", type=int, default=3, help="how many procedural seeds to list")
+    p_list.add_argument("--procedural", type=integer(0, 1000), default=3, help="how many procedural seeds to list (up to 1000)")
     p_list.add_argument("--allow-crossover", action="store_true", help=_CROSSOVER_HELP)
     p_list.add_argument("--json", action="store_true", help="print JSON")
     p_list.set_defaults(func=_cmd_tracks_list)
     p_show = tsub.add_parser("show", help="draw a track to a PNG")
     p_show.add_argument("track", help="lvms, procedural:<seed> or a track CSV file")
-    p_show.add_argument("--out", required=True, help="output .png path")
+    p_show.add_argument("--out", required=True, type=out_file(".png"), help="output .png path")
     p_show.add_argument("--allow-crossover", action="store_true", help=_CROSSOVER_HELP)
     p_show.set_defaults(func=_cmd_tracks_show)
     p_exp = tsub.add_parser("export", help="write a track and its race line as TUMFTM CSV files")
     p_exp.add_argument("track", help="lvms, procedural:<seed> or a track CSV file")
-    p_exp.add_argument("--out", required=True, help="output folder")
+    p_exp.add_argument("--out", required=True, type=OUT_FOLDER, help="output folder")
     p_exp.add_argument("--allow-crossover", action="store_true", help=_CROSSOVER_HELP)
     p_exp.set_defaults(func=_cmd_tracks_export)
 
@@ -137,8 +241,6 @@ def _cmd_race(args) -> int:
     from jaxrace.eval.races import run_races
     from jaxrace.track.io import get_track
 
-    if args.png and not args.png.lower().endswith(".png"):
-        raise JaxraceError(f"--png must name a .png file, got {args.png!r}")
     track = get_track(args.track, crossover=args.allow_crossover)
     out, _ = run_races(track, driver=args.driver, num_races=args.races, num_cars=args.cars, laps=args.laps,
                        start=args.start, seed=args.seed, randomize=args.randomize, progress=not args.json)
@@ -167,7 +269,7 @@ def _race_picture(track, args, out):
     params = params.replace(vehicle=jax.tree_util.tree_map(lambda a: a[0], params.vehicle), mu_scale=params.mu_scale[0])
     state = jax.tree_util.tree_map(lambda a: a[0], state)
     drv = make_driver(args.driver, track)
-    dstate = drv.init(jr.PRNGKey(args.seed + 1), params, state)
+    dstate = drv.init(jr.fold_in(jr.PRNGKey(args.seed), 1), params, state)
     steps = min(race_steps(track, args.laps, 0.01), 6000)
     _, rec = jax.jit(lambda p, s, d, k: rollout(p, s, drv, d, k, steps))(params, state, dstate, jr.PRNGKey(2))
     save_race_png(track, rec, args.png, title=f"{track.name}: {args.cars} x {args.driver}, first {steps // 100} s")
@@ -180,16 +282,16 @@ def _add_race(sub):
     p = sub.add_parser("race", help="race batches of cars and print race metrics")
     p.add_argument("--track", default="lvms", help="lvms (default), procedural:<seed> or a track CSV")
     p.add_argument("--allow-crossover", action="store_true", help=_CROSSOVER_HELP)
-    p.add_argument("--cars", type=int, default=11, help="cars per race (default 11)")
-    p.add_argument("--laps", type=int, default=5, help="laps to race (default 5)")
-    p.add_argument("--races", type=int, default=256, help="races run in parallel (default 256)")
+    p.add_argument("--cars", type=integer(), default=11, help="cars per race (default 11)")
+    p.add_argument("--laps", type=integer(), default=5, help="laps to race (default 5)")
+    p.add_argument("--races", type=integer(), default=256, help="races run in parallel (default 256)")
     p.add_argument("--driver", default="expert", choices=names(), help="driver for every car (default expert)")
     p.add_argument("--start", default="rolling", choices=START_KINDS, help="race start (default rolling)")
-    p.add_argument("--randomize", type=float, default=0.0, help="relative jitter of vehicle parameters")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--png", help="also save a picture of one race here")
+    p.add_argument("--randomize", type=FINITE, default=0.0, help="relative jitter of vehicle parameters, in [0, 1)")
+    p.add_argument("--seed", type=SEED, default=0)
+    p.add_argument("--png", type=out_file(".png"), help="also save a picture of one race here")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
-    p.set_defaults(func=_cmd_race)
+    p.set_defaults(func=_cmd_race, flags=CONFIG_FLAGS["race"])
 
 
 def _cmd_generate(args) -> int:
@@ -248,20 +350,22 @@ def _cmd_inspect(args) -> int:
 
 def _add_data(sub):
     p = sub.add_parser("generate", help="generate a demonstration dataset from batched expert races")
-    p.add_argument("--hours", type=float, default=0.5, help="car-hours of 100 Hz driving (default 0.5)")
-    p.add_argument("--out", default="data/lvms", help="dataset folder (default data/lvms)")
+    p.add_argument("--hours", type=FINITE, default=0.5,
+                   help="car-hours of 100 Hz driving (default 0.5)")
+    p.add_argument("--out", default="data/lvms", type=OUT_FOLDER, help="dataset folder (default data/lvms)")
     p.add_argument("--track", default="lvms", help="lvms (default), procedural:<seed> or a track CSV")
-    p.add_argument("--cars", type=int, default=11, help="most cars per race (default 11)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--races-per-shard", type=int, default=512,
+    p.add_argument("--cars", type=integer(), default=11, help="most cars per race (default 11)")
+    p.add_argument("--seed", type=SEED, default=0)
+    p.add_argument("--races-per-shard", type=integer(), default=512,
                    help="most races per jitted chunk and shard (default 512; the plan may use fewer)")
-    p.add_argument("--episode-steps", type=int, default=1000, help="steps per race (100 Hz)")
-    p.add_argument("--randomize", type=float, default=0.0, help="relative jitter of vehicle parameters")
+    p.add_argument("--episode-steps", type=integer(), default=1000, help="steps per race (100 Hz)")
+    p.add_argument("--randomize", type=FINITE, default=0.0, help="relative jitter of vehicle parameters, in [0, 1)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cmd_generate)
+    p.set_defaults(func=_cmd_generate, flags=CONFIG_FLAGS["generate"])
     q = sub.add_parser("inspect", help="summarise a dataset folder")
-    q.add_argument("folder")
-    q.add_argument("--verify", action="store_true", help="check every shard's checksum")
+    q.add_argument("folder", type=IN_FOLDER)
+    q.add_argument("--verify", action="store_true",
+                   help="read every shard: checksums, the configuration each was made with, the totals")
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=_cmd_inspect)
 
@@ -297,12 +401,12 @@ def _cmd_replay(args) -> int:
 
 def _add_replay(sub):
     p = sub.add_parser("replay", help="replay a dataset race as Foxglove MCAP, PNG or GIF")
-    p.add_argument("folder")
-    p.add_argument("--race", type=int, default=0)
-    p.add_argument("--out", help="Foxglove replay .mcap")
-    p.add_argument("--rate", type=float, default=25.0, help="replay rate, Hz (default 25)")
-    p.add_argument("--png", help="picture of the race")
-    p.add_argument("--gif", help="animated GIF of the race")
+    p.add_argument("folder", type=IN_FOLDER)
+    p.add_argument("--race", type=integer(), default=0)
+    p.add_argument("--out", type=out_file(".mcap"), help="Foxglove replay .mcap")
+    p.add_argument("--rate", type=FINITE, default=25.0, help="replay rate, Hz, 1 to 100 (default 25)")
+    p.add_argument("--png", type=out_file(".png"), help="picture of the race")
+    p.add_argument("--gif", type=out_file(".gif"), help="animated GIF of the race")
     p.set_defaults(func=_cmd_replay)
 
 
@@ -320,12 +424,13 @@ def _cmd_evaluate_rcp(args) -> int:
         for item in args.checkpoint:
             name, sep, path = item.partition("=")
             name, path = (name, path) if sep else ("rcp", item)
-            if not os.path.isdir(path):
-                raise JaxraceError(f"--checkpoint {item!r}: {path} is not a policy folder")
+            if not name or not os.path.isdir(path):
+                raise JaxraceError(f"--checkpoint {item!r}: {path or 'nothing'} is not a policy folder")
             checkpoints[name] = path
     if args.laps < 1:
         raise JaxraceError(f"--laps must be >= 1, got {args.laps}")
     work = args.work or os.path.join("out", "rcp", args.track.replace(":", "_").replace("/", "_"))
+    output_folder(work, "--work")
     config = TableConfig(hours=args.hours, seed=args.seed, laps=LapConfig(num_laps=args.laps, seed=args.seed),
                          references=tuple(args.reference) if args.reference else ("raceline", "centerline"))
     log = (lambda *a, **k: print(*a, file=sys.stderr, **k)) if not args.quiet else (lambda *a, **k: None)
@@ -341,35 +446,40 @@ def _add_evaluate(sub) -> None:
     r = esub.add_parser("rcp", help="tracking error and lap time of the forward controller, the residual "
                                     "policy (supervised, fine-tuned) and learned Q/R (Table II)")
     r.add_argument("--track", default="lvms", help="lvms (default), procedural:<seed> or a track CSV")
-    r.add_argument("--work", help="work folder for data, runs and the table (default out/rcp/<track>)")
+    r.add_argument("--work", type=OUT_FOLDER, help="work folder for data, runs and the table (default out/rcp/<track>)")
     r.add_argument("--checkpoint", action="append", metavar="[NAME=]FOLDER",
                    help="evaluate this policy folder instead of training (repeatable; default name rcp)")
     r.add_argument("--reference", action="append", choices=("raceline", "centerline"),
                    help="reference(s) to track (default both)")
-    r.add_argument("--laps", type=int, default=8, help="laps per controller and reference (default 8)")
-    r.add_argument("--hours", type=float, default=0.3, help="car-hours of demonstrations generated (default 0.3)")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--laps", type=integer(), default=8, help="laps per controller and reference (default 8)")
+    r.add_argument("--hours", type=FINITE, default=0.3,
+                   help="car-hours of demonstrations generated (default 0.3)")
+    r.add_argument("--seed", type=SEED, default=0)
     r.add_argument("--json", action="store_true", help="print the rows as JSON instead of markdown")
     r.add_argument("--quiet", action="store_true", help="no progress output")
-    r.set_defaults(func=_cmd_evaluate_rcp)
+    r.set_defaults(func=_cmd_evaluate_rcp, flags=CONFIG_FLAGS["evaluate rcp"])
 
     t = esub.add_parser("tables", help="the original study's Tables I-III from a dataset and trained models "
                                        "(makes what is missing under --work)")
-    t.add_argument("--work", default=os.path.join("out", "tables"), help="work folder (default out/tables)")
-    t.add_argument("--data", help="dataset folder (default: generate --hours into WORK/data)")
+    t.add_argument("--work", default=os.path.join("out", "tables"), type=OUT_FOLDER,
+                   help="work folder (default out/tables)")
+    t.add_argument("--data", type=IN_FOLDER, help="dataset folder (default: generate --hours into WORK/data)")
     t.add_argument("--preset", choices=("cpu", "full"), default="cpu",
                    help="cpu: reduced models and steps (default); full: the paper's sizes, for a GPU")
-    t.add_argument("--hours", type=float, default=2.0, help="car-hours generated when --data is not given")
+    t.add_argument("--hours", type=FINITE, default=2.0,
+                   help="car-hours generated when --data is not given")
     t.add_argument("--table", type=int, action="append", choices=(1, 2, 3), help="make only these (repeatable)")
-    t.add_argument("--tpp-steps", type=int, default=0, help="TPP steps (0: the preset's)")
-    t.add_argument("--baseline-steps", type=int, default=0, help="steps of each baseline (0: the preset's)")
-    t.add_argument("--ablation-steps", type=int, default=0, help="steps of each ablation TPP (0: half the TPP's)")
-    t.add_argument("--eval-batches", type=int, default=8, help="evaluation batches per scene and model (0: all)")
-    t.add_argument("--rcp-laps", type=int, default=8, help="laps per controller and reference in Table II")
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--tpp-steps", type=integer(), default=0, help="TPP steps (0: the preset's)")
+    t.add_argument("--baseline-steps", type=integer(), default=0, help="steps of each baseline (0: the preset's)")
+    t.add_argument("--ablation-steps", type=integer(), default=0,
+                   help="steps of each ablation TPP (0: half the TPP's)")
+    t.add_argument("--eval-batches", type=integer(), default=8,
+                   help="evaluation batches per scene and model (0: all)")
+    t.add_argument("--rcp-laps", type=integer(), default=8, help="laps per controller and reference in Table II")
+    t.add_argument("--seed", type=SEED, default=0)
     t.add_argument("--json", action="store_true", help="print the result as JSON instead of markdown")
     t.add_argument("--quiet", action="store_true", help="no progress output")
-    t.set_defaults(func=_cmd_evaluate_tables)
+    t.set_defaults(func=_cmd_evaluate_tables, flags=CONFIG_FLAGS["evaluate tables"])
     c = esub.add_parser("closed-loop", help="an ego driver racing ten expert opponents: positions, overtakes, "
                                             "contacts, off-track time, courtesy")
     c.add_argument("--track", default="lvms")
@@ -377,13 +487,13 @@ def _add_evaluate(sub) -> None:
                                                    "`jaxrace race --help` for names")
     c.add_argument("--ego-option", action="append", default=[], metavar="KEY=VALUE",
                    help="option of the ego driver (repeatable), e.g. checkpoint=DIR")
-    c.add_argument("--races", type=int, default=16)
-    c.add_argument("--laps", type=int, default=5)
-    c.add_argument("--cars", type=int, default=11, help="cars per race, the ego included (default 11)")
+    c.add_argument("--races", type=integer(), default=16)
+    c.add_argument("--laps", type=integer(), default=5)
+    c.add_argument("--cars", type=integer(), default=11, help="cars per race, the ego included (default 11)")
     c.add_argument("--grid-slot", default="mid", help="mid (default), random, front, back or a number")
-    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--seed", type=SEED, default=0)
     c.add_argument("--json", action="store_true", help="print JSON lines instead of markdown")
-    c.set_defaults(func=_cmd_evaluate_closed_loop)
+    c.set_defaults(func=_cmd_evaluate_closed_loop, flags=CONFIG_FLAGS["evaluate closed-loop"])
 
 
 def _cmd_evaluate_tables(args) -> int:
@@ -400,31 +510,17 @@ def _cmd_evaluate_tables(args) -> int:
     return 0
 
 
-def _option_value(text: str):
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    return {"true": True, "false": False}.get(text.lower(), text)
-
-
 def _cmd_evaluate_closed_loop(args) -> int:
-    from jaxrace.drivers.registry import make_driver
+    from jaxrace.drivers.registry import make_driver, parse_options
     from jaxrace.eval.closed_loop import ClosedLoopConfig, json_rows, markdown_table, report_rows, run_closed_loop
     from jaxrace.track.io import get_track
 
-    options = {}
-    for item in args.ego_option:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise JaxraceError(f"--ego-option {item!r}: expected KEY=VALUE")
-        options[key] = _option_value(value)
+    options = parse_options(args.ego, args.ego_option, "--ego-option")
     if args.races < 1:
         raise JaxraceError(f"--races must be >= 1, got {args.races}")
     slot = int(args.grid_slot) if args.grid_slot.isdigit() else args.grid_slot
-    track = get_track(args.track)
     config = ClosedLoopConfig(num_cars=args.cars, laps=args.laps, grid_slot=slot)
+    track = get_track(args.track)
     ego = make_driver(args.ego, track, **options)
     result = run_closed_loop(track, ego, num_races=args.races, config=config, seed=args.seed, latency=True)
     rows = report_rows(result, ego_label=args.ego)
@@ -442,7 +538,7 @@ COMMANDS = [_add_tracks, _add_race, _add_data, _add_replay, _add_evaluate]
 def build_parser() -> argparse.ArgumentParser:
     from jaxrace import __version__
 
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="jaxrace",
         description="JAX-accelerated batched racing simulator, demonstrations and learned racing policies.")
     parser.add_argument("--version", action="version", version=f"jaxrace {__version__}")
@@ -452,25 +548,62 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@contextlib.contextmanager
+def terminate_as_interrupt():
+    """Within the block, SIGTERM raises KeyboardInterrupt in the main thread, as Ctrl-C does.
+
+    A stopped command then cleans up as after Ctrl-C (a shard being written
+    is finished or removed, folders made for nothing are removed) instead of
+    dying with its temporary files in place. Outside the main thread (where
+    signal handlers cannot be set) it does nothing.
+    """
+    try:
+        old = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def run_command(parser: argparse.ArgumentParser, argv=None, run=None) -> int:
+    """Parses ``argv`` and runs ``run(args)`` (default ``args.func``) as every jaxrace program does.
+
+    A :class:`JaxraceError` (argparse's refusals included, with :class:`_Parser`)
+    prints one line ``jaxrace: error: ...`` with the configuration fields of
+    ``args.flags`` named by their flags, and returns 2; an interrupt (Ctrl-C
+    or SIGTERM) prints ``jaxrace: interrupted`` and returns 130. Returns the
+    command's exit code otherwise.
+    """
+    args = None
+    with terminate_as_interrupt():
+        try:
+            args = parser.parse_args(argv)
+            return int((run or args.func)(args) or 0)
+        except JaxraceError as exc:
+            message = " ".join(str(exc).split())  # one line, whatever the message holds
+            print(f"jaxrace: error: {flag_message(message, getattr(args, 'flags', None) or {})}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("jaxrace: interrupted", file=sys.stderr)
+            return 130
+
+
+def _run(args) -> int:
+    from jaxrace._cache import enable_compilation_cache
+
+    enable_compilation_cache()
+    return args.func(args)
+
 
 def main(argv=None) -> int:
     if argv is None:  # the program itself, not a call from Python: huge pages for XLA's buffers
         from jaxrace._runtime import use_huge_pages
 
         use_huge_pages()  # (starts the program again once where it helps)
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    from jaxrace._cache import enable_compilation_cache
-
-    try:
-        enable_compilation_cache()
-        return int(args.func(args) or 0)
-    except JaxraceError as exc:
-        print(f"jaxrace: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("jaxrace: interrupted", file=sys.stderr)
-        return 130
+    return run_command(build_parser(), argv, _run)
 
 
 if __name__ == "__main__":  # pragma: no cover
