@@ -335,16 +335,17 @@ def _inspect_text(folder) -> str:
 
 
 def _cmd_inspect(args) -> int:
+    from jaxrace.data.store import Dataset
+
+    ds = Dataset(args.folder)
+    verified = ds.verify() if args.verify else None
     if args.json:
-        from jaxrace.data.store import Dataset
-
-        print(json.dumps(Dataset(args.folder, verify=args.verify).summary(), sort_keys=True, default=str))
+        print(json.dumps(ds.summary() | ({"verified": verified} if verified else {}), sort_keys=True, default=str))
     else:
-        if args.verify:
-            from jaxrace.data.store import Dataset
-
-            Dataset(args.folder, verify=True)
         print(_inspect_text(args.folder))
+        if verified:
+            print(f"  verified: {verified['shards']} shards read back; checksums, configuration and the totals "
+                  f"({verified['races']} races, {verified['samples']} samples) match the manifest")
     return 0
 
 

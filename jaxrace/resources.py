@@ -26,11 +26,13 @@ tight.
 
 from __future__ import annotations
 
+import math
 import os
 import pathlib
 import shutil
 
 import jax
+import numpy as np
 
 from jaxrace.errors import JaxraceError
 
@@ -96,6 +98,22 @@ def device_memory_available(device=None) -> tuple[int | None, str]:
     if stats and "bytes_limit" in stats:
         return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0)), f"{device.platform} device"
     return host_memory_available(), "host"
+
+
+def tree_bytes(tree) -> int:
+    """Bytes of every array leaf of ``tree`` (arrays or ``jax.ShapeDtypeStruct`` from ``jax.eval_shape``)."""
+    return sum(math.prod(x.shape) * np.dtype(x.dtype).itemsize
+               for x in jax.tree_util.tree_leaves(tree) if hasattr(x, "shape") and hasattr(x, "dtype"))
+
+
+def check_arrays_fit(what: str, setup) -> None:
+    """Refuses ``what`` if the arrays ``setup()`` would make do not fit the memory of JAX's first device.
+
+    ``setup`` is traced with :func:`jax.eval_shape`: its arrays are counted
+    from their shapes, none is allocated.
+    """
+    have, where = device_memory_available()
+    check_memory(what, tree_bytes(jax.eval_shape(setup)), have, where)
 
 
 def check_memory(what: str, need: float, have: int | None, where: str = "host") -> None:

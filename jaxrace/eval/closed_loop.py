@@ -44,6 +44,7 @@ import jax.random as jr
 import numpy as np
 from flax import struct
 
+from jaxrace import resources
 from jaxrace.errors import JaxraceError
 from jaxrace.eval.courtesy import (
     CourtesyConfig,
@@ -258,8 +259,17 @@ def run_closed_loop(track, ego: Driver | None, *, num_races: int = 16, config: C
         raise JaxraceError(f"track {track.name!r} has no race line")
     if ego is not None and not isinstance(ego, Driver):
         raise JaxraceError(f"ego must be a jaxrace Driver (init, act), got {type(ego).__name__}")
-    params, state, slots = race_setup(track, config, num_races, seed)
     driver = race_driver(track, ego, config)
+
+    def setup():
+        params, state, _ = race_setup(track, config, num_races, seed)
+        dstate = jax.vmap(lambda k, p, s: driver.init(k, p, s), in_axes=(0, params_axes(params), 0))(
+            jr.split(jr.PRNGKey(0), num_races), params, state)
+        return params, state, dstate
+
+    resources.check_arrays_fit(f"num_races {num_races} x ClosedLoopConfig.num_cars {config.num_cars} (the race "
+                               "and driver states)", setup)
+    params, state, slots = race_setup(track, config, num_races, seed)
     steps = config.num_steps or race_steps(track, config.laps, config.race.dt)
     chunk = min(config.chunk_steps, steps)
     num_chunks = math.ceil(steps / chunk)

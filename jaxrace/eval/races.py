@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 
+from jaxrace import resources
 from jaxrace.drivers.registry import make_driver
 from jaxrace.errors import JaxraceError
 from jaxrace.eval.race_metrics import batched_metrics_rollout, summarize
@@ -42,14 +43,22 @@ def run_races(track, *, driver: str = "expert", num_races: int = 256, num_cars: 
         raise JaxraceError(f"--laps must be at least 1, got {laps}")
     if not track.has_raceline:
         raise JaxraceError(f"track {track.name!r} has no race line")
+    if not (isinstance(randomize, (int, float)) and 0.0 <= randomize < 1.0):
+        raise JaxraceError(f"--randomize must be in [0, 1), got {randomize!r}")
     num_steps = race_steps(track, laps, config.dt)
     chunk = min(chunk_steps, num_steps)
     num_chunks = math.ceil(num_steps / chunk)
     key = jr.PRNGKey(seed)
     k_batch, k_drv, k_run = jr.split(key, 3)
-    params, state = race_batch(k_batch, track, num_races, num_cars, num_cars, start, randomize=randomize)
     drv = make_driver(driver, track)
-    dstate = jax.vmap(lambda k, s: drv.init(k, params, s))(jr.split(k_drv, num_races), state)
+
+    def setup():
+        params, state = race_batch(k_batch, track, num_races, num_cars, num_cars, start, randomize=randomize)
+        dstate = jax.vmap(lambda k, s: drv.init(k, params, s))(jr.split(k_drv, num_races), state)
+        return params, state, dstate
+
+    resources.check_arrays_fit(f"--races {num_races} x --cars {num_cars} (the race and driver states)", setup)
+    params, state, dstate = setup()
     keys = jr.split(k_run, num_races)
     metrics = None
     t0 = time.perf_counter()

@@ -38,6 +38,7 @@ from typing import Callable
 
 from jaxrace.data.features import FeatureConfig
 from jaxrace.errors import JaxraceError
+from jaxrace.paths import atomic_file, made_folder, output_folder
 
 BASELINES = ("bc", "mtp", "csp", "dirl")
 TABLE1_MODELS = BASELINES + ("tpp", "const_vel")
@@ -347,7 +348,16 @@ def make_tables(work_dir: str, config: TablesConfig = TablesConfig(), *, data_di
     if not isinstance(config, TablesConfig):
         raise JaxraceError(f"config must be a TablesConfig, got {type(config).__name__}")
     t0 = time.perf_counter()
-    os.makedirs(work_dir, exist_ok=True)
+    output_folder(work_dir, "--work")
+    if data_dir is not None and (1 in config.tables or 3 in config.tables):
+        ensure_dataset(work_dir, config, data_dir, progress=progress, log=log)  # checked before anything is made
+    with made_folder(work_dir):
+        return _make_tables(work_dir, config, t0, data_dir, rcp_checkpoints, progress, log)
+
+
+def _make_tables(work_dir: str, config: TablesConfig, t0: float, data_dir: str | None, rcp_checkpoints: dict | None,
+                 progress: bool, log: Callable[..., None]) -> dict:
+    """:func:`make_tables` once its inputs are checked and ``work_dir`` exists."""
     result: dict = {"config": dataclasses.asdict(config)}
     checkpoints: dict = {}
     if 1 in config.tables or 3 in config.tables:
@@ -370,8 +380,6 @@ def make_tables(work_dir: str, config: TablesConfig = TablesConfig(), *, data_di
     result["checkpoints"] = checkpoints
     result["seconds"] = round(time.perf_counter() - t0, 1)
     for name, text in (("tables.json", json.dumps(result, indent=1, default=str)), ("tables.md", to_markdown(result))):
-        tmp = os.path.join(work_dir, name + ".tmp")
-        with open(tmp, "w") as f:
+        with atomic_file(os.path.join(work_dir, name)) as tmp, open(tmp, "w") as f:
             f.write(text + "\n")
-        os.replace(tmp, os.path.join(work_dir, name))
     return result

@@ -33,6 +33,7 @@ import pathlib
 import numpy as np
 
 from jaxrace.errors import JaxraceError
+from jaxrace.paths import atomic_file
 from jaxrace.track.track import Track, make_track
 
 TUMFTM_COLUMNS = ("x_m", "y_m", "w_tr_right_m", "w_tr_left_m")
@@ -166,9 +167,8 @@ def get_track(name_or_path: str, **kwargs) -> Track:
 
 
 def _atomic_write(path: pathlib.Path, text: str):
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    with atomic_file(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
 
 
 def export_track(track: Track, out_dir) -> tuple[pathlib.Path, pathlib.Path | None]:

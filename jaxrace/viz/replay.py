@@ -21,6 +21,7 @@ import pathlib
 import numpy as np
 
 from jaxrace.errors import JaxraceError
+from jaxrace.paths import atomic_file
 
 _SCENE_SCHEMA = {
     "title": "foxglove.SceneUpdate", "type": "object",
@@ -74,8 +75,7 @@ def write_replay_mcap(race: dict, shared: dict, path, *, rate_hz: float = 25.0, 
     right = xy - np.asarray(shared["w_right"])[:, None] * normal
     line = xy + np.asarray(shared["raceline_ey"])[:, None] * normal
     close = lambda a: np.concatenate([a, a[:1]])  # noqa: E731
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
+    with atomic_file(path) as tmp, open(tmp, "wb") as f:
         w = Writer(f)
         w.start(profile="", library="jaxrace")
         scene = w.register_schema("foxglove.SceneUpdate", "jsonschema", json.dumps(_SCENE_SCHEMA).encode())
@@ -121,7 +121,6 @@ def write_replay_mcap(race: dict, shared: dict, path, *, rate_hz: float = 25.0, 
         w.finish()
         f.flush()
         os.fsync(f.fileno())
-    os.replace(tmp, path)
     return path
 
 
@@ -152,10 +151,11 @@ def write_replay_gif(race: dict, shared: dict, path, *, rate_hz: float = 10.0, d
     frames = race["x"].shape[0] // step
     anim = FuncAnimation(fig, frame, frames=frames, blit=False)
     path = pathlib.Path(path)
-    tmp = path.with_name(path.name + ".tmp.gif")
-    anim.save(tmp, writer=PillowWriter(fps=rate_hz))
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        with atomic_file(path, ".gif") as tmp:
+            anim.save(tmp, writer=PillowWriter(fps=rate_hz))
+    finally:
+        plt.close(fig)
     assert isinstance(track, Track)
     return path
 

@@ -6,6 +6,8 @@ import pathlib
 
 import numpy as np
 
+from jaxrace.paths import atomic_file
+
 
 def _mpl():
     import matplotlib
@@ -86,9 +88,9 @@ def save_figure(fig, path) -> pathlib.Path:
     plt = _mpl()
     fig.tight_layout()
     path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        with atomic_file(path, ".png") as tmp:
+            fig.savefig(tmp)
+    finally:
+        plt.close(fig)
     return path
