@@ -199,7 +199,8 @@ def _add_tracks(sub):
     tsub = p.add_subparsers(dest="tracks_cmd", metavar="{list,show,export}", required=True)
     p_list = tsub.add_parser("list", help="tracks with length, lap-time estimate and what their preparation changed")
     p_list.add_argument("files", nargs="*", help="track files or folders of them (default: the built-in tracks)")
-    p_list.add_argument("--procedural", type=integer(0, 1000), default=3, help="how many procedural seeds to list (up to 1000)")
+    p_list.add_argument("--procedural", type=integer(0, 1000), default=3,
+                        help="how many procedural seeds to list (up to 1000)")
     p_list.add_argument("--allow-crossover", action="store_true", help=_CROSSOVER_HELP)
     p_list.add_argument("--json", action="store_true", help="print JSON")
     p_list.set_defaults(func=_cmd_tracks_list)
@@ -469,7 +470,7 @@ def _add_evaluate(sub) -> None:
                    help="cpu: reduced models and steps (default); full: the paper's sizes, for a GPU")
     t.add_argument("--hours", type=FINITE, default=2.0,
                    help="car-hours generated when --data is not given")
-    t.add_argument("--table", type=int, action="append", choices=(1, 2, 3), help="make only these (repeatable)")
+    t.add_argument("--table", type=integer(), action="append", choices=(1, 2, 3), help="make only these (repeatable)")
     t.add_argument("--tpp-steps", type=integer(), default=0, help="TPP steps (0: the preset's)")
     t.add_argument("--baseline-steps", type=integer(), default=0, help="steps of each baseline (0: the preset's)")
     t.add_argument("--ablation-steps", type=integer(), default=0,

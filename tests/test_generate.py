@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 from jaxrace.cli import main
 from jaxrace.data import Dataset
 from jaxrace.data.format import decode_car_steps
-from jaxrace.data.store import TOPIC_CARS, shard_config, write_shard
+from jaxrace.data.store import TOPIC_CARS, complete_shards, shard_config, write_shard
 from jaxrace.data.generate import GenerateConfig, generate
 
 # Two small shards: 6 races x 150 steps each.
@@ -195,6 +195,67 @@ def test_another_configuration_in_the_same_folder_is_refused(reference):
 
     with pytest.raises(JaxraceError, match="another configuration"):
         generate(out, dataclasses.replace(SMALL, seed=99), progress=False)
+
+
+@pytest.mark.parametrize("flag, value, words", [
+    ("--seed", "7", "--seed 3 in the shard, 7 in this run"),
+    ("--cars", "4", "--cars 11 in the shard, 4 in this run"),
+    ("--randomize", "0.1", "--randomize 0.0 in the shard, 0.1 in this run"),
+])
+def test_resuming_shards_of_another_configuration_is_refused(reference, tmp_path, capsys, flag, value, words):
+    """Shards left without a manifest (an interrupted run, a deleted manifest) are reused by their own
+    configuration only."""
+    out, _ = reference
+    target = tmp_path / "k"
+    target.mkdir()
+    for p in sorted(out.glob("shard-*.mcap")):
+        (target / p.name).write_bytes(p.read_bytes())
+    before = _digests(target)
+    args = list(SMALL_ARGS)
+    if flag in args:
+        args[args.index(flag) + 1] = value
+    else:
+        args += [flag, value]
+    assert main(["generate", "--out", str(target)] + args) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"jaxrace: error: {target / 'shard-00000.mcap'}: made with another "
+                                                    "configuration"), err
+    assert words in err and str(target) in err and "Config" not in err, err
+    assert _digests(target) == before and sorted(p.name for p in target.iterdir()) == sorted(before)
+
+
+def test_a_shard_without_its_configuration_is_not_reused(reference, tmp_path, capsys):
+    """A shard written without the identity of what made it (by hand, or an older jaxrace) is refused too."""
+    out, _ = reference
+    target = tmp_path / "bare"
+    target.mkdir()
+    shard = Dataset(out).shard(0)
+    write_shard(target / "shard-00000.mcap", shard.records, shard.race_meta, shard.shared)
+    assert main(["generate", "--out", str(target)] + SMALL_ARGS) == 2
+    assert "carries no configuration" in capsys.readouterr().err
+
+
+def test_sigterm_finishes_or_removes_the_shard_and_the_rerun_resumes(reference, tmp_path):
+    """SIGTERM stops generate as Ctrl-C does: exit 130, no temporary file, only complete shards (or no folder)."""
+    out, _ = reference
+    target = tmp_path / "term"
+    env = dict(os.environ, PYTHONUNBUFFERED="1", JAXRACE_CPU_DEVICES="1")
+    env.pop("XLA_FLAGS", None)
+    cmd = [sys.executable, "-m", "jaxrace.cli", "generate", "--out", str(target)] + SMALL_ARGS
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None and not target.exists():
+        time.sleep(0.02)
+    assert proc.poll() is None, "the run ended before it was stopped"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=240)
+    assert proc.returncode == 130 and err.strip().splitlines()[-1] == "jaxrace: interrupted", err
+    if target.exists():  # stopped after its first shard: the complete ones stay
+        assert not list(target.glob("*.tmp")) and not (target / "manifest.json").exists()
+        done = complete_shards(target)
+        assert sorted(p.name for p in target.iterdir()) == [f"shard-{k:05d}.mcap" for k in sorted(done)]
+    rc = main(["generate", "--out", str(target)] + SMALL_ARGS)
+    assert rc == 0 and _digests(target) == _digests(out)
 
 
 def test_sharded_over_two_host_devices_equals_one_device(reference, tmp_path):

@@ -1040,8 +1040,8 @@ class Dataset:
                 raise JaxraceError(f"{path}: its header and race statistics do not count the {samples} samples "
                                    "its records hold")
             if want_config is not None and header.get("config_sha256") != want_config:
-                raise JaxraceError(f"{path}: made with another configuration than {mpath} records "
-                                   f"({config_differences(shard_config(header), self.manifest['shard_config'], other='the manifest')})")
+                diffs = config_differences(shard_config(header), self.manifest["shard_config"], other="the manifest")
+                raise JaxraceError(f"{path}: made with another configuration than {mpath} records ({diffs})")
             counted.append({"races": races, "samples": samples, "bytes": len(data)})
         totals = _totals_of(counted)
         _compare_totals(mpath, self.manifest["totals"], totals, "shards")
