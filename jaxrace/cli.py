@@ -25,7 +25,7 @@ import signal
 import sys
 
 from jaxrace.errors import JaxraceError
-from jaxrace.paths import input_folder, output_file, output_folder
+from jaxrace.paths import input_folder, made_folder, output_file, output_folder
 
 SEED_MAX = 2**63 - 1  # seeds are int64 (jax.random.PRNGKey)
 
@@ -436,7 +436,8 @@ def _cmd_evaluate_rcp(args) -> int:
     config = TableConfig(hours=args.hours, seed=args.seed, laps=LapConfig(num_laps=args.laps, seed=args.seed),
                          references=tuple(args.reference) if args.reference else ("raceline", "centerline"))
     log = (lambda *a, **k: print(*a, file=sys.stderr, **k)) if not args.quiet else (lambda *a, **k: None)
-    rows = rcp_table(args.track, work, config, checkpoints=checkpoints, progress=not args.quiet, log=log)
+    with made_folder(work):  # (removed again if the run stops before it writes anything)
+        rows = rcp_table(args.track, work, config, checkpoints=checkpoints, progress=not args.quiet, log=log)
     print(json.dumps(rows, indent=1) if args.json else to_markdown(rows))
     log(f"saved {os.path.join(work, 'rcp_table.json')} and .md")
     return 0

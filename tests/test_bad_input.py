@@ -199,6 +199,7 @@ CASES = [
     ("rcp-laps", ["evaluate", "rcp", "--laps", "0", "--work", "{tmp}/w"], "--laps must be >= 1"),
     ("rcp-hours-inf", ["evaluate", "rcp", "--hours", "inf", "--work", "{tmp}/w"], "--hours: must be a finite"),
     ("rcp-hours-negative", ["evaluate", "rcp", "--hours", "-1", "--work", "{tmp}/w"], "--hours must be positive"),
+    ("rcp-hours-huge", ["evaluate", "rcp", "--hours", "1e9", "--work", "{tmp}/w"], "of disk"),
     # evaluate tables
     ("tables-work-proc", ["evaluate", "tables", "--work", "/proc/x"], "cannot write in /proc"),
     ("tables-work-file", ["evaluate", "tables", "--work", "{file}"], "exists and is not a folder"),
@@ -206,6 +207,7 @@ CASES = [
     ("tables-data-not-dataset", ["evaluate", "tables", "--work", "{tmp}/w", "--data", "{dir}"],
      "no dataset manifest"),
     ("tables-hours", ["evaluate", "tables", "--work", "{tmp}/w", "--hours", "-1"], "--hours must be a positive"),
+    ("tables-hours-huge", ["evaluate", "tables", "--work", "{tmp}/w", "--hours", "1e9", "--quiet"], "of disk"),
     ("tables-steps", ["evaluate", "tables", "--work", "{tmp}/w", "--tpp-steps", "-1"], "--tpp-steps must be"),
     ("tables-rcp-laps", ["evaluate", "tables", "--work", "{tmp}/w", "--rcp-laps", "0"], "--rcp-laps must be"),
     ("tables-seed", ["evaluate", "tables", "--work", "{tmp}/w", "--seed", BIG], "--seed: must be in 0.."),
