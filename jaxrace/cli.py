@@ -33,7 +33,6 @@ SEED_MAX = 2**63 - 1  # seeds are int64 (jax.random.PRNGKey)
 # from a configuration names its field ("ClosedLoopConfig.laps must be ...",
 # or the bare field), the command's message names the flag instead.
 CONFIG_FLAGS: dict[str, dict[str, str]] = {
-    "race": {"num_races": "--races", "num_cars": "--cars", "randomize": "--randomize"},
     "generate": {"GenerateConfig.hours": "--hours", "GenerateConfig.max_cars": "--cars",
                  "GenerateConfig.seed": "--seed", "GenerateConfig.races_per_shard": "--races-per-shard",
                  "GenerateConfig.episode_steps": "--episode-steps", "GenerateConfig.randomize": "--randomize",
@@ -294,7 +293,7 @@ def _add_race(sub):
     p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--png", type=out_file(".png"), help="also save a picture of one race here")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
-    p.set_defaults(func=_cmd_race, flags=CONFIG_FLAGS["race"])
+    p.set_defaults(func=_cmd_race)
 
 
 def _cmd_generate(args) -> int:
