@@ -26,6 +26,7 @@ import sys
 
 from jaxrace.errors import JaxraceError
 from jaxrace.paths import input_folder, made_folder, output_file, output_folder
+from jaxrace.results import add_save_option, check_writable, save
 
 SEED_MAX = 2**63 - 1  # seeds are int64 (jax.random.PRNGKey)
 
@@ -122,6 +123,18 @@ def out_file(suffix: str):
 
 OUT_FOLDER = _type("folder", lambda text: str(output_folder(text)))
 IN_FOLDER = _type("folder", lambda text: str(input_folder(text)))
+
+
+def _add_save(parser, name: str) -> None:
+    """``--save``: the command's rows also go to ``benchmarks/results/<name>.jsonl`` (:mod:`jaxrace.results`)."""
+    add_save_option(parser, name)
+    parser.set_defaults(results_name=name)
+
+
+def _save(args, rows) -> None:
+    """Appends the command's rows to its results file when ``--save`` was given (checked in :func:`main`)."""
+    if getattr(args, "save", False):
+        save(args.results_name, rows, argv=args.command_line)
 
 
 def _track_files(paths) -> list[str]:
@@ -254,6 +267,7 @@ def _cmd_race(args) -> int:
         print(_race_table(out))
         if args.png:
             print(f"wrote {args.png}")
+    _save(args, [out])
     return 0
 
 
@@ -293,6 +307,7 @@ def _add_race(sub):
     p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--png", type=out_file(".png"), help="also save a picture of one race here")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    _add_save(p, "race")
     p.set_defaults(func=_cmd_race)
 
 
@@ -440,6 +455,7 @@ def _cmd_evaluate_rcp(args) -> int:
     with made_folder(work):  # (removed again if the run stops before it writes anything)
         rows = rcp_table(args.track, work, config, checkpoints=checkpoints, progress=not args.quiet, log=log)
     print(json.dumps(rows, indent=1) if args.json else to_markdown(rows))
+    _save(args, rows)
     log(f"saved {os.path.join(work, 'rcp_table.json')} and .md")
     return 0
 
@@ -461,6 +477,7 @@ def _add_evaluate(sub) -> None:
     r.add_argument("--seed", type=SEED, default=0)
     r.add_argument("--json", action="store_true", help="print the rows as JSON instead of markdown")
     r.add_argument("--quiet", action="store_true", help="no progress output")
+    _add_save(r, "rcp_table")
     r.set_defaults(func=_cmd_evaluate_rcp, flags=CONFIG_FLAGS["evaluate rcp"])
 
     t = esub.add_parser("tables", help="the original study's Tables I-III from a dataset and trained models "
@@ -483,6 +500,7 @@ def _add_evaluate(sub) -> None:
     t.add_argument("--seed", type=SEED, default=0)
     t.add_argument("--json", action="store_true", help="print the result as JSON instead of markdown")
     t.add_argument("--quiet", action="store_true", help="no progress output")
+    _add_save(t, "tables")
     t.set_defaults(func=_cmd_evaluate_tables, flags=CONFIG_FLAGS["evaluate tables"])
     c = esub.add_parser("closed-loop", help="an ego driver racing ten expert opponents: positions, overtakes, "
                                             "contacts, off-track time, courtesy")
@@ -497,6 +515,7 @@ def _add_evaluate(sub) -> None:
     c.add_argument("--grid-slot", default="mid", help="mid (default), random, front, back or a number")
     c.add_argument("--seed", type=SEED, default=0)
     c.add_argument("--json", action="store_true", help="print JSON lines instead of markdown")
+    _add_save(c, "closed_loop")
     c.set_defaults(func=_cmd_evaluate_closed_loop, flags=CONFIG_FLAGS["evaluate closed-loop"])
 
 
@@ -510,8 +529,17 @@ def _cmd_evaluate_tables(args) -> int:
     log = (lambda *a, **k: None) if args.quiet else (lambda *a, **k: print(*a, file=sys.stderr, **k))
     result = make_tables(args.work, cfg, data_dir=args.data, progress=not args.quiet, log=log)
     print(json.dumps(result, indent=1, default=str) if args.json else to_markdown(result))
+    _save(args, _tables_rows(result))
     log(f"saved {os.path.join(args.work, 'tables.json')} and tables.md ({result['seconds']:.0f} s)")
     return 0
+
+
+def _tables_rows(result: dict) -> list[dict]:
+    """One results row per table row: its table, the preset, the dataset's identity and the run's seconds."""
+    ident = {"preset": result["config"]["preset"], "hours": result["config"]["hours"],
+             "dataset_sha256": result["dataset"]["manifest_sha256"], "dataset_races": result["dataset"]["races"],
+             "seconds": result["seconds"]}
+    return [{"table": name, **row, **ident} for name in ("table1", "table2", "table3") for row in result.get(name, ())]
 
 
 def _cmd_evaluate_closed_loop(args) -> int:
@@ -528,8 +556,10 @@ def _cmd_evaluate_closed_loop(args) -> int:
     ego = make_driver(args.ego, track, **options)
     result = run_closed_loop(track, ego, num_races=args.races, config=config, seed=args.seed, latency=True)
     rows = report_rows(result, ego_label=args.ego)
-    print(json_rows(rows, track=track.name, races=args.races, laps=args.laps, cars=args.cars)
-          if args.json else markdown_table(rows))
+    # (the ego's name on every row: the pooled opponents' row says whose race it was)
+    context = {"ego": args.ego, "track": track.name, "races": args.races, "laps": args.laps, "cars": args.cars}
+    print(json_rows(rows, **context) if args.json else markdown_table(rows))
+    _save(args, [{**r, **context} for r in rows])
     return 0
 
 
@@ -595,19 +625,23 @@ def run_command(parser: argparse.ArgumentParser, argv=None, run=None) -> int:
             return 130
 
 
-def _run(args) -> int:
-    from jaxrace._cache import enable_compilation_cache
-
-    enable_compilation_cache()
-    return args.func(args)
-
-
 def main(argv=None) -> int:
     if argv is None:  # the program itself, not a call from Python: huge pages for XLA's buffers
         from jaxrace._runtime import use_huge_pages
 
         use_huge_pages()  # (starts the program again once where it helps)
-    return run_command(build_parser(), argv, _run)
+    command_line = ["jaxrace", *(sys.argv[1:] if argv is None else argv)]
+
+    def run(args) -> int:
+        from jaxrace._cache import enable_compilation_cache
+
+        args.command_line = command_line
+        if getattr(args, "save", False):  # (a broken results folder fails now, not after the work)
+            check_writable(args.results_name)
+        enable_compilation_cache()
+        return args.func(args)
+
+    return run_command(build_parser(), argv, run)
 
 
 if __name__ == "__main__":  # pragma: no cover
