@@ -89,5 +89,5 @@ def test_cli_rejects_a_missing_checkpoint(tmp_path, capsys):
     code = cli.main(["evaluate", "rcp", "--checkpoint", str(tmp_path / "nope"), "--work", str(tmp_path)])
     assert code == 2
     assert "not a policy folder" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        cli.main(["evaluate"])  # a sub-command is required
+    assert cli.main(["evaluate"]) == 2  # a sub-command is required: one line, as every other mistake
+    assert "the following arguments are required: TABLE" in capsys.readouterr().err
