@@ -25,12 +25,12 @@ import jax
 from jaxrace._cache import enable_compilation_cache
 from jaxrace.control.forward import forward_driver
 from jaxrace.data.features import FeatureConfig
-from jaxrace.drivers.learned import load_planner_checkpoint, planner_driver, planner_function
 from jaxrace.errors import JaxraceError
 from jaxrace.eval.closed_loop import ClosedLoopConfig, markdown_table, report_rows, run_closed_loop
 from jaxrace.models.planner import ConstantVelocity
+from jaxrace.policies.learned import load_planner_checkpoint, planner_driver, planner_function
+from jaxrace.race.tracks import race_track
 from jaxrace.results import Rows, add_save_option, run_program
-from jaxrace.track import builtin_track
 
 
 def _planner_arg(text: str) -> tuple[str, str]:
@@ -62,7 +62,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     results = Rows("closed_loop_learned", args.save)
     enable_compilation_cache()
-    track = builtin_track(args.track)
+    track = race_track(args.track)
     slot = int(args.grid_slot) if args.grid_slot.isdigit() else args.grid_slot
     config = ClosedLoopConfig(num_cars=args.cars, laps=args.laps, grid_slot=slot, opponents=args.opponents)
     plan_config = None

@@ -41,11 +41,11 @@ def main():
 
     from jaxrace._cache import enable_compilation_cache
     from jaxrace.eval.races import run_races
+    from jaxrace.race.tracks import race_track
     from jaxrace.track.frenet import interp_periodic
-    from jaxrace.track.io import get_track
 
     enable_compilation_cache()
-    track = get_track(args.track)
+    track = race_track(args.track)
     t0 = time.perf_counter()
     summaries, excess = [], []
     done = 0

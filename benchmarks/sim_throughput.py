@@ -61,8 +61,8 @@ from jaxrace.race.devices import block_races, in_blocks, over_devices, put_races
 from jaxrace.race.rollout import params_axes
 from jaxrace.race.state import RaceConfig
 from jaxrace.race.step import race_step
+from jaxrace.race.tracks import race_track
 from jaxrace.results import Rows, add_save_option, run_program
-from jaxrace.track import builtin_track
 from jaxrace.vehicle.dynamics import Controls
 
 FULL_RACES = (64, 256, 1024, 4096, 8192)
@@ -243,7 +243,7 @@ def main():
     else:
         configs = [(b, c) for c in FULL_CARS for b in FULL_RACES]
     results = Rows("sim_throughput", args.save)
-    track = builtin_track(args.track)
+    track = race_track(args.track)
     for num_races, num_cars in configs:
         numpy_steps = args.numpy_steps
         if numpy_steps is None:

@@ -46,6 +46,7 @@ import sys
 import tempfile
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
+import jaxrace
 from jaxrace.errors import JaxraceError
 
 RESULTS_ENV = "JAXRACE_RESULTS_DIR"
@@ -114,8 +115,6 @@ def _load() -> float | None:
 def conditions(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """The conditions of a measurement made now in this process (see the module docstring)."""
     import jax
-
-    import jaxrace
 
     argv = list(sys.argv if argv is None else argv)
     if argv:

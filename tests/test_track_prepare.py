@@ -75,7 +75,7 @@ def hairpin_outline(radius=HAIRPIN_RADIUS_M, half_width=HALF_WIDTH_M, spacing=2.
 @functools.lru_cache(maxsize=None)
 def _hairpin():
     xy, wl, wr = hairpin_outline()
-    return make_track(xy, wl, wr, name="hairpin", raceline=False)
+    return make_track(xy, wl, wr, name="hairpin")
 
 
 def _edge_progress(track, edge):
@@ -147,7 +147,7 @@ def test_frenet_round_trip_across_the_clipped_hairpin():
 def test_an_exported_clipped_track_loads_back_unchanged(tmp_path):
     track = _hairpin()
     path, _ = export_track(track, tmp_path)
-    back = load_tumftm_csv(path, raceline=False)
+    back = load_tumftm_csv(path)
     assert back.preparation.clip_places == 0 and back.preparation.smoothing_m == 0
     assert back.num_points == track.num_points
     np.testing.assert_allclose(np.asarray(back.w_left), np.asarray(track.w_left), atol=1e-3)
@@ -173,7 +173,7 @@ def test_a_bend_too_tight_for_any_road_is_refused():
     xy, wl, wr = hairpin_outline(radius=1.0, half_width=1.5, spacing=0.5)
     with pytest.raises(JaxraceError, match=r"pin: the bend at s = \d+\.\d m is too tight for a race track: "
                                            r"its radius of curvature 1\.\d+ m leaves 2\.\d+ m of road"):
-        make_track(xy, wl, wr, name="pin", raceline=False, smoothing_m=0)
+        make_track(xy, wl, wr, name="pin", smoothing_m=0)
 
 
 # ---------------------------------------------------------------------------
@@ -193,7 +193,7 @@ def figure_eight(num_points):
 @functools.lru_cache(maxsize=None)
 def _eight():
     xy, wl, wr = figure_eight(402)
-    return make_track(xy, wl, wr, name="eight", raceline=False, crossover=True)
+    return make_track(xy, wl, wr, name="eight", crossover=True)
 
 
 @pytest.mark.parametrize("num_points", [400, 402])
@@ -201,8 +201,8 @@ def test_a_figure_of_eight_is_refused_unless_declared(num_points):
     xy, wl, wr = figure_eight(num_points)
     with pytest.raises(JaxraceError, match=r"eight: the centre line crosses itself at \(x, y\) = \(-?0\.0, -?0\.0\) m, "
                                            r"s = 393 m and 1180 m \(segments \d+ and \d+\); .*crossover=True"):
-        make_track(xy, wl, wr, name="eight", raceline=False)
-    track = make_track(xy, wl, wr, name="eight", raceline=False, crossover=True)
+        make_track(xy, wl, wr, name="eight")
+    track = make_track(xy, wl, wr, name="eight", crossover=True)
     (crossing,) = track.preparation.crossings
     np.testing.assert_allclose(crossing.xy, 0.0, atol=1e-6)
     np.testing.assert_allclose(crossing.angle_deg, 90.0, atol=1.0)
@@ -304,14 +304,14 @@ def test_touching_and_overlapping_centre_lines_are_refused_even_when_declared(ki
     w = np.full(len(xy), 5.0)
     for declared in (False, True):
         with pytest.raises(JaxraceError, match=pattern):
-            make_track(xy, w, w, name="bad", raceline=False, crossover=declared)
+            make_track(xy, w, w, name="bad", crossover=declared)
 
 
 def test_a_declared_crossover_must_be_steep_and_far_apart():
     # A shallow figure of eight: the lemniscate squashed in y crosses at 2 * atan(0.25) = 28 deg.
     xy, wl, wr = figure_eight(402)
     with pytest.raises(JaxraceError, match=r"at 28 deg; a crossover must cross at 30 deg or more"):
-        make_track(xy * [1.0, 0.25], wl, wr, name="flat", raceline=False, crossover=True)
+        make_track(xy * [1.0, 0.25], wl, wr, name="flat", crossover=True)
     # A small loop: the branches cross 150 m apart along the track.
     t = 2 * np.pi * np.arange(200) / 200
     loop = np.stack([100 * np.cos(t) + 60 * np.cos(2 * t), 100 * np.sin(t) + 60 * np.sin(2 * t)], axis=1)
@@ -319,7 +319,7 @@ def test_a_declared_crossover_must_be_steep_and_far_apart():
     assert len(sites) == 1 and sites[0].crosses and sites[0].gap_m < 200
     with pytest.raises(JaxraceError, match=r"only \d+ m apart along the track; a crossover's branches must be at "
                                            r"least 200 m apart"):
-        make_track(loop, np.full(200, 4.0), np.full(200, 4.0), name="loop", raceline=False, crossover=True)
+        make_track(loop, np.full(200, 4.0), np.full(200, 4.0), name="loop", crossover=True)
 
 
 def test_segments_intersect_matches_every_pair_on_closed_segments():
@@ -381,7 +381,7 @@ def test_implausible_sizes_are_refused_before_anything_is_allocated(tmp_path, mo
     xy = _circle(48)
     path = _write_csv(tmp_path, xy * scale, 5.0 * scale, 5.0 * scale)
     with pytest.raises(JaxraceError, match=r"t.csv: not the size of a race track: " + pattern):
-        load_tumftm_csv(path, raceline=False)
+        load_tumftm_csv(path)
 
 
 def test_a_road_narrower_than_a_car_is_refused():
@@ -393,7 +393,7 @@ def test_a_road_narrower_than_a_car_is_refused():
     w_left[7] = 1.0
     with pytest.raises(JaxraceError, match=r"narrow: point 7 has 1\.5 m from edge to edge; a race track has at "
                                            r"least 3 m"):
-        make_track(xy, w_left, w_right, name="narrow", raceline=False)
+        make_track(xy, w_left, w_right, name="narrow")
 
 
 # ---------------------------------------------------------------------------
@@ -414,7 +414,7 @@ def test_the_list_is_the_whole_database(shared_tracks):
 
 @pytest.mark.parametrize("name", TUMFTM_TRACKS)
 def test_every_tumftm_track_loads(shared_tracks, name):
-    track = load_tumftm_csv(shared_tracks / "tracks" / f"{name}.csv", raceline=False, crossover=name == "Suzuka")
+    track = load_tumftm_csv(shared_tracks / "tracks" / f"{name}.csv", crossover=name == "Suzuka")
     kappa = np.asarray(track.curvature, np.float64)
     inner = np.where(kappa > 0, np.asarray(track.w_left), np.asarray(track.w_right))
     assert np.max(np.abs(kappa) * inner) <= 1.0 - FOLD_MARGIN + prepare.FOLD_SLACK + 1e-5
@@ -430,4 +430,4 @@ def test_every_tumftm_track_loads(shared_tracks, name):
 def test_suzuka_is_refused_without_the_declaration(shared_tracks):
     with pytest.raises(JaxraceError, match=r"Suzuka.csv: the centre line crosses itself at \(x, y\) = \(-729\.\d, "
                                            r"-123\.\d\) m, s = 2546 m and 4923 m \(segments 509 and 984\)"):
-        load_tumftm_csv(shared_tracks / "tracks" / "Suzuka.csv", raceline=False)
+        load_tumftm_csv(shared_tracks / "tracks" / "Suzuka.csv")

@@ -69,6 +69,8 @@ import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 
+from jaxrace import paths, resources
+from jaxrace.config import integer, number
 from jaxrace.control.forward import (
     RCP_LOOKAHEADS_M,
     ForwardConfig,
@@ -88,7 +90,6 @@ from jaxrace.drivers.expert import (
 )
 from jaxrace.race.collision import sincos
 from jaxrace.vehicle.params import resistance_accel
-from jaxrace import paths, resources
 from jaxrace.errors import JaxraceError
 from jaxrace.race.devices import AXIS as RACE_AXIS
 from jaxrace.race.devices import over_devices, race_mesh
@@ -96,8 +97,8 @@ from jaxrace.race.grid import random_pack
 from jaxrace.race.rollout import params_axes
 from jaxrace.race.state import RaceConfig, RaceParams
 from jaxrace.race.step import race_step
+from jaxrace.race.tracks import race_track
 from jaxrace.track.builtin import BUILTIN, PROCEDURAL_PREFIX
-from jaxrace.track.io import get_track
 from jaxrace.vehicle.params import av21, broadcast, randomize
 
 
@@ -111,10 +112,6 @@ MIN_STORED_BYTES_PER_SAMPLE = RAW_BYTES_PER_SAMPLE / 2
 
 def _real(x) -> bool:
     return isinstance(x, numbers.Real) and not isinstance(x, (bool, np.bool_)) and math.isfinite(x)
-
-
-def _whole(x) -> bool:
-    return isinstance(x, numbers.Integral) and not isinstance(x, (bool, np.bool_))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,23 +131,16 @@ class GenerateConfig:
 
     def validate(self):
         """Checks every setting on the host; messages name the ``jaxrace generate`` flags."""
-        if not (_real(self.hours) and self.hours > 0):
-            raise JaxraceError(f"--hours must be positive and finite, got {self.hours!r}")
-        if not (_whole(self.max_cars) and 1 <= self.max_cars <= 32):
-            raise JaxraceError(f"--cars must be between 1 and 32, got {self.max_cars!r}")
-        if not (_whole(self.races_per_shard) and self.races_per_shard >= 1):
-            raise JaxraceError(f"--races-per-shard must be an integer >= 1, got {self.races_per_shard!r}")
-        if not (_whole(self.episode_steps) and self.episode_steps >= 10):
-            raise JaxraceError(f"--episode-steps must be an integer >= 10, got {self.episode_steps!r}")
-        if not (_whole(self.seed) and 0 <= self.seed <= SEED_MAX):
-            raise JaxraceError(f"--seed must be an integer in 0..{SEED_MAX} (64 bits), got {self.seed!r}")
+        number("--hours", self.hours, 0, low_open=True, what="positive and finite")
+        integer("--cars", self.max_cars, 1, 32, what="between 1 and 32")
+        integer("--races-per-shard", self.races_per_shard, 1, what="an integer >= 1")
+        integer("--episode-steps", self.episode_steps, 10, what="an integer >= 10")
+        integer("--seed", self.seed, 0, SEED_MAX, what=f"an integer in 0..{SEED_MAX} (64 bits)")
         # vehicle.params.randomize's scale: U(1 - r, 1 + r) factors, positive for r < 1.
-        if not (_real(self.randomize) and 0.0 <= self.randomize < 1.0):
-            raise JaxraceError(f"--randomize must be in [0, 1), got {self.randomize!r}")
+        number("--randomize", self.randomize, 0.0, 1.0, high_open=True)
         if not isinstance(self.track, str) or not self.track:
             raise JaxraceError(f"--track must name a track, got {self.track!r}")
-        if not (_real(self.solo_fraction) and 0.0 <= self.solo_fraction <= 1.0):
-            raise JaxraceError(f"solo fraction must be in [0, 1], got {self.solo_fraction!r}")
+        number("solo fraction", self.solo_fraction, 0.0, 1.0)
         for name in ("mu_range", "speed_range"):
             lo_hi = getattr(self, name)
             if not (isinstance(lo_hi, (tuple, list)) and len(lo_hi) == 2 and all(_real(v) for v in lo_hi)
@@ -680,7 +670,7 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
         # this one builds the track and its race line; the drivers built below
         # (in make_chunk_fn) then find it compiled.
         pool.submit(expert_controller)
-        track = get_track(config.track)
+        track = race_track(config.track)
         identity = shard_identity(config, _track_file(config.track))
         num_shards = config.num_shards()
         done = store.complete_shards(out, identity) if out.is_dir() else set()

@@ -1,9 +1,14 @@
 """The driver registry: every driver by name, built for a track.
 
 A factory takes ``(track, vehicle=None, **options)`` and returns a
-:class:`~jaxrace.race.rollout.Driver`. Learned policies register here too
-(:func:`register`), so the race command, the dataset generator and the
-evaluation harness take any of them by name.
+:class:`~jaxrace.race.rollout.Driver`. The race command, the dataset
+generator and the evaluation harness take any registered driver by name.
+
+The learned drivers (:mod:`jaxrace.policies`) sit above this layer: they
+run models and read features. The registry names them by module and
+factory (``"module:attribute"``, as a plugin entry point) and imports the
+module the first time one is built, so the drivers layer imports nothing
+above it and ``make_driver("rcp", ...)`` still works from any program.
 
 Options. A driver declares the options a user can give it as text
 (``--ego-option checkpoint=runs/rcp/policy``), each with its type
@@ -16,11 +21,13 @@ Python callers may pass further keywords (objects such as a ``policy`` or a
 
 from __future__ import annotations
 
+import importlib
 import math
 from typing import Callable, NamedTuple
 
+from jaxrace.control.forward import forward_driver
+from jaxrace.drivers.expert import builtin_ai_personality, expert_driver
 from jaxrace.errors import JaxraceError
-
 
 class Option(NamedTuple):
     """A driver option that can be given as text.
@@ -36,16 +43,21 @@ class Option(NamedTuple):
     choices: tuple | None = None
 
 
-_REGISTRY: dict[str, tuple[Callable, str]] = {}
+_REGISTRY: dict[str, tuple[Callable | str, str]] = {}
 _OPTIONS: dict[str, dict[str, Option]] = {}
 
 
-def register(name: str, factory: Callable, description: str = "", options: dict[str, Option] | None = None) -> None:
+def register(name: str, factory: Callable | str, description: str = "",
+             options: dict[str, Option] | None = None) -> None:
     """Adds (or replaces) a driver factory under ``name``.
 
-    ``options``: the options it takes as text (:class:`Option`); when None,
-    the options declared before for ``name`` stay (a module that registers
-    its factory again on import keeps them).
+    Args:
+      name: the registry key.
+      factory: ``(track, vehicle=None, **options) -> Driver``, or its entry
+        point ``"package.module:function"`` (imported on first use).
+      description: one line for listings.
+      options: the options it takes as text (:class:`Option`); None keeps
+        the ones declared before for ``name``.
     """
     _REGISTRY[name] = (factory, description)
     if options is not None:
@@ -124,66 +136,56 @@ def describe(name: str) -> str:
     return _REGISTRY[name][1]
 
 
+def _factory(name: str) -> Callable:
+    factory, description = _REGISTRY[name]
+    if isinstance(factory, str):
+        module, _, attribute = factory.partition(":")
+        factory = getattr(importlib.import_module(module), attribute)
+        _REGISTRY[name] = (factory, description)
+    return factory
+
+
 def make_driver(name: str, track, vehicle=None, **options):
     """Builds the driver ``name`` for ``track``."""
     if name not in _REGISTRY:
         raise JaxraceError(f"unknown driver {name!r}; available: {', '.join(names())}")
-    return _REGISTRY[name][0](track, vehicle, **options)
+    return _factory(name)(track, vehicle, **options)
 
 
 def _expert(track, vehicle=None, **options):
-    from jaxrace.drivers.expert import expert_driver
-
     return expert_driver(track, vehicle, **options)
 
 
 def _builtin_ai(track, vehicle=None, **options):
-    from jaxrace.drivers.expert import builtin_ai_personality, expert_driver
-
     return expert_driver(track, vehicle, personality=lambda key, n: builtin_ai_personality(n), **options)
 
 
 def _forward(track, vehicle=None, **options):
-    from jaxrace.control.forward import forward_driver
-
     return forward_driver(track, vehicle, reference="raceline", **options)
 
 
 def _forward_centerline(track, vehicle=None, **options):
-    from jaxrace.control.forward import forward_driver
-
     return forward_driver(track, vehicle, reference="centerline", **options)
-
-
-def _rcp(track, vehicle=None, **options):
-    from jaxrace.drivers.rcp import rcp_driver
-
-    return rcp_driver(track, vehicle, **options)
-
-
-def _learned(track, vehicle=None, **options):
-    from jaxrace.drivers.learned import learned_from_options
-
-    return learned_from_options(track, vehicle, **options)
 
 
 register("expert", _expert, "expert heuristic drivers with random personalities (tactics + skilled control)")
 register("builtin_ai", _builtin_ai, "expert drivers with the fixed 'built-in AI' personality")
 register("forward", _forward, "the LQR forward controller alone on the race line")
 register("forward_centerline", _forward_centerline, "the LQR forward controller alone on the centre line")
-# learned drivers: their modules import lazily (and re-register the same factories when imported)
-register("rcp", _rcp, "forward controller + learned residual (needs checkpoint=<policy folder>)", options={
-    "checkpoint": Option(str, "policy folder"),
-    "reference": Option(str, "the line tracked", ("raceline", "centerline")),
-})
-register("learned", _learned, "a trajectory planner (planner=<folder>|'constant_velocity') tracked by the forward "
+register("rcp", "jaxrace.policies.rcp:rcp_driver",
+         "forward controller + learned residual (needs checkpoint=<policy folder>)", options={
+             "checkpoint": Option(str, "policy folder"),
+             "reference": Option(str, "the line tracked", ("raceline", "centerline")),
+         })
+register("learned", "jaxrace.policies.learned:learned_from_options",
+         "a trajectory planner (planner=<folder>|'constant_velocity') tracked by the forward "
          "controller (+ rcp=<policy folder>), plan_every_steps / plan_hz", options={
-    "planner": Option(str, "planner folder, TPP run folder or constant_velocity"),
-    "rcp": Option(str, "RCP policy folder"),
-    "plan_every_steps": Option(int, "steps between plans"),
-    "plan_hz": Option(float, "planning rate, Hz (divides 100)"),
-    "plan_steps": Option(int, "Adam steps of the most-likely-path search"),
-    "speed": Option(str, "the planner's timing or the race line's speed profile", ("plan", "profile")),
-    "edge_margin_m": Option(float, "m kept inside the track edges"),
-    "keep_distance": Option(bool, "cap the acceleration behind a car in the lane"),
-})
+             "planner": Option(str, "planner folder, TPP run folder or constant_velocity"),
+             "rcp": Option(str, "RCP policy folder"),
+             "plan_every_steps": Option(int, "steps between plans"),
+             "plan_hz": Option(float, "planning rate, Hz (divides 100)"),
+             "plan_steps": Option(int, "Adam steps of the most-likely-path search"),
+             "speed": Option(str, "the planner's timing or the race line's speed profile", ("plan", "profile")),
+             "edge_margin_m": Option(float, "m kept inside the track edges"),
+             "keep_distance": Option(bool, "cap the acceleration behind a car in the lane"),
+         })

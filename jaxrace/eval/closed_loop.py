@@ -45,6 +45,8 @@ import numpy as np
 from flax import struct
 
 from jaxrace import resources
+from jaxrace.config import integer, one_of
+from jaxrace.drivers.registry import make_driver
 from jaxrace.errors import JaxraceError
 from jaxrace.eval.courtesy import (
     CourtesyConfig,
@@ -52,12 +54,17 @@ from jaxrace.eval.courtesy import (
     CourtesyTally,
     courtesy_score,
     init_courtesy,
+    summarize_courtesy,
     update_courtesy,
 )
 from jaxrace.eval.race_metrics import RaceMetrics, init_metrics, update_metrics
+from jaxrace.eval.races import race_steps
+from jaxrace.race.grid import place_ego, race_batch
 from jaxrace.race.rollout import Driver, mix_drivers, params_axes
 from jaxrace.race.state import RaceConfig, RaceParams, RaceState
 from jaxrace.race.step import race_step
+from jaxrace.race.tracks import require_raceline
+from jaxrace.track.track import Track
 
 GRID_SLOTS = ("mid", "random", "front", "back")
 
@@ -92,22 +99,16 @@ class ClosedLoopConfig:
     courtesy: CourtesyConfig = CourtesyConfig()
 
     def __post_init__(self):
-        if isinstance(self.num_cars, bool) or not isinstance(self.num_cars, int) or not 1 <= self.num_cars <= 32:
-            raise JaxraceError(f"ClosedLoopConfig.num_cars must be an integer in 1..32, got {self.num_cars!r}")
-        if isinstance(self.laps, bool) or not isinstance(self.laps, int) or self.laps < 1:
-            raise JaxraceError(f"ClosedLoopConfig.laps must be an integer >= 1, got {self.laps!r}")
-        slot = self.grid_slot
-        if isinstance(slot, str):
-            if slot not in GRID_SLOTS:
-                raise JaxraceError(f"ClosedLoopConfig.grid_slot must be one of {', '.join(GRID_SLOTS)} or an "
-                                   f"integer, got {slot!r}")
-        elif isinstance(slot, bool) or not isinstance(slot, int) or not 0 <= slot < self.num_cars:
-            raise JaxraceError(f"ClosedLoopConfig.grid_slot must be a grid position in 0..{self.num_cars - 1}, "
-                               f"got {slot!r}")
-        if not isinstance(self.chunk_steps, int) or self.chunk_steps < 1:
-            raise JaxraceError(f"ClosedLoopConfig.chunk_steps must be a positive integer, got {self.chunk_steps!r}")
-        if self.num_steps is not None and (not isinstance(self.num_steps, int) or self.num_steps < 1):
-            raise JaxraceError(f"ClosedLoopConfig.num_steps must be a positive integer or None, got {self.num_steps!r}")
+        integer("ClosedLoopConfig.num_cars", self.num_cars, 1, 32)
+        integer("ClosedLoopConfig.laps", self.laps, what="an integer >= 1")
+        if isinstance(self.grid_slot, str):
+            one_of("ClosedLoopConfig.grid_slot", self.grid_slot, GRID_SLOTS,
+                   what=f"one of {', '.join(GRID_SLOTS)} or an integer")
+        else:
+            integer("ClosedLoopConfig.grid_slot", self.grid_slot, 0, self.num_cars - 1,
+                    what=f"a grid position in 0..{self.num_cars - 1}")
+        integer("ClosedLoopConfig.chunk_steps", self.chunk_steps)
+        integer("ClosedLoopConfig.num_steps", self.num_steps, none=True)
 
 
 @struct.dataclass
@@ -183,20 +184,8 @@ def _grid_slots(key, config: ClosedLoopConfig, num_races: int):
     return jnp.full((num_races,), fixed, jnp.int32)
 
 
-def place_ego(params: RaceParams, state: RaceState, slot):
-    """Swaps car slot 0 with grid position ``slot`` (one race; the car axis of every leaf)."""
-    c = state.active.shape[0]
-    perm = jnp.arange(c).at[0].set(slot).at[slot].set(0)
-    swap = lambda x: x[perm] if (jnp.ndim(x) >= 1 and x.shape[0] == c) else x  # noqa: E731
-    veh = jax.tree_util.tree_map(swap, params.vehicle)
-    state = jax.tree_util.tree_map(swap, state)
-    return params.replace(vehicle=veh, mu_scale=swap(params.mu_scale)), state
-
-
 def race_setup(track, config: ClosedLoopConfig, num_races: int, seed: int = 0):
     """Batched RaceParams and RaceState with the ego placed, and the ego's grid positions (B,)."""
-    from jaxrace.race.grid import race_batch
-
     k_batch, k_slot = jr.split(jr.PRNGKey(seed), 2)
     params, state = race_batch(k_batch, track, num_races, config.num_cars, config.num_cars, "rolling",
                                randomize=config.randomize, rolling_speed=config.rolling_speed)
@@ -208,8 +197,6 @@ def race_setup(track, config: ClosedLoopConfig, num_races: int, seed: int = 0):
 
 def race_driver(track, ego: Driver | None, config: ClosedLoopConfig) -> Driver:
     """The opponents' driver on every slot but 0, ``ego`` on slot 0 (None: opponents everywhere)."""
-    from jaxrace.drivers.registry import make_driver
-
     opponents = make_driver(config.opponents, track)
     if ego is None:
         return opponents
@@ -251,12 +238,8 @@ def run_closed_loop(track, ego: Driver | None, *, num_races: int = 16, config: C
       positions ``slots`` (B,), ``steps``, ``wall_s``, ``first_chunk_s`` and
       ``latency_ms`` (or None).
     """
-    from jaxrace.eval.races import race_steps
-
-    if isinstance(num_races, bool) or not isinstance(num_races, int) or num_races < 1:
-        raise JaxraceError(f"num_races must be a positive integer, got {num_races!r}")
-    if not track.has_raceline:
-        raise JaxraceError(f"track {track.name!r} has no race line")
+    integer("num_races", num_races)
+    require_raceline(track)
     if ego is not None and not isinstance(ego, Driver):
         raise JaxraceError(f"ego must be a jaxrace Driver (init, act), got {type(ego).__name__}")
     driver = race_driver(track, ego, config)
@@ -409,3 +392,32 @@ def markdown_table(rows: list[dict], columns=COLUMNS) -> str:
 def json_rows(rows: list[dict], **conditions) -> str:
     """JSON lines of report rows, each with the given conditions (track, device, ...)."""
     return "\n".join(json.dumps({**r, **conditions}) for r in rows)
+
+
+def score_drivers(track: Track, *, driver: str = "expert", num_races: int = 16, num_cars: int = 11, laps: int = 5,
+                  seed: int = 0, config: CourtesyConfig = CourtesyConfig(), race_config: RaceConfig = RaceConfig(),
+                  chunk_steps: int = 1000, num_steps: int | None = None) -> tuple[dict, CourtesyTally]:
+    """Courtesy of a registered driver in every car of a batch of rolling-start races.
+
+    Runs the closed-loop evaluation scan (:func:`run_closed_loop` with no ego), so the tally streams inside the rollout and no records are kept.
+
+    Args:
+      track: the track (with a race line).
+      driver: registry name (``expert``, ``builtin_ai``, ...).
+      num_races, num_cars, laps, seed: the batch.
+      config: courtesy thresholds.
+      race_config: static race settings.
+      chunk_steps: steps per jitted chunk.
+      num_steps: override the race length (default: ``laps`` laps plus a margin).
+
+    Returns:
+      (summary dict of :func:`summarize_courtesy` plus timing, the (B, C) tally).
+    """
+    cl = ClosedLoopConfig(num_cars=num_cars, laps=laps, grid_slot="front", opponents=driver,
+                          chunk_steps=chunk_steps, num_steps=num_steps, race=race_config, courtesy=config)
+    result = run_closed_loop(track, None, num_races=num_races, config=cl, seed=seed)
+    tally = result["carry"].courtesy
+    out = summarize_courtesy(tally, np.ones((num_races, num_cars), bool), config, label=driver)
+    out.update({"track": track.name, "races": num_races, "laps": laps, "steps": result["steps"],
+                "wall_s": round(result["wall_s"], 2)})
+    return out, tally

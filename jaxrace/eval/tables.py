@@ -36,8 +36,21 @@ import os
 import time
 from typing import Callable
 
+from jaxrace.config import integer, number, one_of
+from jaxrace.control.laps import LapConfig
 from jaxrace.data.features import FeatureConfig
+from jaxrace.data.generate import GenerateConfig, generate
+from jaxrace.data.loader import Loader
+from jaxrace.data.store import Dataset, split
 from jaxrace.errors import JaxraceError
+from jaxrace.eval.open_loop import evaluate, open_loop_table
+from jaxrace.eval.rcp_eval import TableConfig, rcp_table
+from jaxrace.eval.rcp_eval import to_markdown as rcp_md
+from jaxrace.learn import baselines as LB
+from jaxrace.learn import tpp as L
+from jaxrace.models.planner import ConstantVelocity
+from jaxrace.models.registry import jit_planner
+from jaxrace.models.tpp import TPPPlanner
 from jaxrace.paths import atomic_file, made_folder, output_folder
 
 BASELINES = ("bc", "mtp", "csp", "dirl")
@@ -75,19 +88,14 @@ class TablesConfig:
     rcp_laps: int = 8
 
     def __post_init__(self):
-        if self.preset not in PRESETS:
-            raise JaxraceError(f"preset must be one of {PRESETS}, got {self.preset!r}")
-        if not (isinstance(self.hours, (int, float)) and math.isfinite(self.hours) and self.hours > 0):
-            raise JaxraceError(f"hours must be a positive number, got {self.hours!r}")
+        one_of("preset", self.preset, PRESETS, what=f"one of {PRESETS}")
+        number("hours", self.hours, 0, low_open=True, what="a positive number")
         for name in ("tpp_steps", "baseline_steps", "ablation_steps", "eval_batches", "seed"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise JaxraceError(f"{name} must be an integer >= 0, got {v!r}")
+            integer(name, getattr(self, name), 0)
         bad = [t for t in self.tables if t not in (1, 2, 3)]
         if bad or not self.tables:
             raise JaxraceError(f"tables must be a non-empty subset of (1, 2, 3), got {self.tables!r}")
-        if isinstance(self.rcp_laps, bool) or not isinstance(self.rcp_laps, int) or self.rcp_laps < 1:
-            raise JaxraceError(f"rcp_laps must be a positive integer, got {self.rcp_laps!r}")
+        integer("rcp_laps", self.rcp_laps)
 
 
 # ---------------------------------------------------------------------------
@@ -104,8 +112,6 @@ def _sha256_file(path: str) -> str:
 
 def dataset_identity(data_dir: str) -> dict:
     """Folder, manifest sha256, races and car-hours of a dataset."""
-    from jaxrace.data.store import Dataset
-
     ds = Dataset(data_dir)
     path = os.path.join(data_dir, "manifest.json")
     totals = ds.manifest.get("totals", {})
@@ -132,8 +138,6 @@ def checkpoint_identity(run_dir: str) -> dict:
 
 
 def _tpp_config(cfg: TablesConfig, features: FeatureConfig | None = None, steps: int = 0):
-    from jaxrace.learn import tpp as L
-
     base = L.cpu_recipe() if cfg.preset == "cpu" else L.full_recipe()
     changes = {"seed": cfg.seed}
     if features is not None:
@@ -149,8 +153,6 @@ def _plan_config(cfg: TablesConfig):
 
 
 def _baseline_config(cfg: TablesConfig, name: str, features: FeatureConfig):
-    from jaxrace.learn import baselines as LB
-
     if cfg.preset == "cpu":
         bc = LB.small_config(name, features=features, seed=cfg.seed)
     else:
@@ -162,9 +164,6 @@ def _baseline_config(cfg: TablesConfig, name: str, features: FeatureConfig):
 
 def ensure_dataset(work_dir: str, cfg: TablesConfig, data_dir: str | None, *, progress: bool, log) -> str:
     """``data_dir`` if given (validated), else ``work/data`` (generated once)."""
-    from jaxrace.data.generate import GenerateConfig, generate
-    from jaxrace.data.store import Dataset
-
     if data_dir is not None:
         Dataset(data_dir)  # validates: a clear error for a bad folder
         return data_dir
@@ -177,8 +176,6 @@ def ensure_dataset(work_dir: str, cfg: TablesConfig, data_dir: str | None, *, pr
 
 
 def _eval_scenes(ds, val_ids, features: FeatureConfig, batch_size: int, seed: int, scenes=("solo", "four_player")):
-    from jaxrace.data.loader import Loader
-
     out = {}
     for scene in scenes:
         try:
@@ -194,19 +191,11 @@ def _eval_scenes(ds, val_ids, features: FeatureConfig, batch_size: int, seed: in
 
 def table1(data_dir: str, work_dir: str, cfg: TablesConfig, *, progress: bool = True, log=print) -> tuple[list, dict]:
     """Rows of Table I (one per scene and model) and the checkpoint identities."""
-    from jaxrace.data.store import Dataset, split
-    from jaxrace.eval.open_loop import open_loop_table
-    from jaxrace.learn import baselines as LB
-    from jaxrace.learn import tpp as L
-    from jaxrace.models.planner import ConstantVelocity
-    from jaxrace.models.registry import jit_planner
-    from jaxrace.models.tpp import TPPPlanner
-
     tcfg = _tpp_config(cfg, steps=cfg.tpp_steps)
     tpp_dir = os.path.join(work_dir, "tpp")
     if not os.path.isdir(os.path.join(tpp_dir, "model")):
         log(f"Table I: training the TPP ({tcfg.steps} steps) in {tpp_dir}")
-        L.train(data_dir, tpp_dir, tcfg, progress=progress, log=log)
+        L.train(data_dir, tpp_dir, tcfg, progress=progress)
     model, tcfg = L.load_model(tpp_dir)
     planners = {"tpp": TPPPlanner(model, _plan_config(cfg))}
     ids = {"tpp": checkpoint_identity(tpp_dir)}
@@ -245,11 +234,6 @@ def ablation_variants() -> list[tuple[str, float, bool]]:
 
 def table3(data_dir: str, work_dir: str, cfg: TablesConfig, *, progress: bool = True, log=print) -> tuple[list, dict]:
     """Rows of Table III (one per variant) and the checkpoint identities."""
-    from jaxrace.data.store import Dataset, split
-    from jaxrace.eval.open_loop import evaluate
-    from jaxrace.learn import tpp as L
-    from jaxrace.models.tpp import TPPPlanner
-
     ds = Dataset(data_dir)
     rows, ids = [], {}
     for name, dt, rl in ablation_variants():
@@ -260,7 +244,7 @@ def table3(data_dir: str, work_dir: str, cfg: TablesConfig, *, progress: bool = 
         run = os.path.join(work_dir, "ablation", name)
         if not os.path.isdir(os.path.join(run, "model")):
             log(f"Table III: training {name} ({steps} steps) in {run}")
-            L.train(data_dir, run, _tpp_config(cfg, features=features, steps=steps), progress=progress, log=log)
+            L.train(data_dir, run, _tpp_config(cfg, features=features, steps=steps), progress=progress)
         model, tcfg = L.load_model(run)
         _, val_ids = split(ds, tcfg.val_fraction, tcfg.split_seed)
         scene = _eval_scenes(ds, val_ids, dataclasses.replace(tcfg.features, motion_dropout=0.0),
@@ -274,8 +258,6 @@ def table3(data_dir: str, work_dir: str, cfg: TablesConfig, *, progress: bool = 
 def table2(work_dir: str, cfg: TablesConfig, *, checkpoints: dict | None = None, progress: bool = True,
            log=print) -> list[dict]:
     """Rows of Table II (:func:`jaxrace.eval.rcp_eval.rcp_table`)."""
-    from jaxrace.eval.rcp_eval import LapConfig, TableConfig, rcp_table
-
     rc = TableConfig(seed=cfg.seed, laps=LapConfig(num_laps=cfg.rcp_laps, seed=cfg.seed))
     return rcp_table(cfg.track, os.path.join(work_dir, "rcp"), rc, checkpoints=checkpoints, progress=progress,
                      log=log)
@@ -320,8 +302,6 @@ def table3_markdown(rows: list[dict]) -> str:
 
 def to_markdown(result: dict) -> str:
     """All tables made, with their identities, as one Markdown document."""
-    from jaxrace.eval.rcp_eval import to_markdown as rcp_md
-
     parts = [f"dataset: `{result['dataset']['folder']}` (manifest sha256 "
              f"{result['dataset']['manifest_sha256'][:12]}, {result['dataset']['races']} races), "
              f"preset {result['config']['preset']}"]

@@ -106,14 +106,6 @@ class Track:
         return 1 if area > 0 else -1
 
 
-@dataclasses.dataclass(frozen=True)
-class TrackSource:
-    """What a track was made from (for messages and metadata)."""
-
-    name: str
-    origin: str  # "builtin:lvms", a file path, "procedural:<seed>"
-
-
 def make_track(
     xy,
     w_left,
@@ -123,12 +115,13 @@ def make_track(
     name: str = "track",
     source: str | None = None,
     spacing: float = DEFAULT_SPACING_M,
-    raceline: bool = True,
-    vehicle=None,
     smoothing_m: float | None = None,
     crossover: bool = False,
 ) -> Track:
     """Builds a :class:`Track` from a closed outline (the last point not repeated).
+
+    The race line is left empty (zeros, ``has_raceline`` False): it depends on
+    the car, so :func:`jaxrace.race.tracks.race_track` adds it.
 
     Args:
       xy: (M, 2) centre line, m, in driving order.
@@ -137,8 +130,6 @@ def make_track(
       name: short name for reports.
       source: what to name in error messages (a file path, say); default ``name``.
       spacing: resampling step, m.
-      raceline: compute the minimum-curvature race line and its speed profile.
-      vehicle: VehicleParams for the speed profile (AV-21 defaults if None).
       smoothing_m: cutoff wavelength of the centre-line smoothing, m (None:
         twice the input's median point spacing; 0: none).
       crossover: the centre line may cross itself at a bridge
@@ -153,7 +144,7 @@ def make_track(
     p, heading, curvature, wl, wr, bk, length, report = prepare_outline(
         source, xy, w_left, w_right, bank, spacing=spacing, smoothing_m=smoothing_m, crossover=crossover)
     n = len(p)
-    track = Track(
+    return Track(
         xy=jnp.asarray(p, jnp.float32),
         heading=jnp.asarray(heading, jnp.float32),
         curvature=jnp.asarray(curvature, jnp.float32),
@@ -168,11 +159,6 @@ def make_track(
         name=name,
         preparation=report,
     )
-    if raceline:
-        from jaxrace.track.lines import with_raceline
-
-        track = with_raceline(track, vehicle=vehicle)
-    return track
 
 
 def track_arrays64(track: Track) -> dict[str, np.ndarray]:
