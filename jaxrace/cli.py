@@ -16,14 +16,12 @@ persistent compilation cache is on unless ``JAXRACE_CACHE_DIR=off``.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import os
-import re
-import signal
 import sys
 
+from jaxrace.config import ArgumentParser, run_command
 from jaxrace.errors import JaxraceError
 from jaxrace.paths import input_folder, made_folder, output_file, output_folder
 from jaxrace.results import add_save_option, check_writable, save
@@ -47,28 +45,6 @@ CONFIG_FLAGS: dict[str, dict[str, str]] = {
     "evaluate closed-loop": {"ClosedLoopConfig.num_cars": "--cars", "ClosedLoopConfig.laps": "--laps",
                              "ClosedLoopConfig.grid_slot": "--grid-slot", "num_races": "--races"},
 }
-
-
-def flag_message(message: str, flags: dict[str, str]) -> str:
-    """``message`` with the configuration fields of ``flags`` named by their flags.
-
-    A qualified name (``ClosedLoopConfig.laps``) is replaced wherever it
-    stands; a bare field name (``hours``) only where it starts the message,
-    the place a configuration's check puts the name of what it refuses.
-    """
-    for name, flag in flags.items():
-        if "." in name:
-            message = re.sub(rf"(?<![\w.]){re.escape(name)}(?![\w])", flag, message)
-        elif re.match(rf"{re.escape(name)}(?![\w.])", message):
-            message = flag + message[len(name):]
-    return message
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse, with its errors as one ``jaxrace: error:`` line (no usage block) and exit 2."""
-
-    def error(self, message):
-        raise JaxraceError(f"{message} (see {self.prog} --help)")
 
 
 def _type(name: str, parse):
@@ -575,7 +551,7 @@ COMMANDS = [_add_tracks, _add_race, _add_data, _add_replay, _add_evaluate]
 def build_parser() -> argparse.ArgumentParser:
     from jaxrace import __version__
 
-    parser = _Parser(
+    parser = ArgumentParser(
         prog="jaxrace",
         description="JAX-accelerated batched racing simulator, demonstrations and learned racing policies.")
     parser.add_argument("--version", action="version", version=f"jaxrace {__version__}")
@@ -583,49 +559,6 @@ def build_parser() -> argparse.ArgumentParser:
     for add in COMMANDS:
         add(sub)
     return parser
-
-
-@contextlib.contextmanager
-def terminate_as_interrupt():
-    """Within the block, SIGTERM raises KeyboardInterrupt in the main thread, as Ctrl-C does.
-
-    A stopped command then cleans up as after Ctrl-C (a shard being written
-    is finished or removed, folders made for nothing are removed) instead of
-    dying with its temporary files in place. Outside the main thread (where
-    signal handlers cannot be set) it does nothing.
-    """
-    try:
-        old = signal.signal(signal.SIGTERM, signal.default_int_handler)
-    except ValueError:  # not the main thread
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
-
-
-def run_command(parser: argparse.ArgumentParser, argv=None, run=None) -> int:
-    """Parses ``argv`` and runs ``run(args)`` (default ``args.func``) as every jaxrace program does.
-
-    A :class:`JaxraceError` (argparse's refusals included, with :class:`_Parser`)
-    prints one line ``jaxrace: error: ...`` with the configuration fields of
-    ``args.flags`` named by their flags, and returns 2; an interrupt (Ctrl-C
-    or SIGTERM) prints ``jaxrace: interrupted`` and returns 130. Returns the
-    command's exit code otherwise.
-    """
-    args = None
-    with terminate_as_interrupt():
-        try:
-            args = parser.parse_args(argv)
-            return int((run or args.func)(args) or 0)
-        except JaxraceError as exc:
-            message = " ".join(str(exc).split())  # one line, whatever the message holds
-            print(f"jaxrace: error: {flag_message(message, getattr(args, 'flags', None) or {})}", file=sys.stderr)
-            return 2
-        except KeyboardInterrupt:
-            print("jaxrace: interrupted", file=sys.stderr)
-            return 130
 
 
 def main(argv=None) -> int:
@@ -644,7 +577,7 @@ def main(argv=None) -> int:
         enable_compilation_cache()
         return args.func(args)
 
-    return run_command(build_parser(), argv, run)
+    return run_command(build_parser(), run, argv)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -19,19 +19,31 @@ dataclass (nested ones by dotted path, ``optim.lr``) into ``argparse``
 options and back, with the help text taken from the class docstring's
 ``Attributes:`` section, so a command line and the library share one
 definition of every setting.
+
+:func:`run_command` runs a program the way every jaxrace command runs: a
+user mistake is one line ``jaxrace: error: ...`` and exit status 2, with the
+configuration fields in it named by the flags the user typed
+(:func:`flag_message`; :func:`add_options` records its options' labels, a
+program adds its own in the parser's ``flags`` default); argparse's own
+refusals are the same one line with :class:`ArgumentParser`; SIGTERM stops
+the program as Ctrl-C does (exit 130) so that it can clean up; a warning
+is one line ``jaxrace: warning: ...``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import inspect
 import math
 import numbers
 import re
+import signal
 import sys
 import types
 import typing
+import warnings
 from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
@@ -244,6 +256,8 @@ def add_options(parser: argparse.ArgumentParser, cls: type, options: Mapping[str
         help_text = text.replace("%", "%%")  # argparse formats help with %
         flag_name = "--" + option.replace("_", "-")
         dest = "opt_" + option
+        # A config's check names the field as Class.field: the program's messages say the flag.
+        parser.set_defaults(flags={**(parser.get_default("flags") or {}), f"{owner.__name__}.{f.name}": flag_name})
         if is_flag:
             parser.add_argument(flag_name, dest=dest, action=argparse.BooleanOptionalAction, default=None,
                                 help=help_text)
@@ -284,14 +298,80 @@ def _replace(config, parts: list[str], value):
     return dataclasses.replace(config, **{parts[0]: _replace(inner, parts[1:], value)})
 
 
-def run_command(parser: argparse.ArgumentParser, run: Callable[[argparse.Namespace], Any], argv=None) -> int:
-    """Parses ``argv`` and calls ``run(args)``; a :class:`JaxraceError` becomes one line
-    ``<prog>: error: ...`` on stderr and exit status 2, as the ``jaxrace`` command does.
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse whose refusals are a :class:`JaxraceError` (one line, exit 2 under :func:`run_command`).
+
+    The message keeps argparse's words and adds where to look: ``argument
+    --hours: must be a finite number, got 'inf' (see jaxrace generate --help)``.
+    Sub-parsers made from it are of its class.
     """
-    args = parser.parse_args(argv)
+
+    def error(self, message):
+        raise JaxraceError(f"{message} (see {self.prog} --help)")
+
+
+def flag_message(message: str, flags: Mapping[str, str]) -> str:
+    """``message`` with the configuration fields of ``flags`` named by their flags.
+
+    A qualified name (``ClosedLoopConfig.laps``) is replaced wherever it
+    stands; a bare field name (``hours``) only where it starts the message,
+    the place a configuration's check puts the name of what it refuses.
+    """
+    for name, flag_name in flags.items():
+        if "." in name:
+            message = re.sub(rf"(?<![\w.]){re.escape(name)}(?![\w])", flag_name, message)
+        elif re.match(rf"{re.escape(name)}(?![\w.])", message):
+            message = flag_name + message[len(name):]
+    return message
+
+
+@contextlib.contextmanager
+def terminate_as_interrupt():
+    """Within the block, SIGTERM raises KeyboardInterrupt in the main thread, as Ctrl-C does.
+
+    A stopped program then cleans up as after Ctrl-C (a shard being written
+    is finished or removed, folders made for nothing are removed) instead of
+    dying with its temporary files in place. Outside the main thread (where
+    signal handlers cannot be set) it does nothing.
+    """
     try:
-        run(args)
-    except JaxraceError as e:
-        print(f"{parser.prog}: error: {e}", file=sys.stderr)
-        return 2
-    return 0
+        old = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _one_line(text) -> str:
+    return " ".join(str(text).split())
+
+
+def run_command(parser: argparse.ArgumentParser, run: Callable[[argparse.Namespace], Any], argv=None) -> int:
+    """Parses ``argv`` and calls ``run(args)``, as every jaxrace program does (see the module docstring).
+
+    Returns:
+      ``run``'s exit code (0 when it returns None); 2 after a
+      :class:`JaxraceError` (printed as one line ``jaxrace: error: ...`` on
+      stderr, the fields of ``args.flags`` named by their flags); 130 after
+      Ctrl-C or SIGTERM.
+    """
+    args = None
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"jaxrace: warning: {_one_line(message)}", file=sys.stderr)
+
+    with terminate_as_interrupt(), warnings.catch_warnings():
+        warnings.showwarning = show
+        try:
+            args = parser.parse_args(argv)
+            return int(run(args) or 0)
+        except JaxraceError as exc:
+            flags = getattr(args, "flags", None) or {}
+            print(f"jaxrace: error: {flag_message(_one_line(exc), flags)}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("jaxrace: interrupted", file=sys.stderr)
+            return 130

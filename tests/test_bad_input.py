@@ -263,6 +263,48 @@ def test_bad_input_is_one_line_exit_2_and_leaves_nothing(argv, words, datasets, 
     assert {k: _tree(v) for k, v in datasets.items()} == data_before
 
 
+def _train_script(name):
+    import importlib.util
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "train" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"train_{name}_bad_input", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+TRAIN_CASES = [
+    ("tpp", ["--data", "{tmp}/none", "--out", "{tmp}/o"], "argument --data: {tmp}/none: no such folder"),
+    ("tpp", ["--data", "{data:good}", "--out", "/proc/x"], "argument --out: /proc/x: cannot write in /proc"),
+    ("tpp", ["--data", "{data:good}", "--out", "{tmp}/o", "--steps", "0"], "--steps must be a positive integer"),
+    ("tpp", ["--data", "{data:good}", "--out", "{tmp}/o", "--lr", "-1"], "--lr must be a finite number >= 0"),
+    ("tpp", ["--data", "{data:good}"], "the following arguments are required: --out"),
+    ("rcp", ["--data", "{file}", "--out", "{tmp}/o"], "argument --data: {file}: not a folder"),
+    ("rcp", ["--data", "{data:good}", "--out", "{file}"], "argument --out: {file}: exists and is not a folder"),
+    ("baselines", ["--data", "{data:good}", "--out", "{tmp}/o", "nobody"], "unknown baseline 'nobody'"),
+    ("ppo", ["--out", "{file}/x"], "argument --out: {file}/x: {file} is a file, not a folder"),
+]
+
+
+@pytest.mark.parametrize("script, argv, words", TRAIN_CASES,
+                         ids=[f"{c[0]}-{i}" for i, c in enumerate(TRAIN_CASES)])
+def test_train_scripts_answer_bad_input_as_the_command_does(script, argv, words, datasets, tmp_path, capsys):
+    """train/*.py: the same one line ``jaxrace: error: ...`` naming the flag, exit 2, nothing made."""
+    (tmp_path / "a_file").write_text("not a folder")
+
+    def fill(text):
+        text = text.replace("{tmp}", str(tmp_path)).replace("{file}", str(tmp_path / "a_file"))
+        return str(datasets[text[len("{data:"):-1]]) if text.startswith("{data:") else text
+
+    argv, words = [fill(a) for a in argv], fill(words)
+    before = _tree(tmp_path)
+    assert _train_script(script).main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("jaxrace: error: ") and words in err, err
+    assert "Config." not in err and "Traceback" not in err, err
+    assert _tree(tmp_path) == before
+
+
 def test_the_good_dataset_reads_and_verifies(datasets, capsys):
     """The damaged copies above fail for their damage alone: the dataset they come from is sound."""
     assert main(["inspect", str(datasets["good"]), "--verify"]) == 0
@@ -354,7 +396,8 @@ def test_made_folder_removes_only_what_it_made_and_left_empty(tmp_path):
 
 
 def test_config_field_names_become_the_flags_the_user_typed():
-    from jaxrace.cli import CONFIG_FLAGS, flag_message
+    from jaxrace.cli import CONFIG_FLAGS
+    from jaxrace.config import flag_message
 
     flags = CONFIG_FLAGS["evaluate closed-loop"]
     assert flag_message("ClosedLoopConfig.laps must be an integer >= 1, got 0", flags) == \

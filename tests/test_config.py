@@ -148,7 +148,8 @@ def test_run_command_turns_a_config_error_into_one_line(capsys):
 
     assert C.run_command(p, run, ["--steps", "3"]) == 0
     assert C.run_command(p, run, ["--steps", "0"]) == 2
-    assert capsys.readouterr().err == "prog: error: Outer.steps must be a positive integer, got 0\n"
+    # The form of the jaxrace command, with the field named by the option the user typed.
+    assert capsys.readouterr().err == "jaxrace: error: --steps must be a positive integer, got 0\n"
 
 
 def _script(name):
@@ -158,12 +159,13 @@ def _script(name):
     return module
 
 
-def test_train_scripts_build_their_configs_from_the_library_dataclasses():
+def test_train_scripts_build_their_configs_from_the_library_dataclasses(tmp_path):
     from jaxrace.learn.rcp import RCPConfig
     from jaxrace.learn.tpp import PRESETS
 
+    d, o = str(tmp_path), str(tmp_path / "o")  # (--data must exist, --out be writable)
     tpp = _script("tpp")
-    args = tpp.parser().parse_args(["--data", "d", "--out", "o", "--preset", "cpu", "--steps", "7", "--lr", "0.01",
+    args = tpp.parser().parse_args(["--data", d, "--out", o, "--preset", "cpu", "--steps", "7", "--lr", "0.01",
                                     "--no-raceline", "--future-rate-hz", "20"])
     cfg = tpp.apply_options(PRESETS[args.preset](), args, tpp.OPTIONS)
     want = PRESETS["cpu"]()
@@ -171,6 +173,6 @@ def test_train_scripts_build_their_configs_from_the_library_dataclasses():
                                features=dataclasses.replace(want.features, use_raceline=False, future_rate_hz=20.0))
     assert cfg == want
     rcp = _script("rcp")
-    args = rcp.parser().parse_args(["--data", "d", "--out", "o", "--batch", "64", "--hidden", "32,16"])
+    args = rcp.parser().parse_args(["--data", d, "--out", o, "--batch", "64", "--hidden", "32,16"])
     assert rcp.apply_options(RCPConfig(), args, rcp.OPTIONS) == dataclasses.replace(
         RCPConfig(), batch_size=64, model=dataclasses.replace(RCPConfig().model, hidden=(32, 16)))

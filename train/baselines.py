@@ -16,7 +16,8 @@ import json
 import sys
 
 from jaxrace._cache import enable_compilation_cache
-from jaxrace.config import add_options, apply_options, run_command
+from jaxrace.cli import IN_FOLDER, OUT_FOLDER
+from jaxrace.config import ArgumentParser, add_options, apply_options, run_command
 from jaxrace.errors import JaxraceError
 from jaxrace.learn import baselines as LB
 
@@ -25,10 +26,10 @@ OPTIONS = {"steps": "steps", "batch_size": "batch_size", "lr": "optim.lr", "seed
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("names", nargs="*", default=["bc", "mtp", "csp", "dirl"], help="baselines (default: all four)")
-    p.add_argument("--data", required=True, help="dataset folder")
-    p.add_argument("--out", required=True, help="output folder (one sub-folder per baseline)")
+    p.add_argument("--data", required=True, type=IN_FOLDER, help="dataset folder")
+    p.add_argument("--out", required=True, type=OUT_FOLDER, help="output folder (one sub-folder per baseline)")
     p.add_argument("--small", action="store_true", help="reduced-scale CPU settings")
     add_options(p, LB.BCTrainConfig, OPTIONS, show_defaults=False)
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -20,7 +20,8 @@ import sys
 import time
 
 from jaxrace._cache import enable_compilation_cache
-from jaxrace.config import add_options, apply_options, option_values, run_command
+from jaxrace.cli import IN_FOLDER, OUT_FOLDER
+from jaxrace.config import ArgumentParser, add_options, apply_options, option_values, run_command
 from jaxrace.envs.race_env import RaceEnv, RaceEnvConfig
 from jaxrace.learn.ppo import PPOConfig, save_params, train_ppo
 
@@ -33,11 +34,11 @@ PPO = PPOConfig(num_timesteps=20_000, num_envs=8, episode_length=500, batch_size
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description="brax PPO on the jaxrace race env")
+    p = ArgumentParser(description="brax PPO on the jaxrace race env")
     p.add_argument("--track", default="lvms")
     add_options(p, RaceEnvConfig, ENV_OPTIONS, ENV)
     add_options(p, PPOConfig, PPO_OPTIONS, PPO)
-    p.add_argument("--out", default="runs/ppo")
+    p.add_argument("--out", default="runs/ppo", type=OUT_FOLDER)
     return p
 
 

@@ -19,7 +19,8 @@ import os
 import sys
 
 from jaxrace._cache import enable_compilation_cache
-from jaxrace.config import add_options, apply_options, run_command
+from jaxrace.cli import IN_FOLDER, OUT_FOLDER
+from jaxrace.config import ArgumentParser, add_options, apply_options, run_command
 from jaxrace.data.features import track_from_shared
 from jaxrace.data.store import Dataset
 from jaxrace.learn.finetune import ClosedLoop, FinetuneConfig
@@ -33,9 +34,9 @@ CLOSED_LOOP_STEPS = 20  # gradient steps of each closed-loop run unless --closed
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", required=True, help="dataset folder (jaxrace generate)")
-    p.add_argument("--out", required=True, help="run folder")
+    p = ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", required=True, type=IN_FOLDER, help="dataset folder (jaxrace generate)")
+    p.add_argument("--out", required=True, type=OUT_FOLDER, help="run folder")
     add_options(p, RCPConfig, OPTIONS)
     p.add_argument("--finetune", action="store_true", help="then fine-tune through the simulator")
     p.add_argument("--qr", action="store_true", help="then learn Q/R per speed band (with the residual)")

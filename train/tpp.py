@@ -16,7 +16,8 @@ import argparse
 import sys
 
 from jaxrace._cache import enable_compilation_cache
-from jaxrace.config import add_options, apply_options, run_command
+from jaxrace.cli import IN_FOLDER, OUT_FOLDER
+from jaxrace.config import ArgumentParser, add_options, apply_options, run_command
 from jaxrace.eval.open_loop import evaluate_run
 from jaxrace.learn.tpp import PRESETS, TPPConfig, train
 
@@ -27,9 +28,9 @@ OPTIONS = {"steps": "steps", "batch_size": "batch_size", "lr": "optim.lr", "seed
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", required=True, help="dataset folder (jaxrace generate)")
-    p.add_argument("--out", required=True, help="run folder (created; resumed when it holds this run)")
+    p = ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", required=True, type=IN_FOLDER, help="dataset folder (jaxrace generate)")
+    p.add_argument("--out", required=True, type=OUT_FOLDER, help="run folder (created; resumed when it holds this run)")
     p.add_argument("--preset", choices=sorted(PRESETS), default="full", help="recipe (default full)")
     add_options(p, TPPConfig, OPTIONS, PRESETS["full"]())
     p.add_argument("--quiet", action="store_true", help="no progress bar")
