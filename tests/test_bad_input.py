@@ -19,8 +19,8 @@ process of their own (a signal) are at the end of this file.
 from __future__ import annotations
 
 import json
-import os
 import pathlib
+import re
 import shutil
 
 import numpy as np
@@ -103,6 +103,32 @@ def datasets(tmp_path_factory):
     _edit_manifest(other, lambda m: m["shards"][1].update(sha256=info.sha256, bytes=info.bytes) or
                    m["totals"].update(bytes=sum(s["bytes"] for s in m["shards"])))
     out["other_config"] = other
+    return out
+
+
+@pytest.fixture(scope="module")
+def policies(tmp_path_factory):
+    """RCP policy folders: one damaged after saving (64 bytes flipped in its largest weight file), one whose
+    weights folder is empty, one whose policy.json is not JSON."""
+    from jaxrace.models import rcp as M
+    from jaxrace.models.checkpoint import CHECKSUMS_FILE
+    from jaxrace.policies.rcp import POLICY_FILE, Policy, save_policy
+
+    root = tmp_path_factory.mktemp("policies")
+    out = {}
+    for name in ("damaged", "empty_weights", "bad_json"):
+        out[name] = root / name
+        save_policy(str(out[name]), Policy(model=M.make_rcp_model(M.RCPModelConfig(hidden=(4,)))))
+    weights = out["damaged"] / M.WEIGHTS_DIR
+    target = max((p for p in weights.rglob("*") if p.is_file() and p.name != CHECKSUMS_FILE),
+                 key=lambda p: p.stat().st_size)
+    data = bytearray(target.read_bytes())
+    data[len(data) // 2:len(data) // 2 + 64] = bytes(b ^ 0xFF for b in data[len(data) // 2:len(data) // 2 + 64])
+    target.write_bytes(bytes(data))
+    out["damaged_file"] = target
+    shutil.rmtree(out["empty_weights"] / M.WEIGHTS_DIR)
+    (out["empty_weights"] / M.WEIGHTS_DIR).mkdir()
+    (out["bad_json"] / POLICY_FILE).write_text("{not json")
     return out
 
 
@@ -230,6 +256,14 @@ CASES = [
     ("closed-loop-checkpoint", ["evaluate", "closed-loop", "--ego", "rcp", "--ego-option", "checkpoint=2024"],
      "2024: not an RCP policy folder"),
     ("closed-loop-too-many", ["evaluate", "closed-loop", "--races", "20000000"], "--races 20000000 x --cars 11"),
+    ("closed-loop-damaged-policy", ["evaluate", "closed-loop", "--ego", "rcp", "--ego-option",
+                                    "checkpoint={policy:damaged}"], "{policy:damaged_file}: sha256 checksum mismatch"),
+    ("closed-loop-empty-weights", ["evaluate", "closed-loop", "--ego", "rcp", "--ego-option",
+                                   "checkpoint={policy:empty_weights}"], "weights: empty checkpoint folder"),
+    ("closed-loop-policy-json", ["evaluate", "closed-loop", "--ego", "rcp", "--ego-option",
+                                 "checkpoint={policy:bad_json}"], "policy.json: not valid JSON"),
+    ("rcp-damaged-policy", ["evaluate", "rcp", "--checkpoint", "{policy:damaged}", "--work", "{tmp}/w", "--quiet"],
+     "{policy:damaged_file}: sha256 checksum mismatch"),
     # the command line itself
     ("no-command", [], "the following arguments are required: COMMAND"),
     ("unknown-command", ["fly"], "invalid choice: 'fly'"),
@@ -238,7 +272,8 @@ CASES = [
 
 
 @pytest.mark.parametrize("argv, words", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
-def test_bad_input_is_one_line_exit_2_and_leaves_nothing(argv, words, datasets, tmp_path, monkeypatch, capsys):
+def test_bad_input_is_one_line_exit_2_and_leaves_nothing(argv, words, datasets, policies, tmp_path, monkeypatch,
+                                                         capsys):
     (tmp_path / "a_file").write_text("not a folder")
     (tmp_path / "a_folder.png").mkdir()
     cwd = tmp_path / "cwd"
@@ -248,9 +283,8 @@ def test_bad_input_is_one_line_exit_2_and_leaves_nothing(argv, words, datasets, 
     def fill(text):
         text = text.replace("{tmp}", str(tmp_path)).replace("{file}", str(tmp_path / "a_file"))
         text = text.replace("{dir}", str(tmp_path / "a_folder.png"))
-        if text.startswith("{data:"):
-            text = str(datasets[text[len("{data:"):-1]])
-        return text
+        text = re.sub(r"\{data:(\w+)\}", lambda m: str(datasets[m.group(1)]), text)
+        return re.sub(r"\{policy:(\w+)\}", lambda m: str(policies[m.group(1)]), text)
 
     argv, words = [fill(a) for a in argv], fill(words)
     before, data_before = _tree(tmp_path), {k: _tree(v) for k, v in datasets.items()}

@@ -20,7 +20,7 @@ import sys
 import time
 
 from jaxrace._cache import enable_compilation_cache
-from jaxrace.cli import IN_FOLDER, OUT_FOLDER
+from jaxrace.cli import OUT_FOLDER
 from jaxrace.config import ArgumentParser, add_options, apply_options, option_values, run_command
 from jaxrace.envs.race_env import RaceEnv, RaceEnvConfig
 from jaxrace.learn.ppo import PPOConfig, save_params, train_ppo

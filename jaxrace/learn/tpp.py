@@ -261,5 +261,5 @@ def train(data_dir: str, run_dir: str, cfg: TPPConfig, *, progress: bool = True)
                  config=fit_cfg, eval_fn=make_eval_fn(graphdef, rest, val_loader, cfg.val_batches, cfg.features),
                  run_config=_config_tree(cfg))
     model = nnx.merge(graphdef, result.params, rest)
-    save_params(os.path.join(run_dir, RUN_MODEL_DIR), nnx.state(model))
+    save_params(os.path.join(run_dir, RUN_MODEL_DIR), nnx.state(model), config=_config_tree(cfg))
     return TrainResult(model=model, fit=result)

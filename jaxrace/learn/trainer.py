@@ -38,8 +38,9 @@ import numpy as np
 import optax
 
 from jaxrace.config import integer, number
+from jaxrace.data.store import config_differences
 from jaxrace.errors import JaxraceError
-from jaxrace.models.checkpoint import Checkpointer
+from jaxrace.models.checkpoint import Checkpointer, read_json_object
 
 PyTree = Any
 LossFn = Callable[[PyTree, Any, jax.Array], tuple[jax.Array, Mapping[str, jax.Array]]]
@@ -325,10 +326,10 @@ def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], 
     cfg_path = os.path.join(run_dir, "config.json")
     wanted = _config_json({"run": run_config, "fit": cfg}) if run_config is not None else _config_json({"fit": cfg})
     if os.path.exists(cfg_path):
-        with open(cfg_path) as f:
-            have = json.load(f)
+        have = read_json_object(cfg_path)
         if have != wanted:
-            raise JaxraceError(f"{run_dir} holds a run with a different configuration; "
+            raise JaxraceError(f"{run_dir} holds a run with a different configuration "
+                               f"({config_differences(have, wanted, where=cfg_path)}); "
                                f"use a new folder or the same settings to resume")
     else:
         tmp = cfg_path + ".tmp"
@@ -340,7 +341,7 @@ def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], 
     tx = make_optimizer(cfg.optim, cfg.steps)
     lr_at = learning_rate(cfg.optim, cfg.steps)
     opt_state = tx.init(params)
-    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), max_to_keep=cfg.max_to_keep)
+    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), max_to_keep=cfg.max_to_keep, config=wanted)
     log = MetricsLog(os.path.join(run_dir, "metrics.jsonl"))
     step = 0
     latest = ckpt.latest_step()

@@ -34,7 +34,7 @@ from flax import nnx
 
 from jaxrace.config import int_tuple, one_of
 from jaxrace.errors import JaxraceError
-from jaxrace.models.checkpoint import load_params, save_params
+from jaxrace.models.checkpoint import built_from, load_params, read_json_object, save_params
 
 NUM_INPUTS = 8  # RCP_INPUTS
 NUM_OUTPUTS = 2  # steer rad, accel m/s^2
@@ -129,8 +129,8 @@ def save_rcp(path: str, model: ResidualMLP) -> None:
     """Writes ``model`` (config, weights and statistics) to the folder ``path``."""
     os.makedirs(path, exist_ok=True)
     pure = nnx.to_pure_dict(nnx.state(model))
-    save_params(os.path.join(path, WEIGHTS_DIR), pure)
     cfg = dataclasses.asdict(model.config)
+    save_params(os.path.join(path, WEIGHTS_DIR), pure, config=cfg)
     with open(os.path.join(path, MODEL_FILE), "w") as f:
         json.dump(cfg, f, indent=1)
 
@@ -139,21 +139,27 @@ def load_rcp(path: str) -> ResidualMLP:
     """Reads a model written by :func:`save_rcp`.
 
     Raises:
-      JaxraceError: ``path`` is not an RCP model folder or does not match its config.
+      JaxraceError: ``path`` is not an RCP model folder, its config file is
+        malformed or not the one its weights were saved with, or the weights
+        are damaged or do not match (each naming the file).
     """
     cfg_path = os.path.join(path, MODEL_FILE)
     if not os.path.isfile(cfg_path):
         raise JaxraceError(f"{path}: not an RCP model folder (no {MODEL_FILE})")
-    with open(cfg_path) as f:
-        raw = json.load(f)
-    try:
-        config = RCPModelConfig(hidden=tuple(raw["hidden"]), activation=raw["activation"],
-                                zero_init_output=bool(raw.get("zero_init_output", True)))
-    except (KeyError, TypeError) as e:
-        raise JaxraceError(f"{cfg_path}: bad model config ({e})") from e
-    model = make_rcp_model(config)
+    raw = read_json_object(cfg_path)
+
+    def build():
+        if not isinstance(raw.get("hidden"), list):
+            raise JaxraceError(f"'hidden' must be a list of layer widths, got {raw.get('hidden')!r}")
+        zero_init = raw.get("zero_init_output", True)
+        if not isinstance(zero_init, bool):
+            raise JaxraceError(f"'zero_init_output' must be true or false, got {zero_init!r}")
+        config = RCPModelConfig(hidden=tuple(raw["hidden"]), activation=raw["activation"], zero_init_output=zero_init)
+        return make_rcp_model(config)
+
+    model = built_from(cfg_path, build)
     state = nnx.state(model)
-    pure = load_params(os.path.join(path, WEIGHTS_DIR), nnx.to_pure_dict(state))
+    pure = load_params(os.path.join(path, WEIGHTS_DIR), nnx.to_pure_dict(state), config=raw, config_file=cfg_path)
     nnx.replace_by_pure_dict(state, pure)
     nnx.update(model, state)
     return model

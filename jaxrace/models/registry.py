@@ -39,7 +39,7 @@ from flax import nnx
 from jaxrace.config import integer
 from jaxrace.data.features import FeatureConfig
 from jaxrace.errors import JaxraceError
-from jaxrace.models.checkpoint import load_params, save_params
+from jaxrace.models.checkpoint import built_from, load_params, read_json_object, save_params
 
 # Built-in planners and the module that registers each (imported on first use).
 BUILTIN_MODULES = {
@@ -243,9 +243,9 @@ def save_planner(path: str, name: str, model) -> None:
     if features is None:
         raise JaxraceError(f"model has no feature_config; is it a {name!r} planner?")
     os.makedirs(path, exist_ok=True)
-    save_params(os.path.join(path, WEIGHTS_DIR), nnx.to_pure_dict(nnx.state(model)))
     meta = {"name": name, "features": dataclasses.asdict(features),
             "config": dataclasses.asdict(model.config)}
+    save_params(os.path.join(path, WEIGHTS_DIR), nnx.to_pure_dict(nnx.state(model)), config=meta)
     tmp = os.path.join(path, PLANNER_FILE + ".tmp")
     with open(tmp, "w") as f:
         json.dump(meta, f, indent=1)
@@ -259,24 +259,29 @@ def load_planner(path: str):
       (name, model).
 
     Raises:
-      JaxraceError: ``path`` is not a planner folder, or its weights do not match.
+      JaxraceError: ``path`` is not a planner folder, ``planner.json`` is
+        malformed or not the one its weights were saved with, or the weights
+        are damaged or do not match (each naming the file).
     """
     meta_path = os.path.join(path, PLANNER_FILE)
     if not os.path.isfile(meta_path):
         raise JaxraceError(f"{path}: not a planner folder (no {PLANNER_FILE})")
-    with open(meta_path) as f:
-        try:
-            meta = json.load(f)
-        except json.JSONDecodeError as e:
-            raise JaxraceError(f"{meta_path}: not valid JSON ({e})") from e
-    try:
-        name, feats, cfg = meta["name"], meta["features"], meta["config"]
-    except (KeyError, TypeError) as e:
-        raise JaxraceError(f"{meta_path}: lacks {e}") from e
-    spec = planner_spec(name)
-    model = make_planner(name, config_from_dict(FeatureConfig, feats), config_from_dict(spec.config_type, cfg))
+    meta = read_json_object(meta_path)
+    missing = [k for k in ("name", "features", "config") if k not in meta]
+    if missing:
+        raise JaxraceError(f"{meta_path}: lacks {', '.join(repr(k) for k in missing)}")
+    name = meta["name"]
+    if not isinstance(name, str):
+        raise JaxraceError(f"{meta_path}: 'name' must be a planner name, got {name!r}")
+
+    def build():
+        spec = planner_spec(name)
+        return make_planner(name, config_from_dict(FeatureConfig, meta["features"]),
+                            config_from_dict(spec.config_type, meta["config"]))
+
+    model = built_from(meta_path, build)
     state = nnx.state(model)
-    pure = load_params(os.path.join(path, WEIGHTS_DIR), nnx.to_pure_dict(state))
+    pure = load_params(os.path.join(path, WEIGHTS_DIR), nnx.to_pure_dict(state), config=meta, config_file=meta_path)
     nnx.replace_by_pure_dict(state, pure)
     nnx.update(model, state)
     return name, model

@@ -46,7 +46,6 @@ scene; the start with the highest final log q wins.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 
 import jax
@@ -59,7 +58,7 @@ from flax import nnx
 from jaxrace.data.features import FeatureConfig, TPPFeatures
 from jaxrace.config import flag, instance, integer, number
 from jaxrace.errors import JaxraceError
-from jaxrace.models.checkpoint import load_params
+from jaxrace.models.checkpoint import built_from, load_params, read_json_object
 from jaxrace.models.mobilenet import MobileNet1D, MobileNetConfig
 from jaxrace.models.naf import ConditionalNAF, NAFConfig
 from jaxrace.models.planner import constant_velocity_path, horizon_means
@@ -399,16 +398,19 @@ def load_run_model(run_dir: str) -> TPP:
     """The trained TPP of a run folder written by :func:`jaxrace.learn.tpp.train`.
 
     Raises:
-      JaxraceError: no ``config.json``, or a state that does not fit it.
+      JaxraceError: no ``config.json``, a malformed one or one its model was
+        not saved with, or a state that is damaged or does not fit it (each
+        naming the file).
     """
     path = os.path.join(run_dir, RUN_CONFIG_FILE)
     if not os.path.exists(path):
         raise JaxraceError(f"{run_dir}: no {RUN_CONFIG_FILE} (not a TPP run folder)")
-    with open(path) as f:
-        run = json.load(f)["run"]
-    model = TPP(config_from_dict(FeatureConfig, run["features"]), model_config_from_dict(run["model"]),
-                rngs=nnx.Rngs(0))
-    state = load_params(os.path.join(run_dir, RUN_MODEL_DIR), nnx.state(model))
+    run = read_json_object(path).get("run")
+    if not isinstance(run, dict):
+        raise JaxraceError(f"{path}: 'run' must be the run's configuration (an object), got {run!r}")
+    model = built_from(path, lambda: TPP(config_from_dict(FeatureConfig, run["features"]),
+                                         model_config_from_dict(run["model"]), rngs=nnx.Rngs(0)))
+    state = load_params(os.path.join(run_dir, RUN_MODEL_DIR), nnx.state(model), config=run, config_file=path)
     nnx.update(model, state)
     return model
 

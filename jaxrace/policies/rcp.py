@@ -41,7 +41,7 @@ from jaxrace.control.forward import (
 from jaxrace.data.features import DEFAULT_LOOKAHEAD_INDEX
 from jaxrace.errors import JaxraceError
 from jaxrace.models import rcp as M
-from jaxrace.models.checkpoint import load_params, save_params
+from jaxrace.models.checkpoint import load_params, read_json_object, save_params
 from jaxrace.race.rollout import Driver
 from jaxrace.track.frenet import interp_periodic
 from jaxrace.track.track import Track
@@ -119,13 +119,13 @@ def save_policy(path: str, policy: Policy, info: dict | None = None) -> None:
     if (policy.q is None) != (policy.r is None):
         raise JaxraceError("learned Q and R come together")
     os.makedirs(path, exist_ok=True)
+    meta = {"model": policy.model is not None, "qr": policy.q is not None,
+            "qr_shape": None if policy.q is None else list(np.shape(policy.q)), **(info or {})}
     if policy.model is not None:
         M.save_rcp(path, policy.model)
     if policy.q is not None:
         save_params(os.path.join(path, QR_DIR), {"q": jnp.asarray(policy.q, jnp.float32),
-                                                  "r": jnp.asarray(policy.r, jnp.float32)})
-    meta = {"model": policy.model is not None, "qr": policy.q is not None,
-            "qr_shape": None if policy.q is None else list(np.shape(policy.q)), **(info or {})}
+                                                  "r": jnp.asarray(policy.r, jnp.float32)}, config=meta)
     with open(os.path.join(path, POLICY_FILE), "w") as f:
         json.dump(meta, f, indent=1)
 
@@ -134,21 +134,29 @@ def load_policy(path: str) -> Policy:
     """Reads a policy folder, or a bare model folder of :func:`jaxrace.models.rcp.save_rcp`.
 
     Raises:
-      JaxraceError: the folder holds neither.
+      JaxraceError: the folder holds neither, ``policy.json`` is malformed
+        (or not the one its Q/R weights were saved with), or a model or
+        weights folder is damaged (each naming the file).
     """
     meta_path = os.path.join(path, POLICY_FILE)
     if not os.path.isfile(meta_path):
         if os.path.isfile(os.path.join(path, M.MODEL_FILE)):
             return Policy(model=M.load_rcp(path))
         raise JaxraceError(f"{path}: not an RCP policy folder (no {POLICY_FILE} or {M.MODEL_FILE})")
-    with open(meta_path) as f:
-        meta = json.load(f)
-    model = M.load_rcp(path) if meta.get("model") else None
+    meta = read_json_object(meta_path)
+    for key in ("model", "qr"):
+        if not isinstance(meta.get(key), bool):
+            raise JaxraceError(f"{meta_path}: {key!r} must be true or false, got {meta.get(key)!r}")
+    if not (meta["model"] or meta["qr"]):
+        raise JaxraceError(f"{meta_path}: the policy holds neither a residual model nor learned Q/R")
+    model = M.load_rcp(path) if meta["model"] else None
     q = r = None
-    if meta.get("qr"):
-        shape = tuple(meta["qr_shape"])
-        like = {"q": jnp.zeros(shape, jnp.float32), "r": jnp.zeros(shape[:1], jnp.float32)}
-        qr = load_params(os.path.join(path, QR_DIR), like)
+    if meta["qr"]:
+        shape = meta.get("qr_shape")
+        if not (isinstance(shape, list) and len(shape) == 3 and all(type(n) is int and n > 0 for n in shape)):
+            raise JaxraceError(f"{meta_path}: 'qr_shape' must be three positive integers [S, 5, 5], got {shape!r}")
+        like = {"q": jnp.zeros(tuple(shape), jnp.float32), "r": jnp.zeros(tuple(shape[:1]), jnp.float32)}
+        qr = load_params(os.path.join(path, QR_DIR), like, config=meta, config_file=meta_path)
         q, r = qr["q"], qr["r"]
     return Policy(model=model, q=q, r=r)
 
