@@ -28,7 +28,7 @@ from flax import nnx
 
 from jaxrace.config import instance, integer, number
 from jaxrace.data.features import FeatureConfig
-from jaxrace.data.loader import Loader
+from jaxrace.data.loader import Loader, SceneWeighting
 from jaxrace.data.store import Dataset, split
 from jaxrace.errors import JaxraceError
 from jaxrace.learn.trainer import FitConfig, FitResult, OptimConfig, fit, loader_batches
@@ -66,6 +66,9 @@ class TPPConfig:
       eval_batch_size: batch of validation and open-loop evaluation.
       eval_batches: open-loop evaluation batches per scene (0: all).
       standardization_batches: training batches measuring the target statistics.
+      scene_weighting: None (the study's recipe: every training sample once
+        per epoch), or the :class:`~jaxrace.data.loader.SceneWeighting` that
+        repeats the training samples around overtakes, defences and yields.
     """
 
     features: FeatureConfig = FeatureConfig(motion_dropout=0.1)
@@ -83,6 +86,7 @@ class TPPConfig:
     eval_batch_size: int = 256
     eval_batches: int = 16
     standardization_batches: int = 16
+    scene_weighting: SceneWeighting | None = None
 
     def __post_init__(self):
         instance("TPPConfig.features", self.features, FeatureConfig)
@@ -93,6 +97,8 @@ class TPPConfig:
         for name in ("seed", "split_seed", "eval_every", "eval_batches"):
             integer(f"TPPConfig.{name}", getattr(self, name), 0)
         number("TPPConfig.val_fraction", self.val_fraction, 0.0, 1.0, low_open=True, high_open=True)
+        if self.scene_weighting is not None:
+            instance("TPPConfig.scene_weighting", self.scene_weighting, SceneWeighting)
 
 
 def cpu_recipe() -> TPPConfig:
@@ -109,7 +115,10 @@ def cpu_recipe() -> TPPConfig:
 
 
 def full_recipe() -> TPPConfig:
-    """The full recipe for a GPU: the paper's encoders, batch 512, 20 k steps."""
+    """The full recipe for a GPU: the paper's encoders, batch 512, 20 k steps.
+
+    Both recipes train on every sample once per epoch, as the study does (no
+    ``scene_weighting``)."""
     return TPPConfig()
 
 
@@ -194,9 +203,10 @@ def config_from_dict(d: dict) -> TPPConfig:
     """Inverse of ``dataclasses.asdict`` for :class:`TPPConfig` (reads a run's config.json)."""
     feats = dict(d["features"])
     feats["horizons_s"] = tuple(feats["horizons_s"])
-    rest = {k: v for k, v in d.items() if k not in ("features", "model", "optim")}
+    rest = {k: v for k, v in d.items() if k not in ("features", "model", "optim", "scene_weighting")}
     return TPPConfig(features=FeatureConfig(**feats), model=model_config_from_dict(d["model"]),
-                     optim=OptimConfig(**d["optim"]), **rest)
+                     optim=OptimConfig(**d["optim"]),
+                     scene_weighting=SceneWeighting.from_dict(d.get("scene_weighting")), **rest)
 
 
 def build_model(cfg: TPPConfig) -> TPP:
@@ -247,7 +257,7 @@ def train(data_dir: str, run_dir: str, cfg: TPPConfig, *, progress: bool = True)
         raise JaxraceError(f"{data_dir}: {len(ds)} races leave an empty train or validation split at "
                            f"val_fraction {cfg.val_fraction}")
     train_loader = Loader(ds, train_ids, cfg.features, batch_size=cfg.batch_size, seed=cfg.seed, kind="tpp",
-                          dropout=True)
+                          dropout=True, weighting=cfg.scene_weighting)
     val_loader = Loader(ds, val_ids, cfg.features, batch_size=cfg.eval_batch_size, seed=cfg.seed, kind="tpp",
                         dropout=False, drop_last=False)
     model = build_model(cfg)
