@@ -91,7 +91,7 @@ from jaxrace.control.forward import (
     raceline_reference,
 )
 from jaxrace.data import store
-from jaxrace.data.format import CAR_FIELDS, SAMPLES_PER_CAR_HOUR
+from jaxrace.data.format import CAR_FIELDS, FORMAT_VERSION, RAW_BYTES_PER_SAMPLE, SAMPLES_PER_CAR_HOUR
 from jaxrace.drivers.expert import (
     expert_controller,
     expert_driver,
