@@ -103,6 +103,16 @@ def datasets(tmp_path_factory):
     _edit_manifest(other, lambda m: m["shards"][1].update(sha256=info.sha256, bytes=info.bytes) or
                    m["totals"].update(bytes=sum(s["bytes"] for s in m["shards"])))
     out["other_config"] = other
+
+    # 64 bytes flipped inside a shard: its size is right, only its checksum tells.
+    flipped = root / "flipped_bytes"
+    shutil.copytree(good, flipped)
+    shard = S.shard_path(flipped, 1)
+    data = bytearray(shard.read_bytes())
+    middle = len(data) // 2
+    data[middle:middle + 64] = bytes(b ^ 0xFF for b in data[middle:middle + 64])
+    shard.write_bytes(bytes(data))
+    out["flipped_bytes"] = flipped
     return out
 
 
@@ -168,6 +178,8 @@ CASES = [
     ("race-driver", ["race", "--driver", "nobody"], "--driver: invalid choice: 'nobody'"),
     ("race-track-file", ["race", "--track", "{tmp}/nowhere.csv"], "no such track file"),
     ("race-too-many", ["race", "--races", "20000000"], "--races 20000000 x --cars 11"),
+    ("race-start", ["race", "--start", "sideways"], "--start: invalid choice: 'sideways'"),
+    ("race-unknown-track", ["race", "--track", "daytona"], "unknown track 'daytona'"),
     # generate
     ("generate-hours-inf", ["generate", "--hours", "inf", "--out", "{tmp}/d"], "--hours: must be a finite number"),
     ("generate-hours-nan", ["generate", "--hours", "nan", "--out", "{tmp}/d"], "--hours: must be a finite number"),
@@ -190,6 +202,10 @@ CASES = [
     ("generate-episode-huge", ["generate", "--episode-steps", "100000000", "--out", "{tmp}/d"], "of host memory"),
     ("generate-track", ["generate", "--track", "{tmp}/nowhere.csv", "--out", "{tmp}/d"], "no such track file"),
     ("generate-unknown-track", ["generate", "--track", "daytona", "--out", "{tmp}/d"], "unknown track 'daytona'"),
+    ("generate-episodes-per-start-0", ["generate", "--episodes-per-start", "0", "--out", "{tmp}/d"],
+     "--episodes-per-start must be between 1 and the races per shard (512), got 0"),
+    ("generate-episodes-per-start-over", ["generate", "--races-per-shard", "8", "--episodes-per-start", "9",
+                                          "--out", "{tmp}/d"], "--episodes-per-start must be between 1 and"),
     # inspect
     ("inspect-missing", ["inspect", "{tmp}/nothing"], "nothing: no such folder"),
     ("inspect-file", ["inspect", "{file}"], "not a folder"),
@@ -206,6 +222,8 @@ CASES = [
     ("manifest-listed-twice", ["inspect", "{data:listed_twice}"], "listed twice: shard-00000.mcap"),
     ("verify-recounts", ["inspect", "{data:consistent_but_wrong}", "--verify"], "holds 2 races and 80 samples"),
     ("verify-config", ["inspect", "{data:other_config}", "--verify"], "seed 7 in the shard, 0 in the manifest"),
+    ("verify-flipped-bytes", ["inspect", "{data:flipped_bytes}", "--verify"],
+     "shard-00001.mcap: sha256 checksum mismatch"),
     # replay
     ("replay-nothing-asked", ["replay", "{data:good}"], "give --out RACE.mcap"),
     ("replay-out-suffix", ["replay", "{data:good}", "--out", "{tmp}/x.png"], "must name a .mcap file"),
@@ -226,6 +244,10 @@ CASES = [
     ("rcp-hours-inf", ["evaluate", "rcp", "--hours", "inf", "--work", "{tmp}/w"], "--hours: must be a finite"),
     ("rcp-hours-negative", ["evaluate", "rcp", "--hours", "-1", "--work", "{tmp}/w"], "--hours must be positive"),
     ("rcp-hours-huge", ["evaluate", "rcp", "--hours", "1e9", "--work", "{tmp}/w"], "of disk"),
+    ("rcp-reference", ["evaluate", "rcp", "--reference", "middle", "--work", "{tmp}/w"],
+     "--reference: invalid choice: 'middle'"),
+    ("rcp-unknown-track", ["evaluate", "rcp", "--track", "daytona", "--work", "{tmp}/w"], "unknown track 'daytona'"),
+    ("rcp-seed", ["evaluate", "rcp", "--seed", BIG, "--work", "{tmp}/w"], "--seed: must be in 0.."),
     # evaluate tables
     ("tables-work-proc", ["evaluate", "tables", "--work", "/proc/x"], "cannot write in /proc"),
     ("tables-work-file", ["evaluate", "tables", "--work", "{file}"], "exists and is not a folder"),
@@ -237,6 +259,9 @@ CASES = [
     ("tables-steps", ["evaluate", "tables", "--work", "{tmp}/w", "--tpp-steps", "-1"], "--tpp-steps must be"),
     ("tables-rcp-laps", ["evaluate", "tables", "--work", "{tmp}/w", "--rcp-laps", "0"], "--rcp-laps must be"),
     ("tables-seed", ["evaluate", "tables", "--work", "{tmp}/w", "--seed", BIG], "--seed: must be in 0.."),
+    ("tables-preset", ["evaluate", "tables", "--work", "{tmp}/w", "--preset", "huge"],
+     "--preset: invalid choice: 'huge'"),
+    ("tables-table", ["evaluate", "tables", "--work", "{tmp}/w", "--table", "4"], "--table: invalid choice: 4"),
     # evaluate closed-loop
     ("closed-loop-driver", ["evaluate", "closed-loop", "--ego", "nobody"], "unknown driver 'nobody'"),
     ("closed-loop-option-key", ["evaluate", "closed-loop", "--ego", "rcp", "--ego-option", "bogus=1"],
@@ -256,6 +281,10 @@ CASES = [
     ("closed-loop-checkpoint", ["evaluate", "closed-loop", "--ego", "rcp", "--ego-option", "checkpoint=2024"],
      "2024: not an RCP policy folder"),
     ("closed-loop-too-many", ["evaluate", "closed-loop", "--races", "20000000"], "--races 20000000 x --cars 11"),
+    ("closed-loop-png-proc", ["evaluate", "closed-loop", "--png", "/proc/x.png"], "--png: /proc/x.png: cannot write"),
+    ("closed-loop-png-suffix", ["evaluate", "closed-loop", "--png", "{tmp}/x.jpg"], "must name a .png file"),
+    ("closed-loop-png-under-file", ["evaluate", "closed-loop", "--png", "{file}/x.png"], "is a file, not a folder"),
+    ("closed-loop-unknown-track", ["evaluate", "closed-loop", "--track", "daytona"], "unknown track 'daytona'"),
     ("closed-loop-damaged-policy", ["evaluate", "closed-loop", "--ego", "rcp", "--ego-option",
                                     "checkpoint={policy:damaged}"], "{policy:damaged_file}: sha256 checksum mismatch"),
     ("closed-loop-empty-weights", ["evaluate", "closed-loop", "--ego", "rcp", "--ego-option",
@@ -339,6 +368,34 @@ def test_train_scripts_answer_bad_input_as_the_command_does(script, argv, words,
     assert _tree(tmp_path) == before
 
 
+def _commands(parser=None, prefix=()):
+    """Every command the parser knows, as word tuples (("tracks", "show"), ("race",), ...)."""
+    import argparse
+
+    parser = parser or build_parser()
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if not subs:
+        return [prefix]
+    return [c for a in subs for name, sub in a.choices.items() for c in _commands(sub, (*prefix, name))]
+
+
+def test_the_table_covers_every_command():
+    """A command added to the CLI without a bad-input case here fails this test."""
+    covered = {tuple(argv[:len(c)]) for _, argv, _ in CASES for c in _commands() if tuple(argv[:len(c)]) == c}
+    assert set(_commands()) - covered == set()
+
+
+def test_save_into_an_unwritable_results_folder_is_refused_before_work(tmp_path, monkeypatch, capsys):
+    """``--save`` is checked before the command runs: a results folder under a file is one line, nothing made."""
+    (tmp_path / "a_file").write_text("not a folder")
+    monkeypatch.setenv("JAXRACE_RESULTS_DIR", str(tmp_path / "a_file" / "results"))
+    before = _tree(tmp_path)
+    assert main(["race", "--races", "1", "--save", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("jaxrace: error: --save: cannot write results to "), err
+    assert _tree(tmp_path) == before
+
+
 def test_the_good_dataset_reads_and_verifies(datasets, capsys):
     """The damaged copies above fail for their damage alone: the dataset they come from is sound."""
     assert main(["inspect", str(datasets["good"]), "--verify"]) == 0
@@ -365,7 +422,7 @@ def test_every_output_number_and_seed_flag_is_checked_by_the_parser():
     seen = 0
     for prog, action in walk(parser, "jaxrace"):
         flag = "/".join(action.option_strings) or action.dest
-        if action.dest in ("out", "png", "gif", "work", "data"):
+        if action.dest in ("out", "png", "gif", "work", "data") and action.nargs != 0:  # (not a switch)
             assert action.type in checked_paths or getattr(action.type, "__name__", "") == "path", (prog, flag)
             seen += 1
         if action.dest == "seed":

@@ -670,7 +670,9 @@ def check_resources(config: GenerateConfig, out: pathlib.Path, num_todo: int | N
     Memory: a shard's records, (worlds, steps, car slots) x 70 bytes, exist
     once on the device and, while the writer encodes one shard and the next
     is simulated, twice on the host. Disk: the shards still to write, at
-    :data:`MIN_STORED_BYTES_PER_SAMPLE`. Both are lower bounds (see
+    :data:`MIN_STORED_BYTES_PER_SAMPLE`; without ``num_todo`` (before the
+    shard plan, whose search grows with the hours) the requested car-hours
+    less the shards already in ``out``. All are lower bounds (see
     :mod:`jaxrace.resources`). ``config`` need not be sized: a shard holds at
     most the races the hours need.
     """
@@ -684,8 +686,13 @@ def check_resources(config: GenerateConfig, out: pathlib.Path, num_todo: int | N
     if where != "host":
         resources.check_memory(what, shard_bytes, have, where)
     resources.check_memory(what, 2 * shard_bytes, resources.host_memory_available(), "host")
-    if num_todo is not None:
-        samples = num_todo * config.episode_steps * int(config.field_sizes(config.races_per_shard).sum())
+    if num_todo is None:
+        samples = config.hours * SAMPLES_PER_CAR_HOUR
+        present = sum(p.stat().st_size for p in out.glob("*.mcap")) if out.is_dir() else 0
+        resources.check_disk(f"--hours {config.hours:g} ({samples:.3g} samples)",
+                             samples * MIN_STORED_BYTES_PER_SAMPLE - present, out)
+    else:
+        samples = num_todo * config.start_steps * int(config.field_sizes(config.starts_per_shard).sum())
         resources.check_disk(f"--hours {config.hours:g} ({num_todo} shards still to write, {samples:.3g} samples)",
                              samples * MIN_STORED_BYTES_PER_SAMPLE, out)
 
