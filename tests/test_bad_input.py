@@ -509,3 +509,28 @@ def test_resources_refuse_what_cannot_fit():
     assert resources.host_memory_available() > 0
     with pytest.raises(JaxraceError, match="of disk"):
         resources.check_disk("the dataset", 2**70, "/")
+
+
+def test_a_checkpoint_without_checksums_loads_with_one_warning_line(tmp_path, capsys):
+    """The documented choice for checkpoints saved before checksums: loaded, with a one-line warning naming the
+    folder (as every jaxrace program prints warnings), not refused."""
+    import argparse
+
+    import jax.numpy as jnp
+
+    from jaxrace.config import run_command
+    from jaxrace.models.checkpoint import CHECKSUMS_FILE, load_params, save_params
+
+    params = {"w": jnp.ones((2, 3))}
+    folder = tmp_path / "old"
+    save_params(str(folder), params)
+    (folder / CHECKSUMS_FILE).unlink()
+    got = {}
+
+    def run(args):
+        got.update(load_params(str(folder), params))
+
+    assert run_command(argparse.ArgumentParser(prog="x"), run, []) == 0
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"jaxrace: warning: {folder}: checkpoint without checksums"), err
+    assert float(got["w"].sum()) == 6.0
