@@ -37,6 +37,7 @@ from mcap_protobuf.schema import register_schema
 
 from jaxrace.data.features import track_from_shared
 from jaxrace.errors import JaxraceError
+from jaxrace.paths import atomic_file
 from jaxrace.vehicle.params import av21
 from jaxrace.viz.track_plot import _mpl, draw_track
 
@@ -125,63 +126,57 @@ def write_replay_mcap(race: dict, shared: dict, path, *, rate_hz: float = 25.0, 
                     points=[Point3(x=float(x), y=float(y)) for x, y in points], color=Color(r=rgba[0], g=rgba[1],
                                                                                           b=rgba[2], a=rgba[3]))
 
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, "wb") as f:
-            w = Writer(f)
-            w.start(profile="", library="jaxrace")
-            scene_schema = register_schema(w, SceneUpdate)
-            ch_track = w.register_channel("/track", "protobuf", scene_schema)
-            ch_scene = w.register_channel("/scene", "protobuf", scene_schema)
-            ch_tf = w.register_channel("/tf", "protobuf", register_schema(w, FrameTransforms))
-            tele_schema = w.register_schema(TELEMETRY_SCHEMA["title"], "jsonschema", json.dumps(TELEMETRY_SCHEMA).encode())
-            ch_tele = {c: w.register_channel(telemetry_topic(c), "json", tele_schema) for c in cars}
+    with atomic_file(path) as tmp, open(tmp, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="jaxrace")
+        scene_schema = register_schema(w, SceneUpdate)
+        ch_track = w.register_channel("/track", "protobuf", scene_schema)
+        ch_scene = w.register_channel("/scene", "protobuf", scene_schema)
+        ch_tf = w.register_channel("/tf", "protobuf", register_schema(w, FrameTransforms))
+        tele_schema = w.register_schema(TELEMETRY_SCHEMA["title"], "jsonschema", json.dumps(TELEMETRY_SCHEMA).encode())
+        ch_tele = {c: w.register_channel(telemetry_topic(c), "json", tele_schema) for c in cars}
 
-            track = SceneUpdate(entities=[SceneEntity(
-                frame_id=WORLD_FRAME, id="track",
-                lines=[loop(left, (0.2, 0.2, 0.2, 1.0), 0.3), loop(right, (0.2, 0.2, 0.2, 1.0), 0.3),
-                       loop(line, (0.1, 0.3, 0.9, 0.8), 0.15)])])
-            track.entities[0].timestamp.FromNanoseconds(0)
-            w.add_message(ch_track, log_time=0, publish_time=0, data=track.SerializeToString())
-            shown: set[int] = set()
-            for t in range(0, race["x"].shape[0], step):
-                ts = t * dt
-                ns = int(round(ts * 1e9))
-                now = {c for c in cars if active[t, c]}
-                update = SceneUpdate(deletions=[Deletion(type=Deletion.MATCHING_ID, id=f"car{c}")
-                                                for c in sorted(shown - now)])
-                for d in update.deletions:
-                    d.timestamp.FromNanoseconds(ns)
-                transforms = FrameTransforms()
-                for c in sorted(now):
-                    x, y, yaw = (float(race[k][t, c]) for k in ("x", "y", "yaw"))
-                    rgb = _palette(c)
-                    rgba = CONTACT_RGBA if race["contact"][t, c] >= 0 else (*rgb, 1.0)
-                    color = Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
-                    entity = update.entities.add(frame_id=WORLD_FRAME, id=f"car{c}")
-                    entity.timestamp.FromNanoseconds(ns)
-                    entity.cubes.append(Cube(pose=pose(x, y, yaw, CAR_HEIGHT_M / 2), color=color, size=size))
-                    entity.texts.append(Text(pose=pose(x, y, 0.0, 2.5), billboard=True, font_size=14.0,
-                                             scale_invariant=True, color=color,
-                                             text=f"{c}: {float(race['vx'][t, c]) * 3.6:.0f} km/h"))
-                    tf = transforms.transforms.add(parent_frame_id=WORLD_FRAME, child_frame_id=f"car{c}",
-                                                   translation=Vector3(x=x, y=y), rotation=turn(yaw))
-                    tf.timestamp.FromNanoseconds(ns)
-                shown = now
-                w.add_message(ch_scene, log_time=ns, publish_time=ns, data=update.SerializeToString())
-                w.add_message(ch_tf, log_time=ns, publish_time=ns, data=transforms.SerializeToString())
-                for c in sorted(now):
-                    tele = {"t_s": ts, "car": c, **{k: float(race[f][t, c]) for k, f in _TELEMETRY_FIELDS},
-                            "speed_kph": float(race["vx"][t, c]) * 3.6, "tactic": int(race["tactic"][t, c]),
-                            "contact": int(race["contact"][t, c]), "wall": int(race["wall"][t, c])}
-                    w.add_message(ch_tele[c], log_time=ns, publish_time=ns, data=json.dumps(tele).encode())
-            w.finish()
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)  # an error, not a kill: no half-written replay
-        raise
+        track = SceneUpdate(entities=[SceneEntity(
+            frame_id=WORLD_FRAME, id="track",
+            lines=[loop(left, (0.2, 0.2, 0.2, 1.0), 0.3), loop(right, (0.2, 0.2, 0.2, 1.0), 0.3),
+                   loop(line, (0.1, 0.3, 0.9, 0.8), 0.15)])])
+        track.entities[0].timestamp.FromNanoseconds(0)
+        w.add_message(ch_track, log_time=0, publish_time=0, data=track.SerializeToString())
+        shown: set[int] = set()
+        for t in range(0, race["x"].shape[0], step):
+            ts = t * dt
+            ns = int(round(ts * 1e9))
+            now = {c for c in cars if active[t, c]}
+            update = SceneUpdate(deletions=[Deletion(type=Deletion.MATCHING_ID, id=f"car{c}")
+                                            for c in sorted(shown - now)])
+            for d in update.deletions:
+                d.timestamp.FromNanoseconds(ns)
+            transforms = FrameTransforms()
+            for c in sorted(now):
+                x, y, yaw = (float(race[k][t, c]) for k in ("x", "y", "yaw"))
+                rgb = _palette(c)
+                rgba = CONTACT_RGBA if race["contact"][t, c] >= 0 else (*rgb, 1.0)
+                color = Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
+                entity = update.entities.add(frame_id=WORLD_FRAME, id=f"car{c}")
+                entity.timestamp.FromNanoseconds(ns)
+                entity.cubes.append(Cube(pose=pose(x, y, yaw, CAR_HEIGHT_M / 2), color=color, size=size))
+                entity.texts.append(Text(pose=pose(x, y, 0.0, 2.5), billboard=True, font_size=14.0,
+                                         scale_invariant=True, color=color,
+                                         text=f"{c}: {float(race['vx'][t, c]) * 3.6:.0f} km/h"))
+                tf = transforms.transforms.add(parent_frame_id=WORLD_FRAME, child_frame_id=f"car{c}",
+                                               translation=Vector3(x=x, y=y), rotation=turn(yaw))
+                tf.timestamp.FromNanoseconds(ns)
+            shown = now
+            w.add_message(ch_scene, log_time=ns, publish_time=ns, data=update.SerializeToString())
+            w.add_message(ch_tf, log_time=ns, publish_time=ns, data=transforms.SerializeToString())
+            for c in sorted(now):
+                tele = {"t_s": ts, "car": c, **{k: float(race[f][t, c]) for k, f in _TELEMETRY_FIELDS},
+                        "speed_kph": float(race["vx"][t, c]) * 3.6, "tactic": int(race["tactic"][t, c]),
+                        "contact": int(race["contact"][t, c]), "wall": int(race["wall"][t, c])}
+                w.add_message(ch_tele[c], log_time=ns, publish_time=ns, data=json.dumps(tele).encode())
+        w.finish()
+        f.flush()
+        os.fsync(f.fileno())
     return path
 
 
@@ -208,8 +203,9 @@ def write_replay_gif(race: dict, shared: dict, path, *, rate_hz: float = 10.0, d
     frames = race["x"].shape[0] // step
     anim = FuncAnimation(fig, frame, frames=frames, blit=False)
     path = pathlib.Path(path)
-    tmp = path.with_name(path.name + ".tmp.gif")
-    anim.save(tmp, writer=PillowWriter(fps=rate_hz))
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        with atomic_file(path, ".gif") as tmp:
+            anim.save(tmp, writer=PillowWriter(fps=rate_hz))
+    finally:
+        plt.close(fig)
     return path
