@@ -27,7 +27,7 @@ from jaxrace.models.tpp import TPP, PlanConfig, TPPModelConfig, TPPPlanner, step
 FEATURES = FeatureConfig(past_s=0.1, ahead_m=20.0, ahead_step_m=2.0, horizons_s=(0.3, 0.5))
 TINY = TPPModelConfig(encoder=MobileNetConfig(width=0.25, num_blocks=3, head_channels=32, out_features=16, divisor=4),
                       flow=NAFConfig(num_layers=2, hidden=32, num_units=4, init_scale=0.3),
-                      plan=PlanConfig(num_starts=3, steps=30, lr=0.05))
+                      plan=PlanConfig(method="ascent", num_starts=3, steps=30, lr=0.05))
 
 
 def synthetic(config: FeatureConfig, b: int, seed: int = 0) -> TPPFeatures:
@@ -93,7 +93,8 @@ def test_horizon_nll_in_metres_is_a_marginal(model, planner):
     np.testing.assert_allclose(lp[:, 0], (std_steps[:, :n1] - logsig[:n1]).sum(-1) / n1, rtol=1e-4, atol=1e-4)
 
 
-def test_plan_is_a_local_maximum_better_than_every_start(model, planner):
+def test_ascent_plan_is_a_local_maximum_better_than_every_start(model, planner):
+    """The multi-start ascent (``method="ascent"``; the lattice has tests/test_planning.py)."""
     f = synthetic(FEATURES, 3, seed=4)
     paths, score = planner.plan_with_score(f)
     assert paths.shape == (3, FEATURES.num_future, 2)

@@ -14,6 +14,13 @@ forward, y left, metres):
   across models, horizons and sampling rates. A planner without a density
   (behaviour cloning) returns None.
 
+A planner may also take the previous plan: ``plan(features, previous,
+previous_valid)`` with ``previous`` (B, H, 2) its last plan advanced to the
+current time in the current ego frame and ``previous_valid`` (B,) False
+where there is none (the TPP's lattice search uses it as a candidate and as
+the centre of a consistency prior). The closed-loop driver passes it to
+planners whose ``plan`` has a ``previous`` argument.
+
 Learned models (TPP, BC, MTP, CSP, DIRL) and the simple
 :class:`ConstantVelocity` baseline all satisfy :class:`Planner`;
 :mod:`jaxrace.eval.open_loop` and the closed-loop driver use nothing else.

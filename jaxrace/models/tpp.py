@@ -36,11 +36,20 @@ target):
 
     L = -(1 / N) sum_{n=1}^{N} n log q(z_n | z_<n, c),    N = H.
 
-Planning (:meth:`TPP.plan`): the most likely path argmax_z log q(z | c),
-by a batched multi-start Adam ascent in standardised space (start 0 at the
-constant-velocity path, start 1 at the mean path, the others drawn from
-N(0, init_scale^2)); the encoders and the flow's context terms run once per
-scene; the start with the highest final log q wins.
+Planning (:meth:`TPP.plan`): the most likely path argmax log q(path | c).
+The encoders and the flow's context terms (:meth:`ConditionalNAF.condition`)
+run once per scene and are shared by every path scored for it. Two searches
+(:class:`PlanConfig` ``method``):
+
+* ``lattice`` (default): the flow's log q of a lattice of smooth candidate
+  paths in the track frame, the constant-velocity, race-line and mean paths
+  and the previous plan advanced, in one batched pass; the best feasible one
+  (inside the edges and the car's g-g envelope) under a consistency prior
+  towards the previous plan, refined by a few Adam steps
+  (:mod:`jaxrace.models.lattice`);
+* ``ascent``: a batched multi-start Adam ascent in standardised space (start
+  0 at the constant-velocity path, start 1 at the mean path, the others drawn
+  from N(0, init_scale^2)); the start with the highest final log q wins.
 """
 
 from __future__ import annotations
@@ -52,14 +61,15 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
-import optax
 from flax import nnx
 
 from jaxrace.data.features import FeatureConfig, TPPFeatures
 from jaxrace.errors import JaxraceError
+from jaxrace.models.lattice import adam_ascent, plan_lattice
 from jaxrace.models.mobilenet import MobileNet1D, MobileNetConfig
 from jaxrace.models.naf import ConditionalNAF, NAFConfig
 from jaxrace.models.planner import constant_velocity_path, horizon_means
+from jaxrace.vehicle.params import VehicleParams
 
 POSITION_SCALE_M = 50.0  # input positions are divided by this
 SPEED_SCALE_MPS = 50.0  # input speeds are divided by this
@@ -67,41 +77,83 @@ MIN_STD_M = 1e-3  # floor of the target standard deviation, m
 _PAST_SCALE = np.array([1 / POSITION_SCALE_M, 1 / POSITION_SCALE_M, 1.0, 1 / SPEED_SCALE_MPS], np.float32)
 
 
+METHODS = ("lattice", "ascent")
+
+
 @dataclasses.dataclass(frozen=True)
 class PlanConfig:
     """Most-likely-path search (static, hashable).
 
-    The ascent is slow to converge: on the CPU-recipe TPP of the tables
-    (solo validation scenes, 1 s) the most likely path's RMSE was 1.90 m
-    after 50 Adam steps at lr 0.1, 1.81 m after 100 at 0.03, 1.08 m after
-    200, 0.49 m after 400 and 0.51 m after 1000, with the density (and so
-    the NLL) the same; hence 400 steps at 0.03.
+    ``method="lattice"`` (the default): the best feasible path of a candidate
+    lattice scored in one batched pass of the flow, refined by a few Adam
+    steps, with a consistency prior towards the previous plan
+    (:mod:`jaxrace.models.lattice`). ``method="ascent"``: parallel Adam
+    ascents from the constant-velocity path, the mean path and random starts
+    (module docstring), the study's search. The ascent converges slowly: it
+    takes a few hundred steps at lr 0.03 before the path stops moving (the
+    flow is very peaked near its mode, so the gradient is a poor guide far
+    from it), hence the default 400.
 
     Attributes:
-      num_starts: parallel Adam ascents per scene.
-      steps: Adam steps.
-      lr: Adam learning rate, standardised units.
-      init_scale: standard deviation of the random starts, standardised units.
-      seed: key of the random starts.
+      method: "lattice" or "ascent".
+      num_starts: ascent: parallel Adam ascents per scene.
+      steps: ascent: Adam steps.
+      lr: ascent: Adam learning rate, standardised units.
+      init_scale: ascent: standard deviation of the random starts, standardised units.
+      seed: ascent: key of the random starts.
+      num_offsets: lattice: end offsets evenly across the track.
+      num_speeds: lattice: speed profiles (constant accelerations around the current one).
+      accel_step_mps2: lattice: spacing of the speed profiles' accelerations, m/s^2.
+      blend_s: lattice: a lateral profile reaches its end offset at v_0 blend_s metres ahead, s.
+      edge_margin_m: lattice: the car's centre stays this far inside the edges (end offsets and
+        feasibility), m.
+      gg_margin: lattice: the g-g envelope is this times the flat-road limits
+        (:mod:`jaxrace.models.lattice` says why it exceeds 1).
+      max_speed_mps: lattice: the track frame reaches far enough for this speed, m/s.
+      refine_steps: lattice: Adam steps refining the best candidate (0: none).
+      refine_lr: lattice: their learning rate, standardised units.
+      refine_min_gain: lattice: the refined path replaces the candidate when it raises the
+        objective by more than this, nats.
+      consistency_weight: lattice: lambda of the consistency prior, nats per m^2 per point
+        (0: none; used when a previous plan is given).
     """
 
+    method: str = "lattice"
     num_starts: int = 5
     steps: int = 400
     lr: float = 0.03
     init_scale: float = 1.0
     seed: int = 0
+    num_offsets: int = 7
+    num_speeds: int = 5
+    accel_step_mps2: float = 0.75
+    blend_s: float = 1.5
+    edge_margin_m: float = 0.5
+    gg_margin: float = 2.0
+    max_speed_mps: float = 100.0
+    refine_steps: int = 5
+    refine_lr: float = 0.03
+    refine_min_gain: float = 0.01
+    consistency_weight: float = 0.5
 
     def __post_init__(self):
-        for name in ("num_starts", "steps"):
+        if self.method not in METHODS:
+            raise JaxraceError(f"PlanConfig.method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        for name in ("num_starts", "steps", "num_offsets", "num_speeds"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise JaxraceError(f"PlanConfig.{name} must be a positive integer, got {v!r}")
-        for name in ("lr", "init_scale"):
+        v = self.refine_steps
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise JaxraceError(f"PlanConfig.refine_steps must be an integer >= 0, got {v!r}")
+        for name in ("lr", "init_scale", "accel_step_mps2", "blend_s", "edge_margin_m", "gg_margin",
+                     "max_speed_mps", "refine_lr", "refine_min_gain", "consistency_weight"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise JaxraceError(f"PlanConfig.{name} must be a finite number >= 0, got {v!r}")
-        if self.lr == 0:
-            raise JaxraceError("PlanConfig.lr must be > 0")
+        for name in ("lr", "refine_lr", "blend_s", "gg_margin", "max_speed_mps"):
+            if getattr(self, name) == 0:
+                raise JaxraceError(f"PlanConfig.{name} must be > 0")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -257,28 +309,43 @@ class TPP(nnx.Module):
 
     # Planning.
 
-    def plan(self, f: TPPFeatures, config: PlanConfig | None = None, context=None):
+    def plan(self, f: TPPFeatures, config: PlanConfig | None = None, context=None, *, previous=None,
+             previous_valid=None, vehicle: VehicleParams | None = None):
         """Most likely future paths.
 
         Args:
           f: features (B, ...).
           config: search settings (default ``self.config.plan``).
           context: (B, 384) :meth:`context` of ``f`` if already computed.
+          previous: lattice: (B, H, 2) the previous plan advanced to now (ego frame, m), a
+            candidate and the centre of the consistency prior; None: no previous plan.
+          previous_valid: lattice: (B,) bool, where ``previous`` holds a plan (default all).
+          vehicle: lattice: the car of the g-g envelope (default AV-21).
 
         Returns:
           (paths (B, H, 2) metres ego frame, log q (B,) of each path in
           standardised units).
         """
+        cfg = self.config.plan if config is None else config
         c = self.context(f) if context is None else context
-        cv = constant_velocity_path(f, self.features)
-        return self.plan_from_context(c, config, base=self.base_path(f), init=cv)
+        base = self.base_path(f)
+        if cfg.method == "ascent":
+            return self.plan_ascent(c, cfg, base=base, init=constant_velocity_path(f, self.features))
+        cond = tuple(x[:, None, :] for x in self.flow.condition(c))  # shared by every candidate of a scene
+        base_n = base[:, None]
+        mean = self.destandardize(jnp.zeros((base.shape[0], 1, 2 * self.num_future)), base_n)
+        paths, score, _ = plan_lattice(
+            lambda z: jnp.sum(self.step_log_prob_std(z, cond), axis=-1),
+            lambda p: self.standardize(p, base_n), lambda z: self.destandardize(z, base_n),
+            f, self.features, cfg, vehicle=vehicle, extra=mean, previous=previous, previous_valid=previous_valid)
+        return paths, score
 
-    def plan_from_context(self, context, config: PlanConfig | None = None, base=None, init=None):
-        """:meth:`plan` given the (B, 384) context: the encoders do not run.
+    def plan_ascent(self, context, config: PlanConfig | None = None, base=None, init=None):
+        """The multi-start ascent (``method="ascent"``) given the (B, 384) context: the encoders do not run.
 
         Args:
           context: (B, 384).
-          config: search settings (default ``self.config.plan``).
+          config: search settings (default ``self.config.plan``; its ascent fields).
           base: (B, H, 2) :meth:`base_path` of the features (None: zero).
           init: (B, H, 2) metres, the first start (:meth:`plan` passes the
             constant-velocity path); None: the first start is the mean path.
@@ -295,17 +362,9 @@ class TPP(nnx.Module):
         fixed = [jnp.zeros((b, d))] if init is None else [self.standardize(init, base), jnp.zeros((b, d))]
         fixed = jnp.stack(fixed[:s], axis=1)  # (B, F, D)
         z0 = jnp.concatenate([fixed, jnp.broadcast_to(z0[fixed.shape[1]:], (b, s - fixed.shape[1], d))], axis=1)
-        objective = lambda z: -jnp.sum(self.step_log_prob_std(z, cond))  # noqa: E731 (starts are independent)
-        tx = optax.adam(cfg.lr)
-
-        def step(carry, _):
-            z, state = carry
-            g = jax.grad(objective)(z)
-            updates, state = tx.update(g, state, z)
-            return (optax.apply_updates(z, updates), state), None
-
-        (z, _), _ = jax.lax.scan(step, (z0, tx.init(z0)), None, length=cfg.steps)
-        score = jnp.sum(self.step_log_prob_std(z, cond), axis=-1)  # (B, S)
+        objective = lambda z: jnp.sum(self.step_log_prob_std(z, cond), axis=-1)  # noqa: E731
+        z = adam_ascent(objective, z0, cfg.steps, cfg.lr)
+        score = objective(z)  # (B, S)
         best = jnp.argmax(score, axis=-1)
         z_best = jnp.take_along_axis(z, best[:, None, None], axis=1)[:, 0]
         return self.destandardize(z_best, base), jnp.take_along_axis(score, best[:, None], axis=1)[:, 0]
@@ -329,21 +388,26 @@ class TPPPlanner:
     Args:
       model: the TPP (its current parameters are captured).
       plan_config: search settings (default the model's).
+      vehicle: the car of the lattice's g-g envelope (default AV-21).
     """
 
-    def __init__(self, model: TPP, plan_config: PlanConfig | None = None):
+    def __init__(self, model: TPP, plan_config: PlanConfig | None = None, vehicle: VehicleParams | None = None):
         self.feature_config = model.features
         self.plan_config = model.config.plan if plan_config is None else plan_config
         if not isinstance(self.plan_config, PlanConfig):
             raise JaxraceError(f"plan_config must be a PlanConfig, got {type(self.plan_config).__name__}")
+        if vehicle is not None and not isinstance(vehicle, VehicleParams):
+            raise JaxraceError(f"vehicle must be a VehicleParams, got {type(vehicle).__name__}")
+        self.vehicle = vehicle
         self.graphdef, self.state = nnx.split(model)
         cfg = self.plan_config
 
         def _context(state, f):
             return nnx.merge(self.graphdef, state).context(f)
 
-        def _plan(state, f, c):
-            return nnx.merge(self.graphdef, state).plan(f, cfg, context=c)
+        def _plan(state, f, c, previous, previous_valid, vehicle):
+            return nnx.merge(self.graphdef, state).plan(f, cfg, context=c, previous=previous,
+                                                        previous_valid=previous_valid, vehicle=vehicle)
 
         def _log_prob(state, f, c):
             return nnx.merge(self.graphdef, state).log_prob(f, c)
@@ -360,12 +424,15 @@ class TPPPlanner:
         """(B, 384) encoder output."""
         return self._context(self.state, features)
 
-    def plan(self, features: TPPFeatures) -> jax.Array:
-        return self.plan_with_score(features)[0]
+    def plan(self, features: TPPFeatures, previous=None, previous_valid=None) -> jax.Array:
+        """(B, H, 2) most likely paths; ``previous`` (B, H, 2) and ``previous_valid`` (B,): the
+        previous plans advanced to now, for the lattice's consistency prior (:meth:`TPP.plan`)."""
+        return self.plan_with_score(features, previous=previous, previous_valid=previous_valid)[0]
 
-    def plan_with_score(self, features: TPPFeatures, context=None):
+    def plan_with_score(self, features: TPPFeatures, context=None, previous=None, previous_valid=None):
         """(paths (B, H, 2), log q (B,) standardised)."""
-        return self._plan(self.state, features, self.context(features) if context is None else context)
+        c = self.context(features) if context is None else context
+        return self._plan(self.state, features, c, previous, previous_valid, self.vehicle)
 
     def log_prob(self, features: TPPFeatures, context=None) -> jax.Array:
         return self._log_prob(self.state, features, self.context(features) if context is None else context)
