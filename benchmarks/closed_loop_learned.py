@@ -25,7 +25,7 @@ import jax
 from jaxrace._cache import enable_compilation_cache
 from jaxrace.control.forward import forward_driver
 from jaxrace.data.features import FeatureConfig
-from jaxrace.drivers.learned import load_planner_checkpoint, planner_driver, planner_function
+from jaxrace.drivers.learned import load_planner_checkpoint, planner_driver, planner_function, with_plan_settings
 from jaxrace.errors import JaxraceError
 from jaxrace.eval.closed_loop import ClosedLoopConfig, json_rows, markdown_table, report_rows, run_closed_loop
 from jaxrace.models.planner import ConstantVelocity
@@ -51,10 +51,14 @@ def main(argv=None):
                     help="LABEL=FOLDER, a planner folder or TPP run folder (repeat)")
     ap.add_argument("--rcp", default=None, help="RCP policy folder (default: the forward controller alone)")
     ap.add_argument("--plan-every", type=int, default=10, help="steps between plans (10: 10 Hz)")
-    ap.add_argument("--plan-steps", type=int, default=None, help="Adam steps of the TPP's path search")
+    ap.add_argument("--plan-method", choices=("lattice", "ascent"), default=None,
+                    help="the TPP's most-likely-path search (default the model's)")
+    ap.add_argument("--plan-steps", type=int, default=None,
+                    help="Adam steps of the TPP's path search: the ascent's, or the lattice's refinement")
     ap.add_argument("--speed", default="plan", choices=("plan", "profile"))
-    ap.add_argument("--keep-distance", action="store_true",
-                    help="cap the learned driver's acceleration by the experts' following-distance rule")
+    ap.add_argument("--keep-distance", action=argparse.BooleanOptionalAction, default=True,
+                    help="the driver's keep-distance layer: cap its acceleration by the experts' following-distance "
+                         "rule (default on; --no-keep-distance measures the driver without it)")
     ap.add_argument("--no-references", action="store_true", help="skip the constant-velocity and forward rows")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -62,16 +66,12 @@ def main(argv=None):
     track = builtin_track(args.track)
     slot = int(args.grid_slot) if args.grid_slot.isdigit() else args.grid_slot
     config = ClosedLoopConfig(num_cars=args.cars, laps=args.laps, grid_slot=slot, opponents=args.opponents)
-    plan_config = None
-    if args.plan_steps is not None:
-        from jaxrace.models.tpp import PlanConfig
-
-        plan_config = PlanConfig(steps=args.plan_steps)
-
     egos = []  # (label, driver, planner name)
     features = FeatureConfig()  # of the constant-velocity row: the first planner's, else the defaults
     for i, (label, path) in enumerate(args.planner):
-        name, planner = load_planner_checkpoint(path, plan_config)
+        name, planner = load_planner_checkpoint(path)
+        if name == "tpp" and (args.plan_method is not None or args.plan_steps is not None):
+            planner = with_plan_settings(planner, method=args.plan_method, steps=args.plan_steps)
         if i == 0:
             features = planner_function(planner)[1]
         egos.append((label, planner_driver(track, planner, rcp_policy=args.rcp, plan_every_steps=args.plan_every,

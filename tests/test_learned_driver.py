@@ -217,6 +217,8 @@ def test_checkpoint_round_trip_and_registry(track, tmp_path):
     f = jax.tree.map(lambda x: x[None], tpp_features(fc, track, RaceArrays(pose=pose, s=s), fc.past_steps, 0))
     np.testing.assert_allclose(np.asarray(ds.plan[0]), np.asarray(ref_plan(f)[0]), atol=1e-4)
     np.testing.assert_allclose(np.asarray(jax.jit(plan)(f)), np.asarray(ref_plan(f)), atol=1e-6)
+    with pytest.raises(JaxraceError, match="apply to a TPP"):
+        make_driver("learned", track, planner=str(tmp_path / "bc"), plan_method="ascent")
     cv = make_driver("learned", track, planner="constant_velocity", features=fc, plan_every_steps=5)
     assert cv.init(None, params, state).plan.shape == (1, fc.num_future, 2)
 
@@ -251,7 +253,7 @@ def test_bad_planner_and_registry_options(track, tmp_path):
     with pytest.raises(JaxraceError, match="plan_hz"):
         learned_from_options(track, planner="constant_velocity", plan_hz=30)
     with pytest.raises(JaxraceError, match="plan_steps"):
-        learned_from_options(track, planner="constant_velocity", plan_steps=0)
+        learned_from_options(track, planner="constant_velocity", plan_steps=-1)
     with pytest.raises(JaxraceError, match="RCP policy folder"):
         learned_from_options(track, planner="constant_velocity", rcp=str(tmp_path))
     params, state = _solo(track)
@@ -288,10 +290,16 @@ def test_keep_distance_brakes_behind_a_slow_car(track):
     veh = av21()
     params = race_params(track, veh, 2)
     state = init_state(params, [100.0, 125.0], [0.0, 0.0], [80.0, 60.0], [True, True])
-    plain = planner_driver(track, RaceLinePlanner(FC), speed="profile")
-    kept = planner_driver(track, RaceLinePlanner(FC), speed="profile", keep_distance=True)
+    plain = planner_driver(track, RaceLinePlanner(FC), speed="profile", keep_distance=False)
+    kept = planner_driver(track, RaceLinePlanner(FC), speed="profile")  # the layer is on by default
     u0, _ = plain.act(plain.init(None, params, state), params, state, jr.PRNGKey(0))
     u1, _ = kept.act(kept.init(None, params, state), params, state, jr.PRNGKey(0))
     assert float(u1.accel[0]) < 0.0 < float(u0.accel[0])  # the plan alone would not brake
     assert float(u1.accel[0]) == pytest.approx(float(following_accel_cap(params, state, 0)), rel=1e-4)
     np.testing.assert_allclose(np.asarray(u1.steer), np.asarray(u0.steer))
+    # the registry's option (``--ego-option keep_distance=false``) turns it off
+    off = make_driver("learned", track, planner="constant_velocity", features=FC, keep_distance=False)
+    on = make_driver("learned", track, planner="constant_velocity", features=FC)
+    u_off, _ = off.act(off.init(None, params, state), params, state, jr.PRNGKey(0))
+    u_on, _ = on.act(on.init(None, params, state), params, state, jr.PRNGKey(0))
+    assert float(u_on.accel[0]) < 0.0 < float(u_off.accel[0])

@@ -8,10 +8,24 @@ Per driven car slot, every step (0.01 s):
    :class:`~jaxrace.data.features.TPPFeatures` are built from that history,
    the planner returns its ego-frame path (H, 2) and the path becomes a new
    :class:`~jaxrace.control.forward.Reference` (below); between plans the
-   last reference is kept;
+   last reference is kept. The state keeps the last plan and the pose it was
+   made at; the next planning step hands it to the planner advanced by the
+   time since (:func:`advance_plan`: the old path from t = dt on, in the new
+   ego frame), with a flag that is False before the first plan. The TPP's
+   lattice search takes it as a candidate and as the centre of its
+   consistency prior (:mod:`jaxrace.models.lattice`), so the plan changes
+   only where the density says so; planners without a ``previous`` argument
+   ignore it;
 3. the forward controller tracks the reference, plus the RCP residual when a
    policy is given (:func:`jaxrace.drivers.rcp.policy_controls`, its inputs
-   taken relative to the planned reference).
+   taken relative to the planned reference);
+4. the keep-distance layer (``keep_distance``, on by default): the
+   acceleration command is capped by :func:`following_accel_cap`, the
+   experts' own following-distance rule behind the nearest car ahead in the
+   lane, v <= v_lead + k (gap - g_min). It is a safety layer of this driver
+   outside the learned policies (the plans are not collision-free at racing
+   speed); ``keep_distance=False`` (``--ego-option keep_distance=false`` of
+   ``jaxrace evaluate closed-loop``) measures the driver without it.
 
 Path -> reference (a lane offset from the race line, on the track's points).
 The planned points p_1..p_H (ego frame) go to the world frame,
@@ -59,6 +73,8 @@ Registered as ``"learned"`` (:func:`learned_from_options`).
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import os
 from typing import Callable, Sequence
 
@@ -68,7 +84,7 @@ import numpy as np
 from flax import nnx, struct
 
 from jaxrace.control.forward import ForwardConfig, Reference, make_forward_controller, raceline_reference
-from jaxrace.data.features import FeatureConfig, RaceArrays, TPPFeatures, tpp_features
+from jaxrace.data.features import FeatureConfig, RaceArrays, tpp_features
 from jaxrace.data.format import SAMPLE_RATE_HZ
 from jaxrace.envs.race_env import History, init_history, push_history
 from jaxrace.errors import JaxraceError
@@ -126,13 +142,24 @@ def following_accel_cap(params, state, car):
 # Planners.
 
 
-def planner_function(planner) -> tuple[Callable[[TPPFeatures], jax.Array], FeatureConfig]:
-    """A pure batched ``plan(features (B, ...)) -> (B, H, 2)`` and the feature settings of ``planner``.
+def _takes_previous(fn) -> bool:
+    try:
+        return "previous" in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def planner_function(planner) -> tuple[Callable[..., jax.Array], FeatureConfig]:
+    """A pure batched ``plan(features (B, ...), previous=None, previous_valid=None) -> (B, H, 2)`` and the
+    feature settings of ``planner``.
 
     Accepts a :class:`~jaxrace.models.planner.Planner` (``feature_config`` and
     ``plan``), a Flax NNX planner model (split once; merged inside the trace so
     the traced plan never mutates the caller's module) or a raw TPP
-    (``features``; its ``plan`` returns ``(paths, score)``).
+    (``features``; its ``plan`` returns ``(paths, score)``). ``previous``
+    (B, H, 2), the previous plans advanced to now, and ``previous_valid`` (B,)
+    reach planners whose ``plan`` takes a ``previous`` argument (the TPP's
+    lattice search); the others ignore them.
 
     Raises:
       JaxraceError: ``planner`` is none of these.
@@ -143,16 +170,18 @@ def planner_function(planner) -> tuple[Callable[[TPPFeatures], jax.Array], Featu
     if not isinstance(features, FeatureConfig) or not callable(getattr(planner, "plan", None)):
         raise JaxraceError(f"planner must have a FeatureConfig feature_config and a plan method, got "
                            f"{type(planner).__name__}")
+    takes_previous = _takes_previous(planner.plan)
     if isinstance(planner, nnx.Module):
         graphdef, state = nnx.split(planner)
 
-        def plan(f):
-            return nnx.merge(graphdef, state).plan(f)
+        def plan(f, **kw):
+            return nnx.merge(graphdef, state).plan(f, **kw)
     else:
         plan = planner.plan
 
-    def paths(f):
-        out = plan(f)
+    def paths(f, previous=None, previous_valid=None):
+        kw = dict(previous=previous, previous_valid=previous_valid) if takes_previous else {}
+        out = plan(f, **kw)
         return out[0] if isinstance(out, tuple) else out
 
     return paths, features
@@ -193,6 +222,40 @@ def load_planner_checkpoint(path: str, plan_config=None):
         return "tpp", TPPPlanner(model, plan_config)
     raise JaxraceError(f"{path}: not a planner folder (no {PLANNER_FILE}) nor a TPP run folder "
                        f"(config.json and model/)")
+
+
+def with_plan_settings(planner, *, method: str | None = None, steps: int | None = None,
+                       consistency_weight: float | None = None, vehicle: VehicleParams | None = None):
+    """A TPP planner with other most-likely-path search settings (None keeps the model's).
+
+    Args:
+      planner: a :class:`~jaxrace.models.tpp.TPPPlanner` or a raw TPP.
+      method: "lattice" or "ascent".
+      steps: Adam steps of the search: the ascent's ``steps`` or the lattice's ``refine_steps``.
+      consistency_weight: the lattice's consistency prior, nats per m^2.
+      vehicle: the car of the lattice's g-g envelope.
+
+    Returns:
+      a :class:`~jaxrace.models.tpp.TPPPlanner`.
+
+    Raises:
+      JaxraceError: ``planner`` is not a TPP, or a bad setting.
+    """
+    from jaxrace.models.tpp import TPP, TPPPlanner
+
+    if isinstance(planner, TPP):
+        planner = TPPPlanner(planner)
+    if not isinstance(planner, TPPPlanner):
+        raise JaxraceError(f"plan_method, plan_steps and consistency_weight apply to a TPP, got a "
+                           f"{type(planner).__name__}")
+    cfg = planner.plan_config
+    if method is not None:
+        cfg = dataclasses.replace(cfg, method=method)
+    if consistency_weight is not None:
+        cfg = dataclasses.replace(cfg, consistency_weight=consistency_weight)
+    if steps is not None:
+        cfg = dataclasses.replace(cfg, **{"steps" if cfg.method == "ascent" else "refine_steps": steps})
+    return TPPPlanner(planner.model, cfg, planner.vehicle if vehicle is None else vehicle)
 
 
 # ---------------------------------------------------------------------------
@@ -296,6 +359,36 @@ def reference_from_offsets(track: Track, ey, v, ax) -> Reference:
     return Reference(ey=ey, slope=slope, kappa=kappa, v=v, ax=ax)
 
 
+def advance_plan(path, then, now, dt_s: float, rate_hz: float):
+    """The plan made at pose ``then``, ``dt_s`` later, in the ego frame of pose ``now``.
+
+    Point n of the result is the old plan at time dt_s + n / rate: linear
+    between its points (its point 0 is ``then`` itself), extrapolated beyond
+    its last point along its last segment. With dt_s = 0 and ``now`` =
+    ``then`` it is the plan itself.
+
+    Args:
+      path: (H, 2) the plan, ego frame of ``then``, m, at ``rate_hz``.
+      then, now: (3,) world x, y (m), yaw (rad).
+      dt_s: time since the plan was made, s.
+      rate_hz: the plan's sampling rate, Hz.
+
+    Returns:
+      (H, 2) m.
+    """
+    h = path.shape[0]
+    c, sn = jnp.cos(then[2]), jnp.sin(then[2])
+    world = then[:2] + jnp.stack([c * path[:, 0] - sn * path[:, 1], sn * path[:, 0] + c * path[:, 1]], -1)
+    pts = jnp.concatenate([then[None, :2], world])  # (H + 1, 2) at t = 0, 1 / rate, ...
+    q = dt_s * rate_hz + jnp.arange(1, h + 1, dtype=jnp.float32)
+    i = jnp.clip(jnp.floor(q).astype(jnp.int32), 0, h - 1)
+    frac = (q - i)[:, None]
+    p = pts[i] + frac * (pts[i + 1] - pts[i])
+    d = p - now[:2]
+    c, sn = jnp.cos(now[2]), jnp.sin(now[2])
+    return jnp.stack([c * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + c * d[:, 1]], -1)
+
+
 def path_frenet(track: Track, path, origin, s0):
     """Frenet (s (H,), ey (H,)) of an ego-frame path (H, 2) of a car at world pose
     ``origin`` (x, y, yaw) and progress ``s0`` (m, counts laps).
@@ -379,13 +472,15 @@ class LearnedState:
       history: pose history of every car (:class:`~jaxrace.envs.race_env.History`).
       ref: Reference with (K, N) leaves: each driven car's current planned reference.
       plan: (K, H, 2) the last planned ego-frame paths, m.
+      plan_origin: (K, 3) world x, y (m) and yaw (rad) of each car when ``plan`` was made.
       step: () int32 steps acted.
-      num_plans: (K,) int32 plans made for each driven car.
+      num_plans: (K,) int32 plans made for each driven car (0: ``plan`` is not a plan yet).
     """
 
     history: History
     ref: Reference
     plan: jnp.ndarray
+    plan_origin: jnp.ndarray
     step: jnp.ndarray
     num_plans: jnp.ndarray
 
@@ -416,7 +511,7 @@ def _car_slots(cars) -> tuple[int, ...]:
 def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: int = 10,
                    features: FeatureConfig | None = None, cars: int | Sequence[int] = 0, speed: str = "plan",
                    vehicle: VehicleParams | None = None, forward_config: ForwardConfig | None = None,
-                   edge_margin_m: float = 1.5, keep_distance: bool = False) -> Driver:
+                   edge_margin_m: float = 1.5, keep_distance: bool = True) -> Driver:
     """A trajectory planner plus the forward controller (and RCP residual) as a Driver.
 
     Args:
@@ -437,9 +532,11 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
         one would compound over replans, each plan starting from the speed the
         last one left). Pass the tuning the RCP was trained with when it matters.
       edge_margin_m: m the reference keeps inside the track edges.
-      keep_distance: cap the acceleration by the experts' following-distance
-        rule behind the nearest car in the lane (:func:`following_accel_cap`),
-        a safety layer outside the learned policy (off: the study's driver).
+      keep_distance: the keep-distance layer (module docstring): cap the
+        acceleration by the experts' following-distance rule behind the
+        nearest car in the lane (:func:`following_accel_cap`). On by
+        default; False measures the planner and controller alone (the
+        study's driver had no such layer).
 
     Returns:
       Driver(init, act) with :class:`LearnedState` as its state.
@@ -485,9 +582,10 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
     pad = features.future_steps
     car_idx = jnp.asarray(slots, jnp.int32)
     ref0 = raceline_reference(track)
+    plan_dt_s = plan_every_steps / SAMPLE_RATE_HZ  # time between plans
 
     def plan_batch(per, trk):
-        hist, car = per
+        hist, car, old_plan, old_origin, has_plan = per
 
         def feats(h, c):
             # The extractor also reads the future rows; pad them with the current pose (unused).
@@ -496,12 +594,14 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
             return tpp_features(features, trk, RaceArrays(pose=pose, s=s), rows, c)
 
         f = jax.vmap(feats)(hist, car)
-        paths = plan_fn(f).astype(jnp.float32)
+        origin = jax.vmap(lambda h, c: h.pose[-1, c, :3])(hist, car)
+        previous = jax.vmap(lambda p, o, n: advance_plan(p, o, n, plan_dt_s, rate))(old_plan, old_origin, origin)
+        paths = plan_fn(f, previous, has_plan).astype(jnp.float32)
 
         def one_ref(h, c, path):
             return plan_reference(trk, path, h.pose[-1, c, :3], h.s[-1, c], speed, rate, edge_margin_m)
 
-        return jax.vmap(one_ref)(hist, car, paths), paths
+        return jax.vmap(one_ref)(hist, car, paths), paths, origin
 
     def init(key, params, state) -> LearnedState:
         if state.active.shape[0] <= max(slots):
@@ -509,17 +609,19 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
         k = len(slots)
         ref = jax.tree.map(lambda x: jnp.broadcast_to(x, (k,) + x.shape), ref0)
         return LearnedState(history=init_history(features, state), ref=ref,
-                            plan=jnp.zeros((k, num_future, 2), jnp.float32), step=jnp.zeros((), jnp.int32),
+                            plan=jnp.zeros((k, num_future, 2), jnp.float32),
+                            plan_origin=jnp.zeros((k, 3), jnp.float32), step=jnp.zeros((), jnp.int32),
                             num_plans=jnp.zeros((k,), jnp.int32))
 
     def act(ds: LearnedState, params, state, key):
         hist = push_history(ds.history, state)
         due = ds.step % plan_every_steps == 0
 
-        def update(car, ref, plan):
-            return gated_update(plan_batch, due, (hist, car), params.track, (ref, plan))
+        def update(car, ref, plan, origin, count):
+            return gated_update(plan_batch, due, (hist, car, plan, origin, count > 0), params.track,
+                                (ref, plan, origin))
 
-        ref, plan = jax.vmap(update)(car_idx, ds.ref, ds.plan)
+        ref, plan, origin = jax.vmap(update)(car_idx, ds.ref, ds.plan, ds.plan_origin, ds.num_plans)
 
         def control(car, r):
             take = lambda x: x[car]  # noqa: E731
@@ -534,7 +636,7 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
         c = state.active.shape[0]
         zeros = jnp.zeros(c, jnp.float32)
         controls = Controls(steer=zeros.at[car_idx].set(u.steer), accel=zeros.at[car_idx].set(u.accel))
-        new = LearnedState(history=hist, ref=ref, plan=plan, step=ds.step + 1,
+        new = LearnedState(history=hist, ref=ref, plan=plan, plan_origin=origin, step=ds.step + 1,
                            num_plans=ds.num_plans + due.astype(jnp.int32))
         return controls, new
 
@@ -558,7 +660,8 @@ def _plan_steps(plan_every_steps, plan_hz) -> int:
 
 def learned_from_options(track, vehicle=None, *, planner: str | None = None, rcp: str | None = None,
                          plan_every_steps: int = 10, plan_hz: float | None = None, features: FeatureConfig | None = None,
-                         plan_steps: int | None = None, **options) -> Driver:
+                         plan_method: str | None = None, plan_steps: int | None = None,
+                         consistency_weight: float | None = None, **options) -> Driver:
     """The ``"learned"`` registry factory.
 
     Options:
@@ -566,25 +669,29 @@ def learned_from_options(track, vehicle=None, *, planner: str | None = None, rcp
         or ``"constant_velocity"`` (needs ``features``, default FeatureConfig()).
       rcp: an RCP policy folder (None: the forward controller alone).
       plan_every_steps / plan_hz: the planning rate (plan_hz must divide 100 Hz).
-      plan_steps: Adam steps of a TPP's most-likely-path search (None: the model's).
+      plan_method: a TPP's most-likely-path search, "lattice" or "ascent"
+        (:class:`~jaxrace.models.tpp.PlanConfig`; None: the model's).
+      plan_steps: Adam steps of that search: the ascent's steps, or the
+        lattice's refinement steps (None: the model's).
+      consistency_weight: the lattice's consistency prior, nats per m^2 (None: the model's).
+      keep_distance: the keep-distance layer (default True; False: the planner and controller alone).
       the rest: :func:`planner_driver`'s keywords (cars, speed, forward_config, edge_margin_m).
     """
     from jaxrace.models.planner import ConstantVelocity
 
     if planner is None:
         raise JaxraceError("the learned driver needs planner=<planner folder, TPP run folder or 'constant_velocity'>")
-    if plan_steps is not None and (isinstance(plan_steps, bool) or not isinstance(plan_steps, int) or plan_steps < 1):
-        raise JaxraceError(f"plan_steps must be an integer >= 1, got {plan_steps!r}")
+    if plan_steps is not None and (isinstance(plan_steps, bool) or not isinstance(plan_steps, int) or plan_steps < 0):
+        raise JaxraceError(f"plan_steps must be an integer >= 0, got {plan_steps!r}")
     steps = _plan_steps(plan_every_steps, plan_hz)
     if planner == "constant_velocity":
         model = ConstantVelocity(FeatureConfig() if features is None else features)
     else:
-        plan_config = None
-        if plan_steps is not None:
-            from jaxrace.models.tpp import PlanConfig
-
-            plan_config = PlanConfig(steps=plan_steps)
-        _, model = load_planner_checkpoint(planner, plan_config)
+        name, model = load_planner_checkpoint(planner)
+        search = plan_method is not None or plan_steps is not None or consistency_weight is not None
+        if search or (vehicle is not None and name == "tpp"):  # the TPP's g-g envelope is the driven car's
+            model = with_plan_settings(model, method=plan_method, steps=plan_steps,
+                                       consistency_weight=consistency_weight, vehicle=vehicle)
     return planner_driver(track, model, rcp_policy=rcp, plan_every_steps=steps, features=features, vehicle=vehicle,
                           **options)
 
@@ -594,7 +701,8 @@ def _register():
 
     register("learned", learned_from_options,
              "a trajectory planner (planner=<folder>|'constant_velocity') tracked by the forward controller "
-             "(+ rcp=<policy folder>), plan_every_steps / plan_hz")
+             "(+ rcp=<policy folder>), plan_every_steps / plan_hz, keep_distance (default true), "
+             "plan_method (lattice|ascent), plan_steps, consistency_weight")
 
 
 _register()
