@@ -55,6 +55,8 @@ def main(argv=None):
                     help="the TPP's most-likely-path search (default the model's)")
     ap.add_argument("--plan-steps", type=int, default=None,
                     help="Adam steps of the TPP's path search: the ascent's, or the lattice's refinement")
+    ap.add_argument("--consistency-weight", type=float, default=None,
+                    help="the lattice's consistency prior, nats per m^2 (default the model's; 0: none)")
     ap.add_argument("--speed", default="plan", choices=("plan", "profile"))
     ap.add_argument("--keep-distance", action=argparse.BooleanOptionalAction, default=True,
                     help="the driver's keep-distance layer: cap its acceleration by the experts' following-distance "
@@ -70,8 +72,9 @@ def main(argv=None):
     features = FeatureConfig()  # of the constant-velocity row: the first planner's, else the defaults
     for i, (label, path) in enumerate(args.planner):
         name, planner = load_planner_checkpoint(path)
-        if name == "tpp" and (args.plan_method is not None or args.plan_steps is not None):
-            planner = with_plan_settings(planner, method=args.plan_method, steps=args.plan_steps)
+        if name == "tpp" and any(v is not None for v in (args.plan_method, args.plan_steps, args.consistency_weight)):
+            planner = with_plan_settings(planner, method=args.plan_method, steps=args.plan_steps,
+                                         consistency_weight=args.consistency_weight)
         if i == 0:
             features = planner_function(planner)[1]
         egos.append((label, planner_driver(track, planner, rcp_policy=args.rcp, plan_every_steps=args.plan_every,
@@ -90,7 +93,8 @@ def main(argv=None):
         t0 = time.perf_counter()
         result = run_closed_loop(track, driver, num_races=args.races, config=config, seed=args.seed, latency=True)
         out = report_rows(result, ego_label=label)
-        cond = {"planner": name, "track": args.track, "laps": args.laps, "cars": args.cars,
+        cond = {"planner": name, "plan_method": args.plan_method, "plan_steps": args.plan_steps,
+                "consistency_weight": args.consistency_weight, "track": args.track, "laps": args.laps, "cars": args.cars,
                 "grid_slot": args.grid_slot, "plan_every_steps": args.plan_every, "speed": args.speed,
                 "keep_distance": args.keep_distance, "rcp": args.rcp, "steps": result["steps"],
                 "wall_s": round(result["wall_s"], 2),
