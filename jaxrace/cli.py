@@ -15,48 +15,85 @@ import os
 import sys
 
 from jaxrace.errors import JaxraceError
+from jaxrace.results import add_save_option, check_writable, save
+
+
+def _add_save(parser, name: str) -> None:
+    """``--save``: the command's rows also go to ``benchmarks/results/<name>.jsonl`` (:mod:`jaxrace.results`)."""
+    add_save_option(parser, name)
+    parser.set_defaults(results_name=name)
+
+
+def _save(args, rows) -> None:
+    """Appends the command's rows to its results file when ``--save`` was given (checked in :func:`main`)."""
+    if getattr(args, "save", False):
+        save(args.results_name, rows, argv=args.command_line)
+
+
+def _track_files(paths) -> list[str]:
+    """The track files named on the command line: files as given, folders as their *.csv files."""
+    import pathlib
+
+    files = []
+    for text in paths:
+        path = pathlib.Path(text)
+        if path.is_dir():
+            found = sorted(str(f) for f in path.glob("*.csv"))
+            if not found:
+                raise JaxraceError(f"{text}: no .csv track files in this folder")
+            files.extend(found)
+        else:
+            files.append(text)
+    return files
 
 
 def _cmd_tracks_list(args) -> int:
-    from jaxrace.track.builtin import builtin_track
+    import dataclasses
 
-    names = ["lvms"] + [f"procedural:{k}" for k in range(args.procedural)]
+    from jaxrace.race.tracks import race_track
+
+    names = _track_files(args.files) if args.files else ["lvms"] + [f"procedural:{k}" for k in range(args.procedural)]
     rows = []
     for name in names:
-        track = builtin_track(name)
-        rows.append({"name": name, "length_m": round(float(track.length), 1),
+        track = race_track(name, crossover=args.allow_crossover)
+        rows.append({"name": track.name if args.files else name, "length_m": round(float(track.length), 1),
                      "lap_time_s": round(track.lap_time_estimate(), 2),
                      "direction": "CCW" if track.direction() > 0 else "CW",
-                     "max_bank_deg": round(float(abs(track.bank).max()) * 57.29578, 1)})
+                     "max_bank_deg": round(float(abs(track.bank).max()) * 57.29578, 1),
+                     "preparation": dataclasses.asdict(track.preparation),
+                     "prepared": track.preparation.summary()})
     if args.json:
         print(json.dumps(rows))
         return 0
-    print(f"{'track':<16} {'length m':>9} {'lap s':>7} {'dir':>4} {'bank deg':>9}")
+    print(f"{'track':<16} {'length m':>9} {'lap s':>7} {'dir':>4} {'bank deg':>9}  prepared")
     for r in rows:
         print(f"{r['name']:<16} {r['length_m']:>9.1f} {r['lap_time_s']:>7.2f} {r['direction']:>4} "
-              f"{r['max_bank_deg']:>9.1f}")
-    print("procedural:<seed> gives a road course for any non-negative integer seed; "
-          "a path to a TUMFTM or TUM trajectory CSV loads a track file")
+              f"{r['max_bank_deg']:>9.1f}  {r['prepared']}")
+    if not args.files:
+        print("procedural:<seed> gives a road course for any non-negative integer seed; "
+              "a path to a TUMFTM or TUM trajectory CSV loads a track file")
     return 0
 
 
 def _cmd_tracks_show(args) -> int:
-    from jaxrace.track.io import get_track
+    from jaxrace.race.tracks import race_track
     from jaxrace.viz.track_plot import save_track_png
 
     if not args.out.lower().endswith(".png"):
         raise JaxraceError(f"--out must name a .png file, got {args.out!r}")
-    track = get_track(args.track)
+    track = race_track(args.track, crossover=args.allow_crossover)
     path = save_track_png(track, args.out)
     print(f"wrote {path} ({track.name}: {float(track.length):.0f} m, "
           f"race line lap {track.lap_time_estimate():.2f} s)")
+    print(f"prepared: {track.preparation.summary()}")
     return 0
 
 
 def _cmd_tracks_export(args) -> int:
-    from jaxrace.track.io import export_track, get_track
+    from jaxrace.race.tracks import race_track
+    from jaxrace.track.io import export_track
 
-    track = get_track(args.track)
+    track = race_track(args.track, crossover=args.allow_crossover)
     track_path, line_path = export_track(track, args.out)
     print(f"wrote {track_path}")
     if line_path is not None:
@@ -64,20 +101,27 @@ def _cmd_tracks_export(args) -> int:
     return 0
 
 
+_CROSSOVER_HELP = "the track file's centre line crosses itself at a bridge (a figure of eight, e.g. Suzuka)"
+
+
 def _add_tracks(sub):
     p = sub.add_parser("tracks", help="list, draw and export tracks")
     tsub = p.add_subparsers(dest="tracks_cmd", metavar="{list,show,export}", required=True)
-    p_list = tsub.add_parser("list", help="built-in tracks with length and lap-time estimate")
+    p_list = tsub.add_parser("list", help="tracks with length, lap-time estimate and what their preparation changed")
+    p_list.add_argument("files", nargs="*", help="track files or folders of them (default: the built-in tracks)")
     p_list.add_argument("--procedural", type=int, default=3, help="how many procedural seeds to list")
+    p_list.add_argument("--allow-crossover", action="store_true", help=_CROSSOVER_HELP)
     p_list.add_argument("--json", action="store_true", help="print JSON")
     p_list.set_defaults(func=_cmd_tracks_list)
     p_show = tsub.add_parser("show", help="draw a track to a PNG")
     p_show.add_argument("track", help="lvms, procedural:<seed> or a track CSV file")
     p_show.add_argument("--out", required=True, help="output .png path")
+    p_show.add_argument("--allow-crossover", action="store_true", help=_CROSSOVER_HELP)
     p_show.set_defaults(func=_cmd_tracks_show)
     p_exp = tsub.add_parser("export", help="write a track and its race line as TUMFTM CSV files")
     p_exp.add_argument("track", help="lvms, procedural:<seed> or a track CSV file")
     p_exp.add_argument("--out", required=True, help="output folder")
+    p_exp.add_argument("--allow-crossover", action="store_true", help=_CROSSOVER_HELP)
     p_exp.set_defaults(func=_cmd_tracks_export)
 
 
@@ -105,13 +149,14 @@ def _race_table(out: dict) -> str:
 
 def _cmd_race(args) -> int:
     from jaxrace.eval.races import run_races
-    from jaxrace.track.io import get_track
+    from jaxrace.race.tracks import race_track
 
     if args.png and not args.png.lower().endswith(".png"):
         raise JaxraceError(f"--png must name a .png file, got {args.png!r}")
-    track = get_track(args.track)
+    track = race_track(args.track, crossover=args.allow_crossover)
     out, _ = run_races(track, driver=args.driver, num_races=args.races, num_cars=args.cars, laps=args.laps,
-                       start=args.start, seed=args.seed, randomize=args.randomize, progress=not args.json)
+                       start=args.start, seed=args.seed, randomize=args.randomize,
+                       progress=not (args.json or args.quiet))
     if args.png:
         _race_picture(track, args, out)
     if args.json:
@@ -120,6 +165,7 @@ def _cmd_race(args) -> int:
         print(_race_table(out))
         if args.png:
             print(f"wrote {args.png}")
+    _save(args, [out])
     return 0
 
 
@@ -149,6 +195,7 @@ def _add_race(sub):
 
     p = sub.add_parser("race", help="race batches of cars and print race metrics")
     p.add_argument("--track", default="lvms", help="lvms (default), procedural:<seed> or a track CSV")
+    p.add_argument("--allow-crossover", action="store_true", help=_CROSSOVER_HELP)
     p.add_argument("--cars", type=int, default=11, help="cars per race (default 11)")
     p.add_argument("--laps", type=int, default=5, help="laps to race (default 5)")
     p.add_argument("--races", type=int, default=256, help="races run in parallel (default 256)")
@@ -158,6 +205,8 @@ def _add_race(sub):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--png", help="also save a picture of one race here")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_save(p, "race")
     p.set_defaults(func=_cmd_race)
 
 
@@ -174,7 +223,7 @@ def _cmd_generate(args) -> int:
 
     config = GenerateConfig(hours=args.hours, track=args.track, max_cars=args.cars, seed=args.seed,
                             races_per_shard=args.races_per_shard, episode_steps=args.episode_steps,
-                            randomize=args.randomize)
+                            episodes_per_start=args.episodes_per_start, randomize=args.randomize)
     manifest = generate(args.out, config, progress=not args.quiet)
     totals = manifest["totals"]
     print(f"wrote {pathlib.Path(args.out).resolve()}: {totals['shards']} shards, {totals['races']} races, "
@@ -191,7 +240,9 @@ def _inspect_text(folder) -> str:
     summary = ds.summary()
     lines = [f"dataset {folder}"]
     for key, value in summary.items():
-        if isinstance(value, dict):
+        if key == "interactions":
+            lines += _interaction_lines(value)
+        elif isinstance(value, dict):
             inner = ", ".join(f"{k}: {v}" for k, v in value.items())
             lines.append(f"  {key}: {inner}")
         elif isinstance(value, float):
@@ -201,16 +252,42 @@ def _inspect_text(folder) -> str:
     return "\n".join(lines)
 
 
+def _figure(v) -> str:
+    """A count or rate for a table: integers whole, other numbers to 4 significant digits, no exponent."""
+    if v is None:
+        return "-"
+    if isinstance(v, int) or abs(v) >= 1000:
+        return f"{v:,.0f}"
+    return f"{v:.4g}"
+
+
+def _interaction_lines(per_track: dict) -> list[str]:
+    """The racing of each track as a table: counts, per car-hour, per car per 10 laps."""
+    lines = []
+    for track, row in per_track.items():
+        lines.append(f"  racing on {track}: {row['races']} races, {row['car_hours']:.4g} car-hours, "
+                     f"{row['laps']} laps")
+        lines.append(f"    {'':<18}{'count':>10}{'per car-hour':>14}{'per car per 10 laps':>21}")
+        for key, value in row.items():
+            if isinstance(value, dict):
+                lines.append(f"    {key:<18}{_figure(value['count']):>10}{_figure(value['per_car_hour']):>14}"
+                             f"{_figure(value['per_car_per_10_laps']):>21}")
+        shares = [f"{key} {row[key]:.3f}" for key in row if key.endswith("_share") and row[key] is not None]
+        if shares:
+            lines.append(f"    shares of the samples: {', '.join(shares)}")
+    return lines
+
+
 def _cmd_inspect(args) -> int:
+    if args.verify:
+        from jaxrace.data.store import Dataset
+
+        Dataset(args.folder, verify=True).check_stats()  # checksums, then every race counted again
     if args.json:
         from jaxrace.data.store import Dataset
 
-        print(json.dumps(Dataset(args.folder, verify=args.verify).summary(), sort_keys=True, default=str))
+        print(json.dumps(Dataset(args.folder).summary(), sort_keys=True, default=str))
     else:
-        if args.verify:
-            from jaxrace.data.store import Dataset
-
-            Dataset(args.folder, verify=True)
         print(_inspect_text(args.folder))
     return 0
 
@@ -225,20 +302,25 @@ def _add_data(sub):
     p.add_argument("--races-per-shard", type=int, default=512,
                    help="most races per jitted chunk and shard (default 512; the plan may use fewer)")
     p.add_argument("--episode-steps", type=int, default=1000, help="steps per race (100 Hz)")
+    p.add_argument("--episodes-per-start", type=int, default=16,
+                   help="races recorded from each rolling start: the first is the start, each later one "
+                        "continues the race under way (default %(default)s; 1: every race a fresh start)")
     p.add_argument("--randomize", type=float, default=0.0, help="relative jitter of vehicle parameters")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_generate)
     q = sub.add_parser("inspect", help="summarise a dataset folder")
     q.add_argument("folder")
-    q.add_argument("--verify", action="store_true", help="check every shard's checksum")
+    q.add_argument("--verify", action="store_true",
+                   help="check every shard's checksum and count every race's stats again from its records")
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=_cmd_inspect)
 
 
 def _cmd_replay(args) -> int:
+    from jaxrace.data.features import track_from_shared
     from jaxrace.data.store import Dataset
     from jaxrace.viz.race_plot import save_race_png
-    from jaxrace.viz.replay import _track_from_shared, write_replay_gif, write_replay_mcap
+    from jaxrace.viz.replay import write_replay_gif, write_replay_mcap
 
     if not (args.out or args.png or args.gif):
         raise JaxraceError("give --out RACE.mcap, --png PATH.png and/or --gif PATH.gif")
@@ -256,7 +338,7 @@ def _cmd_replay(args) -> int:
 
         rec = SimpleNamespace(x=race["x"], y=race["y"], active=race["active"].astype(bool),
                               contact=race["contact"])
-        save_race_png(_track_from_shared(shared), rec, args.png,
+        save_race_png(track_from_shared(shared), rec, args.png,
                       title=f"{args.folder} race {args.race}: {race['x'].shape[0] / 100:.0f} s, x = contact")
         print(f"wrote {args.png}")
     if args.gif:
@@ -281,7 +363,8 @@ def _add_replay(sub):
 def _cmd_evaluate_rcp(args) -> int:
     import os
 
-    from jaxrace.eval.rcp_eval import LapConfig, TableConfig, rcp_table, to_markdown
+    from jaxrace.control.laps import LapConfig
+    from jaxrace.eval.rcp_eval import TableConfig, rcp_table, to_markdown
 
     checkpoints = None
     if args.checkpoint:
@@ -300,6 +383,7 @@ def _cmd_evaluate_rcp(args) -> int:
     log = (lambda *a, **k: print(*a, file=sys.stderr, **k)) if not args.quiet else (lambda *a, **k: None)
     rows = rcp_table(args.track, work, config, checkpoints=checkpoints, progress=not args.quiet, log=log)
     print(json.dumps(rows, indent=1) if args.json else to_markdown(rows))
+    _save(args, rows)
     log(f"saved {os.path.join(work, 'rcp_table.json')} and .md")
     return 0
 
@@ -320,6 +404,7 @@ def _add_evaluate(sub) -> None:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--json", action="store_true", help="print the rows as JSON instead of markdown")
     r.add_argument("--quiet", action="store_true", help="no progress output")
+    _add_save(r, "rcp_table")
     r.set_defaults(func=_cmd_evaluate_rcp)
 
     t = esub.add_parser("tables", help="the original study's Tables I-III from a dataset and trained models "
@@ -338,6 +423,9 @@ def _add_evaluate(sub) -> None:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--json", action="store_true", help="print the result as JSON instead of markdown")
     t.add_argument("--quiet", action="store_true", help="no progress output")
+    t.add_argument("--png", action="store_true",
+                   help="also draw Table I and the training curves to WORK/table1.png and WORK/training_curves.png")
+    _add_save(t, "tables")
     t.set_defaults(func=_cmd_evaluate_tables)
     c = esub.add_parser("closed-loop", help="an ego driver racing ten expert opponents: positions, overtakes, "
                                             "contacts, off-track time, courtesy")
@@ -352,12 +440,17 @@ def _add_evaluate(sub) -> None:
     c.add_argument("--grid-slot", default="mid", help="mid (default), random, front, back or a number")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--json", action="store_true", help="print JSON lines instead of markdown")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.add_argument("--png", help="also draw the results per driver to this .png file")
+    _add_save(c, "closed_loop")
     c.set_defaults(func=_cmd_evaluate_closed_loop)
 
 
 def _cmd_evaluate_tables(args) -> int:
-    from jaxrace.eval.tables import TablesConfig, make_tables, to_markdown
+    from jaxrace.eval.tables import TablesConfig, make_tables, to_markdown, training_curves
 
+    if args.save:  # (the training curves go to their own results file)
+        check_writable("training_curves")
     cfg = TablesConfig(preset=args.preset, hours=args.hours, seed=args.seed, tpp_steps=args.tpp_steps,
                        baseline_steps=args.baseline_steps, ablation_steps=args.ablation_steps,
                        eval_batches=args.eval_batches, rcp_laps=args.rcp_laps,
@@ -365,8 +458,27 @@ def _cmd_evaluate_tables(args) -> int:
     log = (lambda *a, **k: None) if args.quiet else (lambda *a, **k: print(*a, file=sys.stderr, **k))
     result = make_tables(args.work, cfg, data_dir=args.data, progress=not args.quiet, log=log)
     print(json.dumps(result, indent=1, default=str) if args.json else to_markdown(result))
+    rows, curves = _tables_rows(result), training_curves(args.work, args.preset)
+    _save(args, rows)
+    if args.save and curves:
+        save("training_curves", curves, argv=args.command_line)
     log(f"saved {os.path.join(args.work, 'tables.json')} and tables.md ({result['seconds']:.0f} s)")
+    if args.png:
+        from jaxrace.viz import results_plots as P
+
+        for name, data, plot in (("table1", P.table1_data(rows), P.plot_table1),
+                                 ("training_curves", P.training_curves_data(curves), P.plot_training_curves)):
+            if data is not None:
+                log(f"wrote {plot(data, os.path.join(args.work, name + '.png'))}")
     return 0
+
+
+def _tables_rows(result: dict) -> list[dict]:
+    """One results row per table row: its table, the preset, the dataset's identity and the run's seconds."""
+    ident = {"preset": result["config"]["preset"], "hours": result["config"]["hours"],
+             "dataset_sha256": result["dataset"]["manifest_sha256"], "dataset_races": result["dataset"]["races"],
+             "seconds": result["seconds"]}
+    return [{"table": name, **row, **ident} for name in ("table1", "table2", "table3") for row in result.get(name, ())]
 
 
 def _option_value(text: str):
@@ -381,7 +493,8 @@ def _option_value(text: str):
 def _cmd_evaluate_closed_loop(args) -> int:
     from jaxrace.drivers.registry import make_driver
     from jaxrace.eval.closed_loop import ClosedLoopConfig, json_rows, markdown_table, report_rows, run_closed_loop
-    from jaxrace.track.io import get_track
+    from jaxrace.progress import bar as progress_bar
+    from jaxrace.race.tracks import race_track
 
     options = {}
     for item in args.ego_option:
@@ -391,14 +504,29 @@ def _cmd_evaluate_closed_loop(args) -> int:
         options[key] = _option_value(value)
     if args.races < 1:
         raise JaxraceError(f"--races must be >= 1, got {args.races}")
+    if args.png and not args.png.lower().endswith(".png"):
+        raise JaxraceError(f"--png must name a .png file, got {args.png!r}")
     slot = int(args.grid_slot) if args.grid_slot.isdigit() else args.grid_slot
-    track = get_track(args.track)
+    track = race_track(args.track)
     config = ClosedLoopConfig(num_cars=args.cars, laps=args.laps, grid_slot=slot)
     ego = make_driver(args.ego, track, **options)
-    result = run_closed_loop(track, ego, num_races=args.races, config=config, seed=args.seed, latency=True)
+    with progress_bar(1, "racing", enabled=not args.quiet, unit="chunk") as bar:
+        def moved(done, total):  # (between jitted chunks)
+            bar.total = total
+            bar.update(done - bar.n)
+
+        result = run_closed_loop(track, ego, num_races=args.races, config=config, seed=args.seed, latency=True,
+                                 progress=moved)
     rows = report_rows(result, ego_label=args.ego)
-    print(json_rows(rows, track=track.name, races=args.races, laps=args.laps, cars=args.cars)
-          if args.json else markdown_table(rows))
+    # (the ego's name on every row: the pooled opponents' row says whose race it was)
+    context = {"ego": args.ego, "track": track.name, "races": args.races, "laps": args.laps, "cars": args.cars}
+    print(json_rows(rows, **context) if args.json else markdown_table(rows))
+    _save(args, [{**r, **context} for r in rows])
+    if args.png:
+        from jaxrace.viz import results_plots as P
+
+        path = P.plot_closed_loop(P.closed_loop_data([{**r, **context} for r in rows]), args.png)
+        print(f"wrote {path}", file=sys.stderr)
     return 0
 
 
@@ -429,9 +557,12 @@ def main(argv=None) -> int:
         use_huge_pages()  # (starts the program again once where it helps)
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.command_line = ["jaxrace", *(sys.argv[1:] if argv is None else argv)]
     from jaxrace._cache import enable_compilation_cache
 
     try:
+        if getattr(args, "save", False):  # (a broken results folder fails now, not after the work)
+            check_writable(args.results_name)
         enable_compilation_cache()
         return int(args.func(args) or 0)
     except JaxraceError as exc:

@@ -13,15 +13,15 @@ import pytest
 from flax import nnx
 
 from jaxrace.data.features import FeatureConfig, TPPFeatures
-from jaxrace.drivers.learned import advance_plan, planner_driver
 from jaxrace.errors import JaxraceError
 from jaxrace.models import lattice as L
 from jaxrace.models.mobilenet import MobileNetConfig
 from jaxrace.models.naf import NAFConfig
 from jaxrace.models.planner import ConstantVelocity, constant_velocity_path
 from jaxrace.models.tpp import TPP, PlanConfig, TPPModelConfig, TPPPlanner
+from jaxrace.policies.learned import advance_plan, planner_driver
 from jaxrace.race.grid import race_params, rolling_grid
-from jaxrace.track import builtin_track
+from jaxrace.race.tracks import race_track
 from jaxrace.vehicle.params import av21
 
 FC = FeatureConfig(past_s=0.1, past_interval_s=0.02, ahead_m=40.0, ahead_step_m=2.0, horizons_s=(0.5, 1.0))
@@ -282,7 +282,7 @@ class Recorder(ConstantVelocity):
 
 
 def test_the_driver_hands_the_previous_plan_advanced_to_the_planner():
-    track = builtin_track("lvms")
+    track = race_track("lvms")
     params = race_params(track, av21(), 1)
     state = rolling_grid(params, 1, 1, 60.0)
     fc = FeatureConfig(past_s=0.1, past_interval_s=0.02, ahead_m=20.0, ahead_step_m=2.0, horizons_s=(0.5,))

@@ -1,4 +1,4 @@
-"""The on-disk record format of a jaxrace dataset (format version 2; version 1 files read too).
+"""The on-disk record format of a jaxrace dataset (format version 3; versions 1 and 2 read too).
 
 A dataset shard is an MCAP file with three channels (layout in
 :mod:`jaxrace.data.store`); this module defines what travels in them:
@@ -14,7 +14,10 @@ A dataset shard is an MCAP file with three channels (layout in
 * The protobuf schemas (``jaxrace.v1.CarSteps`` for the car records,
   ``jaxrace.v1.SharedArrays`` for track geometry) as a serialized
   ``FileDescriptorSet`` with a comment on every field, so any MCAP reader can
-  list and decode the messages.
+  list and decode the messages. The same schemas are published as a
+  ``.proto`` file (:func:`proto_path`, shipped with the package) from which
+  protoc generates a reader in any language; a test compiles it and checks
+  it against the descriptor built here.
 * A wire codec written with NumPy. Protobuf's packed repeated fixed-width
   scalars (``float``, ``double``, ``sfixed32``...) are on the wire exactly
   ``key, varint(byte length), raw little-endian values``, the same bytes a
@@ -22,6 +25,10 @@ A dataset shard is an MCAP file with three channels (layout in
   buffer, and decoding is ``np.frombuffer`` on a slice. Types protobuf lacks
   (float16, int8, uint8, int16) travel as ``bytes``; their dtype and shape
   are in the schema comments and in each message's ``arrays`` companion list.
+  The bytes are those protobuf's own serializer writes for the same message
+  (``tests/test_interop.py``); encoding this way is many times faster than
+  filling a message through protobuf's Python API, and decoding about as
+  fast (``benchmarks/store_throughput.py``, its ``codec`` rows).
 
 Precision. float32 keeps ~7 significant digits: positions and progress are
 float32 because they are km-scale (spacing 0.24 mm at 2 km, 8 mm at 100 km of
@@ -32,14 +39,15 @@ spacing 6e-8). Each float16 field's description gives its error over its
 usual range. The expert's and the forward controller's commands are float32:
 the learning target is their difference, a small number from two close ones.
 
-Sizes (measured by ``benchmarks/store_throughput.py`` on synthetic racing
-trajectories, every slot a car): 70 bytes per sample raw, about 56.8 bytes with zstd level 1
-(55.4 at level 3), so 60 car-hours (21.6 M samples) take about 1.23 GB. The budget is 1.5 GB: with
-every float field float32 the same data take 1.40 GB, too close to it for
-trajectories that compress worse than the synthetic ones. The generated 60 h
-dataset takes 1.235 GB (56.8 bytes per sample) in version 2, which stores
-each race's own slots; version 1 stored all 11 slots of every race, about
-half of them empty, in 1.209 GB, at three times the compression time.
+Sizes. A sample is 70 bytes raw (:data:`RAW_BYTES_PER_SAMPLE`), and zstd
+takes about a fifth off (float records compress poorly), so 60 car-hours
+(21.6 M samples) fit the dataset budget of 1.5 GB; with every float field float32 the same
+data come too close to it for trajectories that compress worse than the
+benchmark's synthetic ones. ``benchmarks/store_throughput.py`` (synthetic
+trajectories) and ``benchmarks/generate.py`` (the generated dataset) measure
+the bytes per sample; docs/results.md has the figures. Version 1 stored all
+of a shard's car slots in every message, about half of them empty, and
+compressed them at three times the cost.
 """
 
 from __future__ import annotations
@@ -48,6 +56,7 @@ import dataclasses
 import functools
 import json
 import math
+import pathlib
 from typing import Any, Iterable
 
 import numpy as np
@@ -55,8 +64,11 @@ from google.protobuf import descriptor_pb2
 
 from jaxrace.errors import JaxraceError
 
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)  # version 1: every message holds all car slots
+FORMAT_VERSION = 3
+# Version 1: every message holds all car slots. Versions 1 and 2: the race
+# stats hold no interaction counts, and a generated race that did not sit
+# first in its packed world recorded its contact partners as world slots.
+READABLE_VERSIONS = (1, 2, 3)
 SAMPLE_RATE_HZ = 100  # one record per car per 0.01 s simulation step
 SAMPLES_PER_CAR_HOUR = 3600 * SAMPLE_RATE_HZ
 
@@ -130,7 +142,7 @@ CAR_FIELDS: dict[str, FieldSpec] = {
         FieldSpec("epsi", _F2, (), "rad", "heading relative to the centre line "
                   "(float16: error <= 1.2e-4 rad below 0.5 rad)", 30),
         FieldSpec("laps", _I2, (), "", "completed laps", 31),
-        FieldSpec("contact", _I1, (), "", "index of the car slot in contact, -1 for none", 32, fill=-1),
+        FieldSpec("contact", _I1, (), "", "the race's car slot in contact, -1 for none", 32, fill=-1),
         FieldSpec("contact_speed", _F2, (), "m/s", "closing speed of the contact, 0 for none "
                   "(float16: error <= 0.008 m/s below 32 m/s)", 33),
         FieldSpec("wall", _U1, (), "", "1 while touching a wall, else 0", 34),
@@ -257,6 +269,11 @@ def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     _field(shared, "arrays", 2, _FD.TYPE_MESSAGE, label=rep, type_name=f".{PROTO_PACKAGE}.Array")
     _comment(sci, [4, 3, 2, 1], "the array entries, sorted by name")
     return fdp
+
+
+def proto_path() -> pathlib.Path:
+    """The published ``jaxrace/v1/dataset.proto`` (``protoc -I <its root> jaxrace/v1/dataset.proto``)."""
+    return pathlib.Path(__file__).resolve().parent / "proto" / PROTO_FILE
 
 
 def descriptor_set() -> bytes:

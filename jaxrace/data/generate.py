@@ -4,27 +4,40 @@ Every car of every race is a demonstrator seen from its own seat, so "hours"
 are car-hours at 100 Hz: 60 h = 21.6 M samples.
 
 One shard = one jitted chunk: ``races_per_shard`` races of ``episode_steps``
-steps with ``max_cars`` slots. Each race is a rolling start of a pack at a
+steps with ``max_cars`` slots, made from S = ``races_per_shard //
+episodes_per_start`` starts. A start is a rolling start of a pack at a
 random place on the track (gaps, offsets and speeds drawn; see
-:func:`jaxrace.race.grid.random_pack`), so even short episodes hold drafting,
-overtaking and yielding; the field size is 1 (a solo lap) with probability
-``solo_fraction`` and otherwise uniform in 2..max_cars. The field sizes of a
-shard are a stratified sample of that mix (its quantiles at (k + 1/2) / R,
-in an order drawn from the shard's key), so the car count of every shard is
-known before it is simulated and the dataset holds at least the requested
-car-hours (:meth:`GenerateConfig.plan`) instead of missing them by the luck
-of the draw. Personalities are drawn per car, and vehicle parameters and
-road friction are optionally randomised.
+:func:`jaxrace.race.grid.random_pack`), simulated for ``episodes_per_start``
+episodes and stored as that many races: the first is the start itself, each
+later one begins where the one before ended, in the middle of the race
+under way. The first seconds after a rolling start hold little passing
+(the pack settles into line) where later ones hold the drafting, passing
+and defending of full races, so recording the race under way is what gives
+a dataset the racing of full races, at no extra simulation: every simulated
+step is recorded. The price is the chunk's width: S starts instead of
+``races_per_shard`` races run side by side, for ``episodes_per_start``
+times as many steps. On a CPU the cost of a car-step hardly changes with
+the number of worlds down to a few dozen; a GPU, which runs a step's worlds
+in parallel, wants more starts per shard (``--races-per-shard``);
+``benchmarks/generate.py`` measures the whole run. The field size is 1 (a solo lap)
+with probability ``solo_fraction`` and otherwise uniform in 2..max_cars, per
+start. The field sizes of a shard are a stratified sample of that mix (its
+quantiles at (k + 1/2) / S, in an order drawn from the shard's key), so the
+car count of every shard is known before it is simulated and the dataset
+holds at least the requested car-hours (:meth:`GenerateConfig.plan`)
+instead of missing them by the luck of the draw. Personalities are drawn
+per car, and vehicle parameters and road friction are optionally
+randomised; all travel with a start's cars into its later races.
 
-Packing: a race of n cars needs n slots, not ``max_cars``, so the races of
+Packing: a start of n cars needs n slots, not ``max_cars``, so the starts of
 a shard are packed into worlds of ``max_cars`` slots (first-fit decreasing
-by field size: about 5.7 cars fill 11 slots per race on average, the packed
-worlds are more than 99 % full) and simulated together; cars of different
-races in one world do not interact (:attr:`jaxrace.race.state.RaceParams.group`).
-The writer copies each race's cars from their world slots
-(:func:`race_records`), so the files hold one race per race index with its
-cars in slots 0..n-1 of ``max_cars`` (the later slots are not stored and
-read back as the fills: format version 2).
+by field size: about 5.7 cars fill 11 slots per start on average) and
+simulated together; cars of different starts in one world do not interact
+(:attr:`jaxrace.race.state.RaceParams.group`). The writer copies each race's
+cars from their world slots (:func:`race_records`), so the files hold one
+race per race index with its cars in slots 0..n-1 of ``max_cars`` (the later
+slots are not stored and read back as the fills), and a contact's partner
+as its slot in the race: the world slot less the race's first.
 
 Per car and step the shard keeps the state the expert acted on (pose,
 velocities, yaw rate, steering, Frenet s/ey/epsi, laps, the last contact
@@ -59,7 +72,6 @@ import dataclasses
 import functools
 import math
 import pathlib
-import sys
 import time
 
 import jax
@@ -67,6 +79,7 @@ import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 
+from jaxrace.config import integer, number
 from jaxrace.control.forward import (
     RCP_LOOKAHEADS_M,
     ForwardConfig,
@@ -87,13 +100,14 @@ from jaxrace.drivers.expert import (
 from jaxrace.race.collision import sincos
 from jaxrace.vehicle.params import resistance_accel
 from jaxrace.errors import JaxraceError
+from jaxrace.progress import bar as progress_bar
 from jaxrace.race.devices import AXIS as RACE_AXIS
 from jaxrace.race.devices import over_devices, race_mesh
 from jaxrace.race.grid import random_pack
 from jaxrace.race.rollout import params_axes
 from jaxrace.race.state import RaceConfig, RaceParams
 from jaxrace.race.step import race_step
-from jaxrace.track.io import get_track
+from jaxrace.race.tracks import race_track
 from jaxrace.vehicle.params import av21, broadcast, randomize
 
 
@@ -110,20 +124,21 @@ class GenerateConfig:
     solo_fraction: float = 0.15
     races_per_shard: int = 512
     episode_steps: int = 1000
+    episodes_per_start: int = 16
     seed: int = 0
     randomize: float = 0.0
     mu_range: tuple[float, float] = (1.0, 1.0)
     speed_range: tuple[float, float] = (45.0, 80.0)
 
     def validate(self):
-        if not self.hours > 0:
-            raise JaxraceError(f"--hours must be positive, got {self.hours}")
-        if not 1 <= self.max_cars <= 32:
-            raise JaxraceError(f"--cars must be between 1 and 32, got {self.max_cars}")
+        number("--hours", self.hours, 0, low_open=True, what="positive")
+        integer("--cars", self.max_cars, 1, 32, what="between 1 and 32")
         if self.races_per_shard < 1 or self.episode_steps < 10:
             raise JaxraceError("races per shard must be >= 1 and episode steps >= 10")
-        if not 0.0 <= self.solo_fraction <= 1.0:
-            raise JaxraceError(f"solo fraction must be in [0, 1], got {self.solo_fraction}")
+        if not 1 <= self.episodes_per_start <= self.races_per_shard:
+            raise JaxraceError(f"--episodes-per-start must be between 1 and the races per shard "
+                               f"({self.races_per_shard}), got {self.episodes_per_start}")
+        number("solo fraction", self.solo_fraction, 0.0, 1.0)
 
     @property
     def expected_cars(self) -> float:
@@ -131,27 +146,39 @@ class GenerateConfig:
         multi = (2 + self.max_cars) / 2 if self.max_cars > 1 else 1.0
         return self.solo_fraction * 1.0 + (1 - self.solo_fraction) * multi
 
-    def field_sizes(self, num_races: int) -> np.ndarray:
-        """Field sizes of a shard of ``num_races`` races, ascending: the mix's quantiles at (k + 1/2) / R."""
-        u = (np.arange(num_races) + 0.5) / num_races
+    @property
+    def starts_per_shard(self) -> int:
+        """Starts simulated per shard: each is recorded as ``episodes_per_start`` races."""
+        return self.races_per_shard // self.episodes_per_start
+
+    @property
+    def start_steps(self) -> int:
+        """Steps simulated from each start: ``episodes_per_start`` episodes of ``episode_steps``."""
+        return self.episodes_per_start * self.episode_steps
+
+    def field_sizes(self, num_starts: int) -> np.ndarray:
+        """Field sizes of a shard of ``num_starts`` starts, ascending: the mix's quantiles at (k + 1/2) / S."""
+        u = (np.arange(num_starts) + 0.5) / num_starts
         if self.max_cars == 1:
-            return np.ones(num_races, np.int32)
+            return np.ones(num_starts, np.int32)
         p = self.solo_fraction
         multi = 2 + np.floor((u - p) / max(1.0 - p, 1e-12) * (self.max_cars - 1))
         return np.where(u < p, 1, np.clip(multi, 2, self.max_cars)).astype(np.int32)
 
     def plan(self) -> tuple[int, int]:
         """(shards, races per shard): the fewest shards of at most ``races_per_shard`` races, then the
-        fewest races per shard, whose field sizes hold at least the requested car-hours plus
-        :data:`RETIRE_MARGIN` (cars that retire before the episode ends stop being logged)."""
+        fewest races per shard (a multiple of ``episodes_per_start``: whole starts), whose field sizes
+        hold at least the requested car-hours plus :data:`RETIRE_MARGIN` (cars that retire before
+        the episode ends stop being logged)."""
+        self.validate()
         target = self.hours * SAMPLES_PER_CAR_HOUR * (1.0 + RETIRE_MARGIN)
-        cap, steps = self.races_per_shard, self.episode_steps
+        cap, steps = self.starts_per_shard, self.start_steps
         shards = max(1, math.ceil(target / (cap * steps * self.expected_cars)))
         while True:
             start = max(1, math.floor(target / (shards * steps * self.expected_cars)) - self.max_cars)
             for r in range(min(start, cap), cap + 1):
                 if shards * int(self.field_sizes(r).sum()) * steps >= target:
-                    return shards, r
+                    return shards, r * self.episodes_per_start
             shards += 1
 
     def num_shards(self) -> int:
@@ -245,18 +272,15 @@ class Packing:
 
 
 # XLA:CPU compiles the generation programs at backend optimisation level 2
-# (LLVM -O2) instead of its default 3. The 60 h chunk's LLVM code generation
-# took 10.9 s at level 3 and 5.0 s at level 2; its whole compile 16.1-24.2 s
-# (27.8-41.1 CPU-s) against 11.0-18.4 s (18.5-29.3 CPU-s), eight processes of
-# each, alternating (21 December 2026, the 2-core development CPU). The
-# compiled chunk is as fast: its kernels' time over 300 steps (the profiler's
-# per-kernel trace) 1,108 against 1,117 ms at level 3, one kernel 3x slower
-# (an any-reduction, 21 ms) and the rest the same or quicker; whole chunks in
-# one process, alternating, level 2 / level 3 medians of ten pairs 1.067,
-# 1.03 and 1.001 (three processes). Its records differ from level 3's in the
-# last bits (other instruction choices round differently); level 1 gives
-# level 2's bits. The shard set-up program gives the same bits at either
-# level and compiles in 1.99 instead of 2.56 s.
+# (LLVM -O2) instead of its default 3: the chunk's LLVM code generation, the
+# largest part of a cold start's compile, takes about half as long, and the
+# compiled chunk runs as fast (its per-kernel profile, and whole chunks timed
+# alternately at both levels in one process). Its records differ from level
+# 3's in the last bits (other instruction choices round differently; level 1
+# gives level 2's bits). The shard set-up program gives the same bits at
+# either level and compiles a little faster. GPUs keep XLA's defaults
+# (:func:`_compiler_options`). The reasoning, and the flags tried and not
+# kept, are in docs/performance.md.
 CPU_COMPILER_OPTIONS = {"xla_backend_optimization_level": 2}
 
 
@@ -267,12 +291,13 @@ def _compiler_options(devices=None) -> dict | None:
 
 
 def _shard_races(config: GenerateConfig, track, key, arrays):
-    """Race params, initial states and field sizes of one shard (pure in the key), packed into worlds.
+    """Params, initial states and field sizes of one shard's starts (pure in the key), packed into worlds.
 
     ``arrays``: :func:`_shard_arrays` of ``config``, built once per run (a new one compiles again).
-    Returns (world params, world states, field sizes (R,), world driver keys, race params, Packing).
+    Returns (world params, world states, field sizes (S,), world driver keys, start params, Packing)
+    for the shard's S = ``config.starts_per_shard`` starts.
     """
-    r, c = config.races_per_shard, config.max_cars
+    r, c = config.starts_per_shard, config.max_cars
     n, veh, mu, states, k_drv = arrays(key, track)
     params = RaceParams(track=track, vehicle=veh, mu_scale=mu)
     packing = Packing(np.asarray(n), c)
@@ -285,13 +310,13 @@ def _shard_races(config: GenerateConfig, track, key, arrays):
 
 
 def _shard_arrays(config: GenerateConfig):
-    """``(key, track) -> (field sizes, vehicles, friction, initial states, driver key)`` of one shard, jitted.
+    """``(key, track) -> (field sizes, vehicles, friction, initial states, driver key)`` of one shard's
+    starts, jitted.
 
     One compiled call instead of the few hundred small ones that running it
-    op by op dispatches and compiles: the first shard's set-up took 5.4 s
-    op by op and takes 2.6 s so (1.5 s of it this compile; this 2-core CPU).
+    op by op dispatches and compiles (about half the first shard's set-up time).
     """
-    r, c = config.races_per_shard, config.max_cars
+    r, c = config.starts_per_shard, config.max_cars
     sizes = config.field_sizes(r)
 
     @functools.partial(jax.jit, compiler_options=_compiler_options())
@@ -363,8 +388,8 @@ def lane_forward_commands(track, vehicle=None, config: ForwardConfig = ForwardCo
 # (:func:`jaxrace.drivers.expert.race_minor`): the chunk stacks them (T, C,
 # W, ...) so that each step writes them as they are computed. Stacked (T, W, C) like
 # the state fields, every step's write held a transpose that XLA:CPU fused
-# with the forward controller's maths and ran as scalar code (about 15 % of
-# a chunk in a profile).
+# with the forward controller's maths and ran as scalar code (a sizeable
+# share of a chunk in a profile).
 CAR_MAJOR_FIELDS = frozenset({"steer_cmd", "accel_cmd", "fwd_steer", "fwd_accel", "tactic"})
 
 
@@ -388,6 +413,12 @@ def _storage_dtypes(out, real):
     return out, overflow
 
 
+def _first_slot(group):
+    """(C,) the first world slot of each slot's race: a race's cars sit in consecutive slots
+    (:class:`Packing`), so a world slot minus it is the car's slot in its own race."""
+    return jnp.argmax(group[None, :] == group[:, None], axis=1)
+
+
 def _car_major(x):
     """(W, C, ...) -> (C, W, ...): the layout in which the drivers compute a field."""
     return jnp.swapaxes(x, 0, 1)
@@ -396,12 +427,13 @@ def _car_major(x):
 def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceConfig(), devices=None):
     """The jitted function that simulates one shard and returns its records.
 
-    ``chunk(world params, world states, world keys) -> (records, swaps (W, C),
-    personalities, overflow)``: records of the T steps in the files'
-    dtypes, (W, T, C, ...) per field; overflow {float16 field: (W,) bool}, where a
-    car's finite value overflowed float16 (:func:`_storage_dtypes`). With several
-    ``devices`` (default: the local devices) the worlds are split between
-    them, W a multiple of their count (:func:`_mesh_put`).
+    ``chunk(world params, world states, world keys) -> (records, personalities,
+    overflow)``: records of the T = ``config.start_steps`` steps simulated
+    from the starts, in the files' dtypes, (W, T, C, ...) per field; overflow
+    {float16 field: (W,) bool}, where a car's finite value overflowed float16
+    (:func:`_storage_dtypes`). With several ``devices`` (default: the local
+    devices) the worlds are split between them, W a multiple of their count
+    (:func:`_mesh_put`).
     """
     drv = expert_driver(track)
     forward = lane_forward_commands(track)
@@ -417,17 +449,14 @@ def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceC
             "steer": cars.steer, "ax": cars.ax, "steer_cmd": controls.steer, "accel_cmd": controls.accel,
             "fwd_steer": fwd[0], "fwd_accel": fwd[1], "s": race.s, "ey": race.ey, "epsi": race.epsi,
             "laps": race.laps.astype(jnp.int16),
-            "contact": jnp.where(race.contact.in_contact, race.contact.partner, -1).astype(jnp.int8),
+            "contact": jnp.where(race.contact.in_contact, race.contact.partner - _first_slot(params.group),
+                                 -1).astype(jnp.int8),
             "contact_speed": race.contact.rel_speed, "wall": race.wall_contact.astype(jnp.uint8),
             "tactic": ds.tactic.astype(jnp.int8), "active": race.active.astype(jnp.uint8),
         }
         out, overflow = _storage_dtypes(out, params.group >= 0)
         new, _ = race_step(params, race, controls, race_config)
-        # Position swaps, counted for the car that moved ahead (i), within its own race.
-        swaps = jnp.sum((race.s[:, None] < race.s[None, :]) & (new.s[:, None] > new.s[None, :])
-                        & race.active[:, None] & race.active[None, :]
-                        & (params.group[:, None] == params.group[None, :]), axis=1)
-        return new, ds, out, swaps, overflow
+        return new, ds, out, overflow
 
     def chunk(params, states, keys):
         axes = params_axes(params)
@@ -437,23 +466,22 @@ def make_chunk_fn(config: GenerateConfig, track, race_config: RaceConfig = RaceC
 
         def body(carry, i):
             races, ds, overflow = carry
-            races, ds, out, swaps, over = batched_step(params, races, ds, keys, i)
+            races, ds, out, over = batched_step(params, races, ds, keys, i)
             out = {k: _car_major(v) if k in CAR_MAJOR_FIELDS else v for k, v in out.items()}
             overflow = {k: overflow[k] | over[k] for k in overflow}
-            return (races, ds, overflow), (out, swaps)
+            return (races, ds, overflow), out
 
         no_overflow = {k: jnp.zeros(keys.shape[:1], bool) for k in FLOAT16_FIELDS}
-        (_, ds, overflow), (rec, swaps) = jax.lax.scan(body, (states, dstates, no_overflow),
-                                                       jnp.arange(config.episode_steps))
+        (_, ds, overflow), rec = jax.lax.scan(body, (states, dstates, no_overflow), jnp.arange(config.start_steps))
         # World-major, (W, T, C, ...): a race's records are then rows of
         # consecutive slots, which the writer copies at memory speed.
         rec = {k: jnp.moveaxis(v, 2, 0) if k in CAR_MAJOR_FIELDS else jnp.swapaxes(v, 0, 1)
                for k, v in rec.items()}
-        return rec, jnp.sum(swaps, axis=0), ds.personality, overflow
+        return rec, ds.personality, overflow
 
     # Worlds never interact: each device runs the chunk on its block of
     # worlds (jaxrace.race.devices), with no traffic between devices.
-    world_axes = ({k: 0 for k in CAR_FIELDS}, 0, 0, 0)
+    world_axes = ({k: 0 for k in CAR_FIELDS}, 0, 0)
     in_axes = (RaceParams(track=None, vehicle=0, mu_scale=0, group=0), 0, 0)
     return jax.jit(over_devices(chunk, in_axes, world_axes, devices), compiler_options=_compiler_options(devices))
 
@@ -466,15 +494,17 @@ def _world_blocks(x) -> list[np.ndarray]:
     return [np.asarray(sh.data) for sh in sorted(x.addressable_shards, key=lambda sh: sh.index[0].start or 0)]
 
 
-def race_records(rec, overflow, packing: Packing, sizes) -> list[dict[str, np.ndarray]]:
+def race_records(rec, overflow, packing: Packing, sizes, episodes: int = 1) -> list[dict[str, np.ndarray]]:
     """Per race, field -> (T, n, ...) view of the chunk's records in its cars' world slots.
 
     ``rec``, ``overflow``: :func:`make_chunk_fn`'s records and float16
     overflow flags (world axes possibly split over devices and padded);
-    ``sizes`` (R,): the races' field sizes. A race's cars sit in consecutive
-    slots of one world (:class:`Packing`), so each view is a strided slice,
-    which :func:`jaxrace.data.store.write_races` copies as it encodes. A real
-    car's float16 overflow is an error naming the fields.
+    ``sizes`` (S,): the starts' field sizes. The records of each start are
+    cut into ``episodes`` races of T = (steps simulated) / ``episodes``
+    steps; race ``k * episodes + j`` is episode j of start k. A start's cars
+    sit in consecutive slots of one world (:class:`Packing`), so each view is
+    a strided slice, which :func:`jaxrace.data.store.write_races` copies as
+    it encodes. A real car's float16 overflow is an error naming the fields.
     """
     w = packing.num_worlds
     bad = sorted(k for k, flag in jax.device_get(overflow).items() if flag[:w].any())
@@ -482,12 +512,16 @@ def race_records(rec, overflow, packing: Packing, sizes) -> list[dict[str, np.nd
         raise JaxraceError(f"record fields {bad}: values beyond the range of float16 "
                            f"(max {np.finfo(np.float16).max})")
     blocks = {k: _world_blocks(x) for k, x in rec.items()}
-    starts = np.cumsum([0] + [len(b) for b in next(iter(blocks.values()))[:-1]])  # every field splits alike
+    first = next(iter(blocks.values()))
+    block_start = np.cumsum([0] + [len(b) for b in first[:-1]])  # every field splits alike
+    steps = first[0].shape[1] // episodes
     races = []
     for r, n in enumerate(np.asarray(sizes)):
         world, j = int(packing.world[r, 0]), int(packing.slot[r, 0])
-        b = int(np.searchsorted(starts, world, side="right")) - 1
-        races.append({k: parts[b][world - starts[b], :, j:j + n] for k, parts in blocks.items()})
+        b = int(np.searchsorted(block_start, world, side="right")) - 1
+        for e in range(episodes):
+            rows = slice(e * steps, (e + 1) * steps)
+            races.append({k: parts[b][world - block_start[b], rows, j:j + n] for k, parts in blocks.items()})
     return races
 
 
@@ -499,36 +533,53 @@ def _shared_meta(track):
             "raceline_ey": np.asarray(track.raceline_ey), "raceline_v": np.asarray(track.raceline_v)}
 
 
-def _race_meta(config, shard, n, swaps, pers, params):
+def _race_meta(config, shard, n, pers, params, dt):
+    """Metadata of a shard's races: ``config.episodes_per_start`` per start, in order (:func:`race_records`).
+
+    ``start`` says where a race began: ``{"kind": "fresh", "from": its own
+    id, "t_s": 0}`` for the rolling start of a pack, ``{"kind": "continued",
+    "from": the id of the fresh race whose start it continues, "previous":
+    the race it follows on from, "t_s": seconds since that start}`` for the
+    later episodes of the same simulated race (the same cars, personalities
+    and vehicles, their state and memory as the previous episode left them).
+    """
     metas = []
     n = np.asarray(n)
-    swaps = np.asarray(swaps)
     pers = jax.tree_util.tree_map(np.asarray, pers)
     mass = np.asarray(params.vehicle.mass)
+    length = np.asarray(params.vehicle.length)
     mu = np.asarray(params.mu_scale)
+    m = config.episodes_per_start
     for k in range(n.shape[0]):
         c = int(n[k])
-        metas.append({
-            "track": config.track, "id": f"{shard}/{k}", "seed": config.seed, "cars": c,
-            "overtakes": int(swaps[k]),
-            "personality": {f.name: getattr(pers, f.name)[k, :c].round(4).tolist()
-                            for f in dataclasses.fields(pers)},
-            "vehicle_mass": mass[k, :c].round(3).tolist(), "mu_scale": [float(mu[k, 0])],
-        })
+        first = k * m
+        for e in range(m):
+            start = {"kind": "fresh" if e == 0 else "continued", "from": f"{shard}/{first}",
+                     "t_s": round(e * config.episode_steps * dt, 6)}
+            if e:
+                start["previous"] = f"{shard}/{first + e - 1}"
+            metas.append({
+                "track": config.track, "id": f"{shard}/{first + e}", "seed": config.seed, "cars": c,
+                "start": start,
+                "personality": {f.name: getattr(pers, f.name)[k, :c].round(4).tolist()
+                                for f in dataclasses.fields(pers)},
+                "vehicle_mass": mass[k, :c].round(3).tolist(), "vehicle_length": length[k, :c].round(4).tolist(),
+                "mu_scale": [float(mu[k, 0])],
+            })
     return metas
 
 
 def num_worlds(config: GenerateConfig) -> int:
     """Worlds a shard of ``config`` packs into (the same for every shard: first-fit decreasing
     sees the field sizes largest first, and every shard holds the same sizes in another order)."""
-    return len(pack_worlds(config.field_sizes(config.races_per_shard), config.max_cars))
+    return len(pack_worlds(config.field_sizes(config.starts_per_shard), config.max_cars))
 
 
 def _shard_shapes(config: GenerateConfig, track, arrays):
     """Shapes and dtypes of :func:`_shard_races`' (world params without track, world states, world
     keys), placed as :func:`_mesh_put` places them: what the chunk is lowered for, before any
     shard's arrays exist."""
-    r, c, w = config.races_per_shard, config.max_cars, num_worlds(config)
+    r, c, w = config.starts_per_shard, config.max_cars, num_worlds(config)
     _, veh, mu, states, k_drv = jax.eval_shape(arrays, jr.PRNGKey(0), track)
 
     def packed(x):
@@ -568,7 +619,15 @@ def _mesh_put(tree, num_races: int):
 
 
 def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=print) -> dict:
-    """Generates (or resumes) a dataset in ``out_dir``; returns the manifest dict."""
+    """Generates (or resumes) a dataset in ``out_dir``; returns the manifest dict.
+
+    The manifest's ``extra["phases_s"]`` gives this process's seconds in each
+    phase: ``setup`` (track, race line, the shard plan), ``compile`` (tracing
+    and compiling the chunk), ``simulate`` (the chunks and their host-side
+    packing; the writer compresses and writes beside it in its thread) and
+    ``write`` (waiting for the writer after the last chunk).
+    """
+    t_start = time.perf_counter()
     config.validate()
     config = config.sized()
     out = pathlib.Path(out_dir)
@@ -584,9 +643,10 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
     # The gain schedule's program compiles in the writer's thread while this
     # one builds the track and its race line; the drivers built below (in
-    # make_chunk_fn) then find it compiled (about 1.4 s at 60 h).
+    # make_chunk_fn) then find it compiled.
     pool.submit(expert_controller)
-    track = get_track(config.track)
+    track = race_track(config.track)
+    race_config = RaceConfig()
     num_shards = config.num_shards()
     pid, nproc = jax.process_index(), jax.process_count()
     mine = [k for k in range(num_shards) if k % nproc == pid]
@@ -611,52 +671,52 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     # (XLA's compile lets go of the interpreter; traced beside it, each of the
     # two took twice as long).
     run = first = None
+    phases = {"setup": time.perf_counter() - t_start}
     if todo:
-        chunk = make_chunk_fn(config, track)
+        chunk = make_chunk_fn(config, track, race_config)
         params_a, states_a, keys_a = _shard_shapes(config, track, arrays)
         lowered = chunk.lower(params_a.replace(track=track), states_a, keys_a)
         first = pool.submit(shard, todo[0])
         run = lowered.compile()
 
+    phases["compile"] = time.perf_counter() - t_start - sum(phases.values())
+    bar = progress_bar(len(todo), "generating", enabled=progress, unit="shard")
     for j, k in enumerate(todo):
         world_params, states, n, keys, params, packing = first.result() if j == 0 else shard(k)
         w = packing.num_worlds
         params_s, states_s, keys_s = _mesh_put((world_params.replace(track=None), states, keys), w)
-        rec, swaps, pers, overflow = run(params_s.replace(track=track), states_s, keys_s)
+        rec, pers, overflow = run(params_s.replace(track=track), states_s, keys_s)
         # The writer copies each race's cars from the world records as it
         # encodes them (padding worlds unread), in its thread while the next
         # chunk computes.
-        races = race_records(rec, overflow, packing, n)
-        swaps, pers = jax.tree_util.tree_map(lambda x: np.asarray(x)[:w], (swaps, pers))
-        swaps = packing.unpack(swaps).sum(axis=1)
-        pers = jax.tree_util.tree_map(packing.unpack, pers)
-        metas = _race_meta(config, k, n, swaps, pers, params)
+        races = race_records(rec, overflow, packing, n, config.episodes_per_start)
+        pers = jax.tree_util.tree_map(lambda x: packing.unpack(np.asarray(x)[:w]), pers)
+        metas = _race_meta(config, k, n, pers, params, race_config.dt)
         pending.append(pool.submit(write, k, races, metas))
         samples_done += sum(int(np.count_nonzero(race["active"])) for race in races)
-        if progress:
-            el = time.perf_counter() - t0
-            rate = samples_done / max(el, 1e-9)
-            left = (len(todo) - j - 1) * (samples_done / (j + 1)) / max(rate, 1e-9)
-            print(f"\rgenerating shard {j + 1}/{len(todo)}  {samples_done / 1e6:6.2f} M samples  "
-                  f"{samples_done / SAMPLES_PER_CAR_HOUR:6.2f} car-h  {rate / 1e3:7.1f} k samples/s  "
-                  f"ETA {left:5.0f} s", end="", file=sys.stderr, flush=True)
+        bar.set_postfix_str(f"{samples_done / SAMPLES_PER_CAR_HOUR:.2f} car-h, "
+                            f"{samples_done / max(time.perf_counter() - t0, 1e-9) / 1e3:.1f} k samples/s",
+                            refresh=False)
+        bar.update(1)
+    bar.close()
+    phases["simulate"] = time.perf_counter() - t_start - sum(phases.values())
     written = {k: f.result() for k, f in zip(todo, pending)}
     pool.shutdown()
-    if progress and todo:
-        print(file=sys.stderr)
+    phases["write"] = time.perf_counter() - t_start - sum(phases.values())
     if nproc > 1:
         _wait_for_all_processes("jaxrace-generate-shards")
     manifest = None
     if pid == 0:
-        # This run's shards as their writer hashed them (reading 1.2 GB back
-        # took about 1.6 s); the others' (a resumed run, other processes) read.
+        # This run's shards as their writer hashed them (no second pass over
+        # the files); the others' (a resumed run, other processes) read.
         infos = [written[k] if k in written else store.shard_info(store.shard_path(out, k))
                  for k in range(num_shards)]
         store.write_manifest(out, _config_dict(config), infos, extra={
             "seeds": {"base": config.seed, "shard_key": "fold_in(PRNGKey(seed), shard)"},
             "target_samples": int(target), "processes": nproc,
             "devices_per_process": len(jax.local_devices()),
-            "generation_s": round(time.perf_counter() - t0, 2)})
+            "generation_s": round(time.perf_counter() - t0, 2),
+            "phases_s": {name: round(seconds, 3) for name, seconds in phases.items()}})
         manifest = store.load_manifest(out)
     return manifest
 
@@ -670,17 +730,19 @@ def _wait_for_all_processes(name: str) -> None:
     A barrier of the coordination service, not a device collective: the
     first CPU collective (``multihost_utils.sync_global_devices``) sets up
     its Gloo context with a fixed 30 s wait, which a process that finishes
-    its shards earlier than the others (or a loaded machine) exceeds.
+    its shards earlier than the others (or a loaded machine) exceeds. JAX's
+    public API has no such barrier; orbax's public
+    ``multihost.get_barrier_sync_fn`` waits at one on the client that
+    ``jax.distributed.initialize`` started, with a timeout.
     """
-    from jax._src import distributed
-
-    client = distributed.global_state.client
-    if client is None:  # not initialised through jax.distributed: the collective is all there is
+    if not jax.distributed.is_initialized():  # several processes without jax.distributed: only the collective
         from jax.experimental import multihost_utils
 
         multihost_utils.sync_global_devices(name)
         return
-    client.wait_at_barrier(name, timeout_in_ms=BARRIER_TIMEOUT_S * 1000)
+    from orbax.checkpoint import multihost
+
+    multihost.get_barrier_sync_fn()(key=name, timeout_ms=BARRIER_TIMEOUT_S * 1000)
 
 
 def _config_dict(config: GenerateConfig) -> dict:

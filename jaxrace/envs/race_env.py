@@ -23,7 +23,8 @@ expert opponents (a registry driver) stepped inside :meth:`RaceEnv.step`.
 Registered with brax as ``"jaxrace_race"``:
 ``brax.envs.get_environment("jaxrace_race", num_cars=4)``.
 :func:`policy_driver` wraps a policy (a brax inference function) as a
-:class:`~jaxrace.race.rollout.Driver` for the closed-loop harness.
+:class:`~jaxrace.race.rollout.Driver` for the closed-loop harness, and
+:func:`ppo_driver` a trained PPO policy.
 """
 
 from __future__ import annotations
@@ -38,13 +39,18 @@ from brax.envs import register_environment
 from brax.envs.base import Env, State
 from flax import struct
 
-from jaxrace.data.features import FeatureConfig, RaceArrays, tpp_features
-from jaxrace.errors import JaxraceError
+from jaxrace.config import instance, integer, number, one_of
+from jaxrace.data.features import FeatureConfig
+from jaxrace.data.history import History, history_features, init_history, push_history
+from jaxrace.drivers.registry import make_driver
+from jaxrace.race.grid import place_ego, race_params, random_pack, rolling_grid
 from jaxrace.race.rollout import Driver
 from jaxrace.race.state import RaceConfig, RaceParams, RaceState
 from jaxrace.race.step import race_step
+from jaxrace.race.tracks import race_track, require_raceline
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import Controls
+from jaxrace.vehicle.params import av21
 
 EGO = 0
 STARTS = ("pack", "rolling")
@@ -84,15 +90,11 @@ class RaceEnvConfig:
     race: RaceConfig = RaceConfig()
 
     def __post_init__(self):
-        if isinstance(self.num_cars, bool) or not isinstance(self.num_cars, int) or not 1 <= self.num_cars <= 32:
-            raise JaxraceError(f"RaceEnvConfig.num_cars must be an integer in 1..32, got {self.num_cars!r}")
-        if self.start not in STARTS:
-            raise JaxraceError(f"RaceEnvConfig.start must be one of {', '.join(STARTS)}, got {self.start!r}")
-        if not isinstance(self.features, FeatureConfig):
-            raise JaxraceError(f"RaceEnvConfig.features must be a FeatureConfig, got {type(self.features).__name__}")
+        integer("RaceEnvConfig.num_cars", self.num_cars, 1, 32)
+        one_of("RaceEnvConfig.start", self.start, STARTS)
+        instance("RaceEnvConfig.features", self.features, FeatureConfig)
         for name in ("max_accel", "max_brake"):
-            if not getattr(self, name) > 0:
-                raise JaxraceError(f"RaceEnvConfig.{name} must be positive, got {getattr(self, name)!r}")
+            number(f"RaceEnvConfig.{name}", getattr(self, name), 0, low_open=True, what="positive")
 
 
 def observation_size(features: FeatureConfig) -> int:
@@ -101,45 +103,9 @@ def observation_size(features: FeatureConfig) -> int:
     return p * 4 + features.num_ahead * len(features.env_channels) + k * p * 4 + k + 1
 
 
-@struct.dataclass
-class History:
-    """The last R = past_steps + 1 poses of every car, oldest first.
-
-    Attributes:
-      pose: (R, C, 5) world x, y (m), yaw (rad), vx (m/s), active (0/1).
-      s: (R, C) progress, m.
-    """
-
-    pose: jnp.ndarray
-    s: jnp.ndarray
-
-
-def _pose(state: RaceState):
-    cars = state.cars
-    return jnp.stack([cars.x, cars.y, cars.yaw, cars.vx, state.active.astype(jnp.float32)], axis=-1)
-
-
-def init_history(features: FeatureConfig, state: RaceState) -> History:
-    """A history holding the current pose at every row."""
-    rows = features.past_steps + 1
-    return History(pose=jnp.broadcast_to(_pose(state), (rows,) + _pose(state).shape),
-                   s=jnp.broadcast_to(state.s, (rows,) + state.s.shape))
-
-
-def push_history(hist: History, state: RaceState) -> History:
-    """Drops the oldest row and appends the current pose."""
-    return History(pose=jnp.concatenate([hist.pose[1:], _pose(state)[None]]),
-                   s=jnp.concatenate([hist.s[1:], state.s[None]]))
-
-
 def observe(features: FeatureConfig, track: Track, hist: History, car=EGO):
     """The flattened TPP features of ``car`` at the newest history row (jit-able)."""
-    # The feature extractor also reads the future rows; pad them with the
-    # current pose (the future path it returns is not used).
-    pad = features.future_steps
-    pose = jnp.concatenate([hist.pose, jnp.broadcast_to(hist.pose[-1], (pad,) + hist.pose.shape[1:])])
-    s = jnp.concatenate([hist.s, jnp.broadcast_to(hist.s[-1], (pad,) + hist.s.shape[1:])])
-    f = tpp_features(features, track, RaceArrays(pose=pose, s=s), features.past_steps, car)
+    f = history_features(features, track, hist, car)
     return jnp.concatenate([f.ego_past.ravel(), f.env.ravel(), f.opponents.ravel(), f.opponents_mask,
                             f.speed[None]]).astype(jnp.float32)
 
@@ -166,17 +132,11 @@ class RaceEnv(Env):
     """A race from the ego's seat; see the module docstring."""
 
     def __init__(self, track: Track | str = "lvms", config: RaceEnvConfig | None = None, **overrides):
-        from jaxrace.drivers.registry import make_driver
-        from jaxrace.race.grid import race_params
-        from jaxrace.track import builtin_track
-        from jaxrace.vehicle.params import av21
-
         config = RaceEnvConfig() if config is None else config
         if overrides:
             config = dataclasses.replace(config, **overrides)
-        self.track = builtin_track(track) if isinstance(track, str) else track
-        if not self.track.has_raceline:
-            raise JaxraceError(f"track {self.track.name!r} has no race line")
+        self.track = race_track(track) if isinstance(track, str) else track
+        require_raceline(self.track)
         self.config = config
         self.params: RaceParams = race_params(self.track, av21(), config.num_cars)
         self.opponents: Driver = make_driver(config.opponents, self.track)
@@ -196,9 +156,6 @@ class RaceEnv(Env):
         return "jaxrace"
 
     def reset(self, rng: jax.Array) -> State:
-        from jaxrace.eval.closed_loop import place_ego
-        from jaxrace.race.grid import random_pack, rolling_grid
-
         cfg = self.config
         k_start, k_slot, k_opp, k_run = jr.split(rng, 4)
         n = cfg.num_cars
@@ -266,3 +223,9 @@ def policy_driver(policy: Callable, features: FeatureConfig = DEFAULT_FEATURES, 
         return Controls(steer=zeros.at[ego].set(steer), accel=zeros.at[ego].set(accel)), hist
 
     return Driver(init, act)
+
+
+def ppo_driver(make_policy, params, env_config=None, deterministic: bool = True):
+    """A policy of :func:`jaxrace.learn.ppo.train_ppo` as a :class:`~jaxrace.race.rollout.Driver` (drives slot 0)."""
+    env_config = RaceEnvConfig() if env_config is None else env_config
+    return policy_driver(make_policy(params, deterministic=deterministic), config=env_config)

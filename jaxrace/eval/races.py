@@ -1,14 +1,14 @@
 """Batches of races with metrics: what ``jaxrace race`` runs.
 
 The race runs in jitted chunks of ``chunk_steps`` (the metrics and states
-carried between them, the buffers donated), so a progress line can be
-printed between chunks without any host callback inside the scan.
+carried between them, the buffers donated), so the progress bar
+(:mod:`jaxrace.progress`) moves between chunks without any host callback
+inside the scan.
 """
 
 from __future__ import annotations
 
 import math
-import sys
 import time
 
 import jax
@@ -18,8 +18,10 @@ import jax.random as jr
 from jaxrace.drivers.registry import make_driver
 from jaxrace.errors import JaxraceError
 from jaxrace.eval.race_metrics import batched_metrics_rollout, summarize
+from jaxrace.progress import bar as progress_bar
 from jaxrace.race.grid import race_batch
 from jaxrace.race.state import RaceConfig
+from jaxrace.race.tracks import require_raceline
 
 START_MARGIN_S = 8.0  # time allowed beyond laps x lap-time estimate
 
@@ -40,8 +42,7 @@ def run_races(track, *, driver: str = "expert", num_races: int = 256, num_cars: 
         raise JaxraceError(f"--cars must be between 1 and 32, got {num_cars}")
     if laps < 1:
         raise JaxraceError(f"--laps must be at least 1, got {laps}")
-    if not track.has_raceline:
-        raise JaxraceError(f"track {track.name!r} has no race line")
+    require_raceline(track)
     num_steps = race_steps(track, laps, config.dt)
     chunk = min(chunk_steps, num_steps)
     num_chunks = math.ceil(num_steps / chunk)
@@ -54,20 +55,17 @@ def run_races(track, *, driver: str = "expert", num_races: int = 256, num_cars: 
     metrics = None
     t0 = time.perf_counter()
     compile_s = None
+    bar = progress_bar(num_chunks * chunk, "racing", enabled=progress, unit="step")
     for i in range(num_chunks):
         state, dstate, metrics = batched_metrics_rollout(params, state, drv, dstate, keys, metrics,
                                                          jnp.int32(i * chunk), num_steps=chunk, config=config)
         if i == 0:
             jax.block_until_ready(metrics)
             compile_s = time.perf_counter() - t0
-        if progress:
-            done = (i + 1) / num_chunks
-            print(f"\rracing {done * 100:5.1f}%  ({(i + 1) * chunk * config.dt:.0f} of "
-                  f"{num_chunks * chunk * config.dt:.0f} s simulated)", end="", file=sys.stderr, flush=True)
+        bar.update(chunk)
     jax.block_until_ready(metrics)
     wall = time.perf_counter() - t0
-    if progress:
-        print(file=sys.stderr)
+    bar.close()
     out = summarize(metrics, state, config.dt)
     out.update({"track": track.name, "driver": driver, "laps": laps, "start": start, "seed": seed,
                 "steps": num_chunks * chunk, "wall_s": round(wall, 2), "first_chunk_s": round(compile_s, 2),

@@ -30,7 +30,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from jaxrace.config import instance, integer, number
 from jaxrace.data.features import FeatureConfig
+from jaxrace.data.loader import Loader, SceneWeighting
+from jaxrace.data.store import Dataset, split
 from jaxrace.errors import JaxraceError
 from jaxrace.learn import trainer as T
 from jaxrace.models import baselines as B
@@ -55,6 +58,9 @@ class _TrainCommon:
       eval_every: evaluate every this many steps (0: only at the end).
       log_every: a train line every this many steps.
       steps_per_call: optimiser steps per jitted call.
+      scene_weighting: None (every training sample once per epoch, as the
+        study trains), or the :class:`~jaxrace.data.loader.SceneWeighting`
+        that repeats the training samples around overtakes, defences and yields.
     """
 
     features: FeatureConfig = FeatureConfig(motion_dropout=0.1)
@@ -67,28 +73,20 @@ class _TrainCommon:
     eval_every: int = 2000
     log_every: int = 100
     steps_per_call: int = 1
+    scene_weighting: SceneWeighting | None = None
 
     def __post_init__(self):
-        if not isinstance(self.features, FeatureConfig):
-            raise JaxraceError(f"{type(self).__name__}.features must be a FeatureConfig, "
-                               f"got {type(self.features).__name__}")
-        if not isinstance(self.optim, T.OptimConfig):
-            raise JaxraceError(f"{type(self).__name__}.optim must be an OptimConfig, got {type(self.optim).__name__}")
+        owner = type(self).__name__
+        if self.scene_weighting is not None:
+            instance(f"{owner}.scene_weighting", self.scene_weighting, SceneWeighting)
+        instance(f"{owner}.features", self.features, FeatureConfig)
+        instance(f"{owner}.optim", self.optim, T.OptimConfig)
         for name in ("batch_size", "steps", "log_every", "steps_per_call"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise JaxraceError(f"{type(self).__name__}.{name} must be a positive integer, got {v!r}")
+            integer(f"{owner}.{name}", getattr(self, name))
         for name in ("seed", "val_batches", "eval_every"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise JaxraceError(f"{type(self).__name__}.{name} must be an integer >= 0, got {v!r}")
-        v = self.val_fraction
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v < 1.0:
-            raise JaxraceError(f"{type(self).__name__}.val_fraction must be in [0, 1), got {v!r}")
-        want = MODEL_CONFIGS[type(self)]
-        if not isinstance(self.model, want):
-            raise JaxraceError(f"{type(self).__name__}.model must be a {want.__name__}, got "
-                               f"{type(self.model).__name__}")
+            integer(f"{owner}.{name}", getattr(self, name), 0)
+        number(f"{owner}.val_fraction", self.val_fraction, 0.0, 1.0, high_open=True)
+        instance(f"{owner}.model", self.model, MODEL_CONFIGS[type(self)])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -241,9 +239,6 @@ def train_baseline(name: str, data_dir: str, out_dir: str, config=None, *, progr
       JaxraceError: unknown name, a config of another baseline, a dataset
         with too few samples, or a run folder with different settings.
     """
-    from jaxrace.data.loader import Loader
-    from jaxrace.data.store import Dataset, split
-
     if name not in TRAIN_CONFIGS:
         raise JaxraceError(f"unknown baseline {name!r}; choose one of {sorted(TRAIN_CONFIGS)}")
     cfg = TRAIN_CONFIGS[name]() if config is None else config
@@ -255,7 +250,7 @@ def train_baseline(name: str, data_dir: str, out_dir: str, config=None, *, progr
     else:
         train_ids, val_ids = np.arange(len(ds)), np.zeros(0, np.int64)
     train = Loader(ds, train_ids, cfg.features, batch_size=cfg.batch_size, seed=cfg.seed, kind="tpp",
-                   dropout=True)
+                   dropout=True, weighting=cfg.scene_weighting)
     val = None
     if len(val_ids):
         val = Loader(ds, val_ids, cfg.features, batch_size=cfg.batch_size, seed=cfg.seed, kind="tpp",

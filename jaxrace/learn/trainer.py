@@ -7,7 +7,9 @@ batches and leaves a run folder behind::
       config.json        the caller's configuration (``run_config``), checked on resume
       metrics.jsonl      one JSON object per line: train lines every ``log_every``
                          steps, ``"split": "val"`` lines at each evaluation
-      checkpoints/<step> orbax checkpoints of {params, opt_state, step}
+      events.out.tfevents.*  the same scalars for TensorBoard, when tensorboardX
+                         is installed (:class:`MetricsLog`)
+      checkpoints/<step> orbax checkpoints of {params, opt_state, step} (jaxrace.models.checkpoint)
 
 The train step is ``jax.value_and_grad`` of the caller's ``loss_fn`` followed
 by the optax update, jitted with the parameters and optimiser state donated.
@@ -27,7 +29,6 @@ import dataclasses
 import json
 import math
 import os
-import sys
 import time
 from typing import Any, Callable, Iterator, Mapping
 
@@ -37,7 +38,10 @@ import jax.random as jr
 import numpy as np
 import optax
 
+from jaxrace.config import integer, number
 from jaxrace.errors import JaxraceError
+from jaxrace.models.checkpoint import Checkpointer
+from jaxrace.progress import bar as progress_bar
 
 PyTree = Any
 LossFn = Callable[[PyTree, Any, jax.Array], tuple[jax.Array, Mapping[str, jax.Array]]]
@@ -70,13 +74,10 @@ class OptimConfig:
 
     def __post_init__(self):
         for name in ("lr", "weight_decay", "clip_norm", "end_lr_ratio"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
-                raise JaxraceError(f"OptimConfig.{name} must be a finite number >= 0, got {v!r}")
+            number(f"OptimConfig.{name}", getattr(self, name), 0, what="a finite number >= 0")
         if self.lr == 0:
             raise JaxraceError("OptimConfig.lr must be > 0")
-        if not isinstance(self.warmup_steps, int) or self.warmup_steps < 0:
-            raise JaxraceError(f"OptimConfig.warmup_steps must be an integer >= 0, got {self.warmup_steps!r}")
+        integer("OptimConfig.warmup_steps", self.warmup_steps, 0)
 
 
 def learning_rate(config: OptimConfig, total_steps: int) -> optax.Schedule:
@@ -103,17 +104,31 @@ def make_optimizer(config: OptimConfig, total_steps: int) -> optax.GradientTrans
 
 
 class MetricsLog:
-    """Append-only JSON-lines file, flushed per line.
+    """Append-only JSON-lines file, flushed per line, and the same scalars as TensorBoard events.
 
     ``truncate(step)`` drops lines logged after ``step`` (used on resume, so
     the file of a resumed run equals that of an uninterrupted one, except
     the wall-clock fields).
+
+    TensorBoard: when ``tensorboardX`` is installed (the ``tensorboard``
+    extra) and ``tensorboard`` is true, every numeric field of every record
+    also goes to an event file in the same folder, tagged
+    ``<split>/<field>`` (``train/loss``, ``val/nll_1s``; a record without a
+    split is ``train``) at the record's step, so ``tensorboard --logdir``
+    on the run folder (or a folder of runs) shows the curves. A resumed run
+    opens a new event file that purges the events after its step, as the
+    JSON lines are truncated. Without tensorboardX only the JSON lines are
+    written.
     """
 
-    def __init__(self, path: str):
+    def __init__(self, path: str, tensorboard: bool = True):
         self.path = path
+        self._tensorboard = tensorboard
+        self._board = None
+        self._purge_step: int | None = None
 
     def truncate(self, step: int) -> None:
+        self._purge_step = step + 1 if step >= 0 else None
         if not os.path.exists(self.path):
             return
         with open(self.path) as f:
@@ -132,8 +147,33 @@ class MetricsLog:
         os.replace(tmp, self.path)
 
     def write(self, record: Mapping[str, Any]) -> None:
+        record = _jsonable(record)
         with open(self.path, "a") as f:
-            f.write(json.dumps(_jsonable(record)) + "\n")
+            f.write(json.dumps(record) + "\n")
+        board = self._events()
+        if board is not None and "step" in record:
+            split = record.get("split", "train")
+            for key, value in record.items():
+                if key not in ("step", "split") and isinstance(value, (int, float)) and not isinstance(value, bool):
+                    board.add_scalar(f"{split}/{key}", value, int(record["step"]))
+            board.flush()
+
+    def close(self) -> None:
+        """Closes the event file, if one was opened (the JSON lines need nothing)."""
+        if self._board is not None:
+            self._board.close()
+            self._board = None
+
+    def _events(self):
+        """The TensorBoard writer, opened on first use; None without tensorboardX (or when off)."""
+        if self._board is None and self._tensorboard:
+            try:
+                from tensorboardX import SummaryWriter
+            except ImportError:
+                self._tensorboard = False
+                return None
+            self._board = SummaryWriter(os.path.dirname(os.path.abspath(self.path)), purge_step=self._purge_step)
+        return self._board
 
 
 def read_metrics(run_dir: str) -> list[dict]:
@@ -159,147 +199,6 @@ def _jsonable(x):
     if isinstance(x, float) and not math.isfinite(x):
         return str(x)
     return x
-
-
-class Progress:
-    """A one-line progress bar on stderr: redrawn in place on a terminal,
-    a plain line every ``every`` fraction otherwise (logs stay short)."""
-
-    def __init__(self, total: int, desc: str = "train", enabled: bool = True, every: float = 0.1,
-                 stream=None):
-        self.total = max(int(total), 1)
-        self.desc = desc
-        self.enabled = enabled
-        self.stream = stream or sys.stderr
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self.every = every
-        self._next = 0.0
-        self.t0 = time.perf_counter()
-
-    def update(self, done: int, **fields) -> None:
-        if not self.enabled:
-            return
-        frac = min(done / self.total, 1.0)
-        if not self.tty and frac < self._next and done < self.total:
-            return
-        self._next = frac + self.every
-        elapsed = time.perf_counter() - self.t0
-        eta = elapsed / frac * (1 - frac) if frac > 0 else float("nan")
-        bar = "#" * int(frac * 20)
-        extra = " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in fields.items())
-        line = f"{self.desc} [{bar:<20}] {done}/{self.total} {elapsed:.0f}s eta {eta:.0f}s {extra}"
-        self.stream.write(("\r" + line) if self.tty else (line + "\n"))
-        self.stream.flush()
-
-    def close(self) -> None:
-        if self.enabled and self.tty:
-            self.stream.write("\n")
-            self.stream.flush()
-
-
-class Checkpointer:
-    """Orbax checkpoints of a pytree under ``directory/<step>``, synchronous.
-
-    Args:
-      directory: the checkpoints folder (created).
-      max_to_keep: newest checkpoints kept.
-    """
-
-    def __init__(self, directory: str, max_to_keep: int = 2):
-        import orbax.checkpoint as ocp
-
-        self._ocp = ocp
-        self.directory = os.path.abspath(directory)
-        self.manager = ocp.CheckpointManager(
-            self.directory,
-            options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, enable_async_checkpointing=False,
-                                                 create=True))
-
-    def latest_step(self) -> int | None:
-        return self.manager.latest_step()
-
-    def save(self, step: int, tree: PyTree) -> None:
-        self.manager.save(int(step), args=self._ocp.args.StandardSave(tree), force=True)
-        self.manager.wait_until_finished()
-
-    def restore(self, step: int, like: PyTree) -> PyTree:
-        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), jnp.asarray(x).dtype), like)
-        return self.manager.restore(int(step), args=self._ocp.args.StandardRestore(abstract))
-
-    def close(self) -> None:
-        self.manager.close()
-
-
-def save_params(path: str, params: PyTree) -> None:
-    """Write a parameter pytree to the orbax folder ``path`` (replaced if present)."""
-    import orbax.checkpoint as ocp
-
-    ckpt = ocp.StandardCheckpointer()
-    ckpt.save(os.path.abspath(path), params, force=True)
-    ckpt.wait_until_finished()
-    ckpt.close()
-
-
-def load_params(path: str, like: PyTree) -> PyTree:
-    """Read a pytree written by :func:`save_params`, shaped like ``like``.
-
-    Raises:
-      JaxraceError: ``path`` is missing or does not match ``like``.
-    """
-    import orbax.checkpoint as ocp
-
-    if not os.path.isdir(path):
-        raise JaxraceError(f"{path}: no such checkpoint folder")
-    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), jnp.asarray(x).dtype), like)
-    ckpt = ocp.StandardCheckpointer()
-    try:
-        # Compared before reading: a restore that fails part-way leaves orbax's
-        # pending reads to be garbage-collected later, with a warning.
-        problem = _mismatch(_stored_leaves(ckpt, os.path.abspath(path)), abstract)
-        if problem:
-            raise JaxraceError(f"{path}: checkpoint does not match the model ({problem})")
-        return ckpt.restore(os.path.abspath(path), abstract)
-    except (ValueError, KeyError, TypeError) as e:
-        raise JaxraceError(f"{path}: checkpoint does not match the model ({str(e).splitlines()[0]})") from e
-    finally:
-        ckpt.close()
-
-
-def _stored_leaves(ckpt, path: str) -> dict[str, tuple] | None:
-    """{leaf path: (shape, dtype)} of a checkpoint's arrays from its metadata; None if it has none."""
-    try:
-        meta = ckpt.metadata(path)
-    except (ValueError, KeyError, TypeError, OSError):
-        return None
-    tree = getattr(getattr(meta, "item_metadata", meta), "tree", None)
-    if tree is None:
-        return None
-    if not all(hasattr(x, "shape") and hasattr(x, "dtype") for x in jax.tree.leaves(tree)):
-        return None
-    return _leaf_table(tree)
-
-
-def _leaf_table(tree: PyTree) -> dict[str, tuple]:
-    """{``a/b/0``: (shape, dtype)} of a tree's leaves (orbax stores a list's items under "0", "1", ...)."""
-    def name(path):
-        return "/".join(str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in path)
-
-    return {name(k): (tuple(x.shape), np.dtype(x.dtype)) for k, x in jax.tree_util.tree_flatten_with_path(tree)[0]}
-
-
-def _mismatch(stored: dict[str, tuple] | None, abstract: PyTree) -> str:
-    """The first difference between a checkpoint's leaves and the model's, or "" (also without metadata)."""
-    if stored is None:
-        return ""
-    want = _leaf_table(abstract)
-    if set(stored) != set(want):
-        return (f"stored leaves {sorted(set(stored) - set(want))} not in the model, model leaves "
-                f"{sorted(set(want) - set(stored))} not stored")
-    for name in sorted(want):
-        if stored[name] != want[name]:
-            (s_shape, s_dtype), (m_shape, m_dtype) = stored[name], want[name]
-            return f"{name}: stored {s_shape} {s_dtype}, the model has {m_shape} {m_dtype}"
-    return ""
 
 
 # ---------------------------------------------------------------------------
@@ -349,7 +248,7 @@ class FitConfig:
         evaluation and at the end).
       log_every: a train line in metrics.jsonl every this many steps.
       steps_per_call: optimiser steps per jitted call (lax.scan).
-      progress: draw a progress bar on stderr.
+      progress: draw a progress bar on stderr (only on a terminal: :mod:`jaxrace.progress`).
       max_to_keep: checkpoints kept.
     """
 
@@ -365,13 +264,9 @@ class FitConfig:
 
     def __post_init__(self):
         for name in ("steps", "log_every", "steps_per_call", "max_to_keep"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise JaxraceError(f"FitConfig.{name} must be a positive integer, got {v!r}")
+            integer(f"FitConfig.{name}", getattr(self, name))
         for name in ("eval_every", "checkpoint_every", "seed"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise JaxraceError(f"FitConfig.{name} must be an integer >= 0, got {v!r}")
+            integer(f"FitConfig.{name}", getattr(self, name), 0)
 
 
 @dataclasses.dataclass
@@ -485,7 +380,8 @@ def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], 
     pending: list = []  # device outputs since the last log line
     window_t0 = time.perf_counter()
     window_samples = 0
-    bar = Progress(cfg.steps, desc=os.path.basename(os.path.normpath(run_dir)) or "train", enabled=cfg.progress)
+    bar = progress_bar(cfg.steps, os.path.basename(os.path.normpath(run_dir)) or "train", enabled=cfg.progress,
+                       initial=step)
     stream = batches(step)
     ck_every = cfg.checkpoint_every or cfg.eval_every
     try:
@@ -500,6 +396,7 @@ def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], 
                 stacked = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *chunk)
                 params, opt_state, out = jit_multi(params, opt_state, n, stacked)
             pending.append(out)
+            bar.update(end - step)  # (per jitted chunk, from the host: no device value needed)
             step = end
             if step % cfg.log_every == 0 or step == cfg.steps:
                 losses = np.concatenate([np.asarray(o[0]) for o in pending])
@@ -515,7 +412,7 @@ def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], 
                        "samples_per_s": window_samples / dt if dt > 0 else float("nan")}
                 log.write(rec)
                 history.append(rec)
-                bar.update(step, loss=rec["loss"])
+                bar.set_postfix(loss=f"{rec['loss']:.4g}")
                 pending, window_samples, window_t0 = [], 0, time.perf_counter()
             if eval_fn is not None and ((cfg.eval_every and step % cfg.eval_every == 0) or step == cfg.steps):
                 rec = {"step": step, "split": "val", **{k: float(v) for k, v in eval_fn(params).items()}}
@@ -527,5 +424,6 @@ def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], 
                 window_t0 = time.perf_counter()
     finally:
         bar.close()
+        log.close()
         ckpt.close()
     return FitResult(params=params, step=step, history=history)

@@ -55,7 +55,8 @@ run once per scene and are shared by every path scored for it. Two searches
 from __future__ import annotations
 
 import dataclasses
-import math
+import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -64,11 +65,14 @@ import numpy as np
 from flax import nnx
 
 from jaxrace.data.features import FeatureConfig, TPPFeatures
+from jaxrace.config import flag, instance, integer, number, one_of
 from jaxrace.errors import JaxraceError
+from jaxrace.models.checkpoint import load_params
 from jaxrace.models.lattice import adam_ascent, plan_lattice
 from jaxrace.models.mobilenet import MobileNet1D, MobileNetConfig
 from jaxrace.models.naf import ConditionalNAF, NAFConfig
 from jaxrace.models.planner import constant_velocity_path, horizon_means
+from jaxrace.models.registry import config_from_dict, register_planner
 from jaxrace.vehicle.params import VehicleParams
 
 POSITION_SCALE_M = 50.0  # input positions are divided by this
@@ -137,20 +141,13 @@ class PlanConfig:
     consistency_weight: float = 0.5
 
     def __post_init__(self):
-        if self.method not in METHODS:
-            raise JaxraceError(f"PlanConfig.method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        one_of("PlanConfig.method", self.method, METHODS)
         for name in ("num_starts", "steps", "num_offsets", "num_speeds"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise JaxraceError(f"PlanConfig.{name} must be a positive integer, got {v!r}")
-        v = self.refine_steps
-        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-            raise JaxraceError(f"PlanConfig.refine_steps must be an integer >= 0, got {v!r}")
+            integer(f"PlanConfig.{name}", getattr(self, name))
+        integer("PlanConfig.refine_steps", self.refine_steps, 0)
         for name in ("lr", "init_scale", "accel_step_mps2", "blend_s", "edge_margin_m", "gg_margin",
                      "max_speed_mps", "refine_lr", "refine_min_gain", "consistency_weight"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise JaxraceError(f"PlanConfig.{name} must be a finite number >= 0, got {v!r}")
+            number(f"PlanConfig.{name}", getattr(self, name), 0, what="a finite number >= 0")
         for name in ("lr", "refine_lr", "blend_s", "gg_margin", "max_speed_mps"):
             if getattr(self, name) == 0:
                 raise JaxraceError(f"PlanConfig.{name} must be > 0")
@@ -175,11 +172,8 @@ class TPPModelConfig:
 
     def __post_init__(self):
         for name, cls in (("encoder", MobileNetConfig), ("flow", NAFConfig), ("plan", PlanConfig)):
-            if not isinstance(getattr(self, name), cls):
-                raise JaxraceError(f"TPPModelConfig.{name} must be a {cls.__name__}, "
-                                   f"got {type(getattr(self, name)).__name__}")
-        if not isinstance(self.relative_to_cv, bool):
-            raise JaxraceError(f"TPPModelConfig.relative_to_cv must be a bool, got {self.relative_to_cv!r}")
+            instance(f"TPPModelConfig.{name}", getattr(self, name), cls)
+        flag("TPPModelConfig.relative_to_cv", self.relative_to_cv, what="a bool")
 
 
 class Standardization(nnx.Variable):
@@ -443,12 +437,47 @@ class TPPPlanner:
         return self.plan_with_score(features, c)[0], self.log_prob(features, c)
 
 
-def _register():
-    from jaxrace.models.registry import register_planner
+# ---------------------------------------------------------------------------
+# A TPP training run folder (jaxrace.learn.tpp.train): config.json holds the
+# run's settings under "run" (features and model among them), model/ the
+# trained state.
 
-    register_planner("tpp", lambda features, config, seed: TPP(features, config, rngs=nnx.Rngs(seed)),
-                     TPPModelConfig, "1-D MobileNetV3 encoders + conditional NAF (the trajectory planning policy)",
-                     overwrite=True)
+RUN_CONFIG_FILE = "config.json"
+RUN_MODEL_DIR = "model"
 
 
-_register()
+def model_config_from_dict(raw: dict) -> TPPModelConfig:
+    """A :class:`TPPModelConfig` from its ``dataclasses.asdict`` form.
+
+    Runs written before ``relative_to_cv`` existed standardised the target
+    around zero, so a missing key reads as False.
+    """
+    return config_from_dict(TPPModelConfig, {"relative_to_cv": False, **raw})
+
+
+def is_run_folder(path) -> bool:
+    """Whether ``path`` looks like a TPP run folder (``config.json`` and ``model/``)."""
+    return os.path.isfile(os.path.join(path, RUN_CONFIG_FILE)) and os.path.isdir(os.path.join(path, RUN_MODEL_DIR))
+
+
+def load_run_model(run_dir: str) -> TPP:
+    """The trained TPP of a run folder written by :func:`jaxrace.learn.tpp.train`.
+
+    Raises:
+      JaxraceError: no ``config.json``, or a state that does not fit it.
+    """
+    path = os.path.join(run_dir, RUN_CONFIG_FILE)
+    if not os.path.exists(path):
+        raise JaxraceError(f"{run_dir}: no {RUN_CONFIG_FILE} (not a TPP run folder)")
+    with open(path) as f:
+        run = json.load(f)["run"]
+    model = TPP(config_from_dict(FeatureConfig, run["features"]), model_config_from_dict(run["model"]),
+                rngs=nnx.Rngs(0))
+    state = load_params(os.path.join(run_dir, RUN_MODEL_DIR), nnx.state(model))
+    nnx.update(model, state)
+    return model
+
+
+register_planner("tpp", lambda features, config, seed: TPP(features, config, rngs=nnx.Rngs(seed)),
+                 TPPModelConfig, "1-D MobileNetV3 encoders + conditional NAF (the trajectory planning policy)",
+                 overwrite=True)
