@@ -11,10 +11,12 @@ one JSON line:
   apart, and ``loadavg_1min`` the machine's load when the timing started;
 * ``scenes_per_s`` = batch / latency;
 * ``rmse_1s_m``, ``rmse_1p5s_m`` (one per horizon of the model's features):
-  RMSE of the planned paths against the demonstrations over all
-  ``--scenes`` scenes (:func:`jaxrace.eval.open_loop.path_errors`), the
-  same for every batch size of a method (a plan does not depend on the batch
-  it is in);
+  RMSE of the planned paths against the demonstrations over the first
+  ``--scenes`` validation scenes, the same scenes for both methods
+  (:func:`jaxrace.eval.open_loop.path_errors`), the same for every batch
+  size of a method (a plan does not depend on the batch it is in);
+  ``rmse_1s_vs_ascent`` on the lattice's rows: its RMSE at 1 s over the
+  ascent's of the same run (the issue's bar: at most 1.05);
 * ``mean_log_q``: mean log q of the chosen paths, nats per 2-D point in
   metres over the largest horizon (higher: a more likely path);
 * ``feasible_frac``: the share of chosen paths inside the edges and the g-g
@@ -25,7 +27,9 @@ here, its folder, steps and config hash), the dataset, the scene selection,
 the search settings and the device. ``--save`` appends the lines to
 ``benchmarks/results/planning.jsonl`` (:func:`jaxrace.results.save`).
 Timings on a shared CPU drift with its load: compare the methods within one
-run.
+run. A timed batch holds the first ``batch`` scenes of the validation pool
+(``--scenes`` or the largest batch, whichever is more); the ascent, a few
+hundred times slower, is timed at ``--ascent-batches`` only.
 
 The model: ``--checkpoint DIR`` (a TPP run folder of
 :func:`jaxrace.learn.tpp.train` or a registry planner folder) with
@@ -36,7 +40,8 @@ dataset (``--hours`` car-hours on lvms) and a TPP of the CPU recipe trained
 for ``--train-steps`` steps; a second run reuses them.
 
 Examples:
-  python benchmarks/planning.py --work /tmp/planning               # trains a small TPP once
+  python benchmarks/planning.py --save                       # trains a small TPP once, under --work
+  python benchmarks/planning.py --scenes 200 --ascent-batches 1,200 --save
   python benchmarks/planning.py --checkpoint W/tpp --data W/data --save
 """
 
@@ -44,7 +49,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import os
 import statistics
@@ -57,7 +61,8 @@ import numpy as np
 
 from jaxrace._cache import enable_compilation_cache
 from jaxrace.errors import JaxraceError
-from jaxrace.models.tpp import METHODS, PlanConfig, TPPPlanner
+from jaxrace.models.tpp import METHODS, TPPPlanner
+from jaxrace.results import Rows, add_save_option, run_program
 
 BENCH = "planning"
 
@@ -97,7 +102,7 @@ def ensure_model(args, log):
     if not os.path.isdir(os.path.join(run, "model")):
         cfg = dataclasses.replace(L.cpu_recipe(), steps=args.train_steps, seed=args.seed, eval_batches=1)
         log(f"training a TPP (CPU recipe, {cfg.steps} steps) in {run}")
-        L.train(data, run, cfg, progress=False, log=log)
+        L.train(data, run, cfg, progress=False)
     model, cfg = L.load_model(run)
     return model, data, (cfg.val_fraction, cfg.split_seed), {"model_source": "trained", **checkpoint_identity(run)}
 
@@ -155,6 +160,16 @@ def time_calls(fn, arg, repeats: int, budget_s: float) -> dict:
     return {"compile_s": compile_s, "wall": wall, "cpu": cpu, "out": out}
 
 
+def _int_list(flag: str, text: str, high: int | None = None) -> list[int]:
+    try:
+        out = sorted({int(b) for b in text.split(",") if b})
+    except ValueError:
+        raise JaxraceError(f"{flag} takes comma-separated integers, got {text!r}") from None
+    if not out or out[0] < 1 or (high is not None and out[-1] > high):
+        raise JaxraceError(f"{flag} takes integers >= 1{'' if high is None else f' and <= {high}'}, got {text!r}")
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", help="a TPP run folder or registry planner folder (needs --data)")
@@ -162,32 +177,31 @@ def main(argv=None) -> int:
     p.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "jaxrace-planning"),
                    help="where the model is trained without --checkpoint (default %(default)s)")
     p.add_argument("--hours", type=float, default=0.5, help="car-hours of the dataset made here (default 0.5)")
-    p.add_argument("--train-steps", type=int, default=500, help="steps of the TPP trained here (default 500)")
+    p.add_argument("--train-steps", type=int, default=300, help="steps of the TPP trained here (default 300)")
     p.add_argument("--methods", default="lattice,ascent", help="comma-separated (default lattice,ascent)")
     p.add_argument("--batches", default="1,1000", help="comma-separated batch sizes (default 1,1000)")
-    p.add_argument("--scenes", type=int, default=1000, help="validation scenes of the RMSE (default 1000)")
+    p.add_argument("--ascent-batches", default=None,
+                   help="batch sizes the ascent is timed at (default --batches); its RMSE is over --scenes")
+    p.add_argument("--scenes", type=int, default=200,
+                   help="validation scenes of the RMSE and the log q, both methods (default 200)")
     p.add_argument("--scene", choices=("all", "solo", "four_player"), default="all",
                    help="which validation samples (default all)")
-    p.add_argument("--ascent-starts", type=int, default=PlanConfig.num_starts,
-                   help="parallel ascents per scene (default %(default)s)")
-    p.add_argument("--ascent-steps", type=int, default=PlanConfig.steps, help="Adam steps (default %(default)s)")
+    p.add_argument("--ascent-starts", type=int, default=None, help="parallel ascents per scene (default the model's)")
+    p.add_argument("--ascent-steps", type=int, default=None, help="Adam steps of the ascent (default the model's)")
     p.add_argument("--refine-steps", type=int, default=None, help="lattice refinement steps (default the model's)")
     p.add_argument("--repeats", type=int, default=5, help="timed calls per measurement (default 5)")
     p.add_argument("--budget-s", type=float, default=30.0,
                    help="stop timing a measurement after this many seconds (at least one timed call)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--save", action="store_true", help="append the rows to benchmarks/results/planning.jsonl")
+    add_save_option(p, BENCH)
     args = p.parse_args(argv)
+    results = Rows(BENCH, args.save)
     log = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
-    try:
-        rows = run(args, log)
-    except JaxraceError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    if args.save:
-        from jaxrace.results import save
-
-        log(f"saved {save(BENCH, rows)}")
+    rows = run(args, log)
+    results.print(*rows, default=str)
+    saved = results.save()
+    if saved is not None:
+        log(f"saved {saved}")
     return 0
 
 
@@ -198,21 +212,23 @@ def run(args, log) -> list[dict]:
     bad = [m for m in methods if m not in METHODS]
     if bad or not methods:
         raise JaxraceError(f"--methods takes {', '.join(METHODS)}, got {args.methods!r}")
-    try:
-        batches = [int(b) for b in args.batches.split(",") if b]
-    except ValueError:
-        raise JaxraceError(f"--batches takes comma-separated integers, got {args.batches!r}") from None
-    if not batches or min(batches) < 1 or max(batches) > args.scenes:
-        raise JaxraceError(f"--batches must be between 1 and --scenes {args.scenes}, got {args.batches!r}")
+    if args.scenes < 1:
+        raise JaxraceError(f"--scenes must be >= 1, got {args.scenes}")
+    batches = {"lattice": _int_list("--batches", args.batches)}
+    batches["ascent"] = (batches["lattice"] if args.ascent_batches is None
+                         else _int_list("--ascent-batches", args.ascent_batches))
     enable_compilation_cache()
     model, data, split_args, identity = ensure_model(args, log)
     scene = None if args.scene == "all" else args.scene
-    f_all = validation_scenes(model, data, split_args, args.scenes, scene, args.seed)
+    pool = max([args.scenes] + [b for m in methods for b in batches[m]])
+    f_pool = validation_scenes(model, data, split_args, pool, scene, args.seed)
+    f_all = jax.tree.map(lambda x: x[:args.scenes], f_pool)  # the scenes of the RMSE
     base = model.config.plan
+    given = lambda **kw: {k: v for k, v in kw.items() if v is not None}  # noqa: E731
     configs = {
-        "lattice": dataclasses.replace(base, method="lattice",
-                                       **({} if args.refine_steps is None else {"refine_steps": args.refine_steps})),
-        "ascent": dataclasses.replace(base, method="ascent", num_starts=args.ascent_starts, steps=args.ascent_steps),
+        "lattice": dataclasses.replace(base, method="lattice", **given(refine_steps=args.refine_steps)),
+        "ascent": dataclasses.replace(base, method="ascent",
+                                      **given(num_starts=args.ascent_starts, steps=args.ascent_steps)),
     }
     cond = {"bench_model": identity, "dataset": dataset_identity(data), "scene": args.scene,
             "scenes": args.scenes, "device": jax.devices()[0].platform, "device_kind": jax.devices()[0].device_kind}
@@ -222,21 +238,27 @@ def run(args, log) -> list[dict]:
         planner = TPPPlanner(model, cfg)
         fn = lambda f: planner.plan_with_score(f)  # noqa: E731
         found = None
-        for b in sorted(set(batches), reverse=True):
-            f = jax.tree.map(lambda x: x[:b], f_all)
+        for b in reversed(batches[method]):
+            f = jax.tree.map(lambda x: x[:b], f_pool)
             log(f"{method}: batch {b}")
             load = os.getloadavg()[0]
             t = time_calls(fn, f, args.repeats, args.budget_s)
             if found is None:
-                paths, score = t["out"] if b == args.scenes else jax.jit(fn)(f_all)
+                if b >= args.scenes:  # (the first scenes of the batch are those of the RMSE)
+                    paths, score = jax.tree.map(lambda x: x[:args.scenes], t["out"])
+                else:
+                    paths, score = jax.jit(fn)(f_all)
                 found = quality(model, configs["lattice"], f_all, paths, score)
             lat = statistics.median(t["wall"])
             row = {"method": method, "batch": b, "latency_ms": 1e3 * lat, "scenes_per_s": b / lat,
                    "cpu_ms": 1e3 * statistics.median(t["cpu"]), "compile_s": t["compile_s"],
                    "timed_calls": len(t["wall"]), "loadavg_1min": load, **found,
                    "plan_config": dataclasses.asdict(cfg), **cond}
-            print(json.dumps(row, default=str), flush=True)
             rows.append(row)
+    ascent = next((r for r in rows if r["method"] == "ascent"), None)
+    for r in rows:
+        if r["method"] == "lattice" and ascent is not None:
+            r["rmse_1s_vs_ascent"] = r["rmse_1s_m"] / ascent["rmse_1s_m"]
     _summary(rows, log)
     return rows
 
@@ -262,4 +284,4 @@ def _summary(rows, log):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_program(main))
