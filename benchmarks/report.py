@@ -271,6 +271,19 @@ SPECS: dict[str, Spec] = {
         "python benchmarks/closed_loop_learned.py --races 16 --laps 3 --save",
         (Table((c("ego"), c("driver"), c("planner"), c("rcp"), c("keep_distance", "keep distance"), c("races"),
                 c("laps")), CLOSED_LOOP),)),
+    "planning": Spec(
+        "The TPP's most likely path: the lattice search (candidates scored in one batched pass of the flow, the "
+        "best feasible one refined) against the multi-start Adam ascent, on the same model and the same "
+        "validation scenes (`benchmarks/planning.py`). Latency is one planning call on `batch` scenes; the RMSE "
+        "and log q are over the first `scenes` scenes; `x ascent` is the lattice's RMSE at 1 s over the ascent's.",
+        "python benchmarks/planning.py --save",
+        (Table((c("method"), c("batch"), c("scenes"), c("bench_model.model_source", "model")),
+               (Col("latency_ms", "latency (ms)", ".1f"), Col("scenes_per_s", "scenes/s", ",.1f"),
+                Col("cpu_ms", "CPU ms per call", ".1f"), Col("rmse_1s_m", "RMSE 1 s (m)", ".3f"),
+                Col("rmse_1p5s_m", "RMSE 1.5 s (m)", ".3f"), Col("rmse_1s_vs_ascent", "x ascent", ".3f"),
+                Col("mean_log_q", "mean log q (nats per point)", ".2f"),
+                Col("feasible_frac", "feasible", ".1%"), Col("compile_s", "compile (s)", ".1f"), LOAD_AT_START),
+               spread="latency_ms"),)),
     "rcp_table": Spec(
         "Table II: tracking error and lap time of the forward controller and the residual policies, "
         "on the race line and the centre line (`jaxrace evaluate rcp`).",
@@ -420,6 +433,9 @@ TARGETS: tuple[Target, ...] = (
            Col("latency_ms", "ms", ".1f"), "<=", 20.0, "issue 31", backend="cpu"),
     Target("planning", "lattice planner, batch 1,000", {"method": "lattice", "batch": 1000},
            Col("scenes_per_s", "scenes/s", ",.0f"), ">=", 300.0, "issue 31", backend="cpu"),
+    Target("planning", "lattice planner: RMSE at 1 s over the 400-step ascent's", {"method": "lattice"},
+           Col("rmse_1s_vs_ascent", "x", ".3f"), "<=", 1.05, "issue 31",
+           also=(Col("rmse_1s_m", "lattice (m)", ".3f"),)),
 )
 
 @dataclasses.dataclass(frozen=True)
