@@ -19,7 +19,7 @@ from jaxrace.models.mobilenet import MobileNetConfig
 from jaxrace.models.naf import NAFConfig
 from jaxrace.models.planner import ConstantVelocity, constant_velocity_path
 from jaxrace.models.tpp import TPP, PlanConfig, TPPModelConfig, TPPPlanner
-from jaxrace.policies.learned import advance_plan, planner_driver
+from jaxrace.policies.learned import advance_plan, planner_driver, with_plan_settings
 from jaxrace.race.grid import race_params, rolling_grid
 from jaxrace.race.tracks import race_track
 from jaxrace.vehicle.params import av21
@@ -243,6 +243,19 @@ def test_the_tpp_plans_with_either_method(tiny_tpp, method):
     if method == "lattice":
         again = planner.plan(f, previous=paths, previous_valid=jnp.ones(2, bool))
         np.testing.assert_allclose(np.asarray(again), np.asarray(paths), atol=1e-3)
+
+
+def test_the_driver_options_set_the_search_of_a_tpp(tiny_tpp):
+    base = tiny_tpp.config.plan
+    lat = with_plan_settings(tiny_tpp, steps=3, consistency_weight=0.0).plan_config
+    assert (lat.method, lat.refine_steps, lat.steps, lat.consistency_weight) == ("lattice", 3, base.steps, 0.0)
+    asc = with_plan_settings(TPPPlanner(tiny_tpp), method="ascent", steps=7).plan_config
+    assert (asc.method, asc.steps, asc.refine_steps) == ("ascent", 7, base.refine_steps)
+    assert with_plan_settings(tiny_tpp).plan_config == base
+    with pytest.raises(JaxraceError, match="apply to a TPP, got a ConstantVelocity"):
+        with_plan_settings(ConstantVelocity(FC), method="ascent")
+    with pytest.raises(JaxraceError, match="PlanConfig.method"):
+        with_plan_settings(tiny_tpp, method="beam")
 
 
 def test_bad_plan_settings_raise():
