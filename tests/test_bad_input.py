@@ -441,9 +441,13 @@ def test_driver_options_are_parsed_by_their_declared_type():
     opts = parse_options("learned", ["planner=runs/tpp", "plan_hz=20", "plan_steps=3", "keep_distance=true"])
     assert opts == {"planner": "runs/tpp", "plan_hz": 20.0, "plan_steps": 3, "keep_distance": True}
     assert isinstance(opts["plan_hz"], float) and isinstance(opts["plan_steps"], int)
+    search = parse_options("learned", ["plan_method=ascent", "consistency_weight=0"])
+    assert search == {"plan_method": "ascent", "consistency_weight": 0.0}
+    assert isinstance(search["consistency_weight"], float)
     for bad, words in ((["plan_steps=2.5"], "expected an integer"), (["plan_hz=inf"], "finite"),
                        (["planner="], "expected a value"), (["rcp=a", "rcp=b"], "given twice"),
-                       (["keep_distance=maybe"], "true or false")):
+                       (["keep_distance=maybe"], "true or false"), (["plan_method=newton"], "lattice, ascent"),
+                       (["consistency_weight=nan"], "finite")):
         with pytest.raises(JaxraceError, match=words):
             parse_options("learned", bad, "--ego-option")
 
