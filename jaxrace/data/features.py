@@ -639,7 +639,7 @@ def _batch(config, kind, dropout, track, race, t, car, key):
     tpp = rcp = None
     if kind in ("tpp", "both"):
         if dropout and config.motion_dropout > 0:
-            keys = jr.split(key, t.shape[0])
+            keys = key if key.ndim == 2 else jr.split(key, t.shape[0])
             tpp = jax.vmap(lambda ti, ci, ki: tpp_features(config, track, race, ti, ci, ki))(t, car, keys)
         else:
             tpp = jax.vmap(lambda ti, ci: tpp_features(config, track, race, ti, ci))(t, car)
@@ -661,7 +661,9 @@ def batch_features(config: FeatureConfig, track: Track, race: RaceArrays, t, car
       track: the track of every sample.
       race: records, rows = steps (several races stacked in time).
       t: (B,) int rows; car: (B,) int car slots.
-      key: PRNG key for motion dropout (split per sample); None: no dropout.
+      key: PRNG key for motion dropout (split per sample), or (B, 2) keys,
+        one per sample (a process's rows of a larger batch draw what the
+        whole batch would: ``jr.split(key, size)[rows]``); None: no dropout.
       kind: "tpp", "rcp" or "both".
 
     Returns:
@@ -679,4 +681,6 @@ def batch_features(config: FeatureConfig, track: Track, race: RaceArrays, t, car
     dropout = key is not None
     if key is None:
         key = jr.PRNGKey(0)
+    if jnp.ndim(key) == 2 and jnp.shape(key)[0] != t.shape[0]:
+        raise JaxraceError(f"{jnp.shape(key)[0]} per-sample keys for {t.shape[0]} samples")
     return _batch_jit(config, kind, dropout, track, race, t, car, key)

@@ -19,11 +19,22 @@ the consumer works on the current one; nothing needs a Python thread.
 
 Determinism: the sample order depends only on (seed, epoch) and the race ids;
 motion dropout draws from ``fold_in(fold_in(PRNGKey(seed), epoch), batch)``.
+
+Data parallel (``mesh``, :mod:`jaxrace.data.parallel`): each batch is laid
+out over the mesh's devices, and under ``jax.distributed`` every process
+computes only its own rows of each batch (its block of the same global
+order, with the dropout draws the whole batch would make), so N hosts train
+on the batches one host would. Every host decodes the whole split: a batch's
+rows come from any race. The features of a process's rows are gathered on
+its first device, where the race arrays are, then spread over its devices
+(a copy of the batch, small beside a train step, instead of a copy of the
+race arrays on every device).
 """
 
 from __future__ import annotations
 
 import collections
+import functools
 from typing import Iterator, Sequence
 
 import jax
@@ -31,9 +42,11 @@ import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 from flax import struct
+from jax.sharding import Mesh
 
 from jaxrace.config import integer
 from jaxrace.data import features as Fe
+from jaxrace.data.parallel import check_divisible, process_rows, shard_rows
 from jaxrace.data.store import Dataset
 from jaxrace.errors import JaxraceError
 
@@ -50,6 +63,9 @@ class Batch:
       car: (B,) int32 ego car slot, host NumPy.
       weight: (B,) float32, 1 for a real sample, 0 for padding, host NumPy
         (only the last batch of an epoch with drop_last=False has padding).
+
+    From a Loader with a ``mesh`` every field is a global ``jax.Array``
+    split over the mesh along B.
     """
 
     tpp: Fe.TPPFeatures | None
@@ -58,6 +74,12 @@ class Batch:
     t: jnp.ndarray
     car: jnp.ndarray
     weight: jnp.ndarray
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))
+def _row_keys(key, size: int, start: int, stop: int):
+    """Rows start..stop-1 of the per-sample dropout keys of a batch of ``size`` (features.batch_features)."""
+    return jr.split(key, size)[start:stop]
 
 
 def _same_track(a: dict, b: dict) -> bool:
@@ -86,6 +108,9 @@ class Loader:
       drop_last: drop the ragged end of an epoch (fixed shapes either way:
         False pads the last batch, ``weight`` 0).
       prefetch: batches dispatched ahead of the one handed out.
+      mesh: a :func:`~jaxrace.data.parallel.batch_mesh`: batches laid out
+        over its devices, each process computing only its rows (module
+        docstring); None: whole batches on the default device.
 
     Raises:
       JaxraceError: bad arguments, races on different tracks, no valid sample.
@@ -93,13 +118,16 @@ class Loader:
 
     def __init__(self, dataset: Dataset, race_ids: Sequence[int], config: Fe.FeatureConfig = Fe.FeatureConfig(),
                  *, batch_size: int = 512, seed: int = 0, kind: str = "tpp", shuffle: bool = True,
-                 dropout: bool = True, scene: str | None = None, drop_last: bool = True, prefetch: int = 2):
+                 dropout: bool = True, scene: str | None = None, drop_last: bool = True, prefetch: int = 2,
+                 mesh: Mesh | None = None):
         if not isinstance(config, Fe.FeatureConfig):
             raise JaxraceError(f"config must be a FeatureConfig, got {type(config).__name__}")
         if kind not in Fe.KINDS:
             raise JaxraceError(f"kind must be one of {Fe.KINDS}, got {kind!r}")
         integer("batch_size", batch_size)
         integer("prefetch", prefetch, 0)
+        if mesh is not None:
+            check_divisible(batch_size, mesh, "batch_size")
         if scene is not None and scene not in Fe.SCENES:
             raise JaxraceError(f"unknown scene {scene!r}; choose one of {sorted(Fe.SCENES)}")
         ids = np.asarray(race_ids, dtype=np.int64).reshape(-1)
@@ -120,6 +148,9 @@ class Loader:
         self.scene = scene
         self.drop_last = bool(drop_last)
         self.prefetch = int(prefetch)
+        self.mesh = mesh
+        # This process's rows of every batch (all of them on one process).
+        self._mine = slice(0, self.batch_size) if mesh is None else process_rows(mesh, self.batch_size)
         self.race_ids = np.sort(ids)  # sorted: each shard is decoded once
         self._next_epoch = 0
         self._build()
@@ -213,12 +244,17 @@ class Loader:
         return np.random.default_rng((self.seed, int(epoch))).permutation(n)
 
     def _dispatch(self, idx: np.ndarray, weight: np.ndarray, key) -> Batch:
+        mine = self._mine
+        if mine != slice(0, self.batch_size):  # (one process of several: its rows only)
+            idx, weight = idx[mine], weight[mine]
+            key = _row_keys(key, self.batch_size, mine.start, mine.stop) if self.dropout else key
         rows, cars = self._rows[idx], self._cars[idx]
         tpp, rcp = Fe.batch_features(self.config, self.track, self.races, rows, cars,
                                      key if self.dropout else None, kind=self.kind)
         ri = self._race_index[idx]
         t = rows - ri * self._t_len
-        return Batch(tpp=tpp, rcp=rcp, race=self._race_ids32[ri], t=t, car=cars, weight=weight)
+        batch = Batch(tpp=tpp, rcp=rcp, race=self._race_ids32[ri], t=t, car=cars, weight=weight)
+        return batch if self.mesh is None else shard_rows(batch, self.mesh)
 
     def epoch(self, epoch: int = 0, start: int = 0) -> Iterator[Batch]:
         """The batches of ``epoch`` from batch index ``start`` on, ``prefetch`` dispatched ahead.
