@@ -7,6 +7,14 @@ training harness's ``checkpoints/<step>`` (:class:`Checkpointer`, used by
 :func:`jaxrace.learn.trainer.fit`). No pickle: orbax stores every array
 with its shape and dtype, and :func:`load_params` compares them with the
 model before it reads anything.
+
+Every orbax object here works for this process alone (orbax's
+``active_processes``), so under ``jax.distributed`` one process writes a
+checkpoint without the others joining in (training writes from process 0,
+:func:`jaxrace.learn.trainer.fit`), and any process reads one. Arrays are
+read onto this process's first device, or onto the devices of the ``like``
+arrays, never onto the devices recorded when they were written: a
+checkpoint of a run on two devices restores on one.
 """
 
 from __future__ import annotations
@@ -24,20 +32,41 @@ from jaxrace.errors import JaxraceError
 PyTree = Any
 
 
+def _this_process() -> ocp.options.MultiprocessingOptions:
+    """Orbax's options for a checkpointer of this process only (no barriers with the others)."""
+    me = jax.process_index()
+    return ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me},
+                                              barrier_sync_key_prefix=f"jaxrace-process-{me}")
+
+
+def _abstract(like: PyTree) -> PyTree:
+    """Shapes, dtypes and target devices of a restore: those of ``like``'s arrays on this process,
+    else this process's first device."""
+    here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+    def one(x):
+        sharding = x.sharding if isinstance(x, jax.Array) and x.is_fully_addressable else here
+        return jax.ShapeDtypeStruct(np.shape(x), jnp.asarray(x).dtype, sharding=sharding)
+
+    return jax.tree.map(one, like)
+
+
 class Checkpointer:
     """Orbax checkpoints of a pytree under ``directory/<step>``, synchronous.
 
     Args:
       directory: the checkpoints folder (created).
       max_to_keep: newest checkpoints kept.
+      read_only: restore only (the processes of a job other than the one that writes).
     """
 
-    def __init__(self, directory: str, max_to_keep: int = 2):
+    def __init__(self, directory: str, max_to_keep: int = 2, read_only: bool = False):
         self.directory = os.path.abspath(directory)
         self.manager = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, enable_async_checkpointing=False,
-                                                 create=True))
+                                                 create=not read_only, read_only=read_only,
+                                                 multiprocessing_options=_this_process()))
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
@@ -47,8 +76,7 @@ class Checkpointer:
         self.manager.wait_until_finished()
 
     def restore(self, step: int, like: PyTree) -> PyTree:
-        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), jnp.asarray(x).dtype), like)
-        return self.manager.restore(int(step), args=ocp.args.StandardRestore(abstract))
+        return self.manager.restore(int(step), args=ocp.args.StandardRestore(_abstract(like)))
 
     def close(self) -> None:
         self.manager.close()
@@ -56,7 +84,7 @@ class Checkpointer:
 
 def save_params(path: str, params: PyTree) -> None:
     """Write a parameter pytree to the orbax folder ``path`` (replaced if present)."""
-    ckpt = ocp.StandardCheckpointer()
+    ckpt = ocp.StandardCheckpointer(multiprocessing_options=_this_process())
     ckpt.save(os.path.abspath(path), params, force=True)
     ckpt.wait_until_finished()
     ckpt.close()
@@ -70,8 +98,8 @@ def load_params(path: str, like: PyTree) -> PyTree:
     """
     if not os.path.isdir(path):
         raise JaxraceError(f"{path}: no such checkpoint folder")
-    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), jnp.asarray(x).dtype), like)
-    ckpt = ocp.StandardCheckpointer()
+    abstract = _abstract(like)
+    ckpt = ocp.StandardCheckpointer(multiprocessing_options=_this_process())
     try:
         # Compared before reading: a restore that fails part-way leaves orbax's
         # pending reads to be garbage-collected later, with a warning.
