@@ -19,6 +19,21 @@ calls on the same batches with the same keys (``fold_in(PRNGKey(seed),
 step)``) as an uninterrupted run, and ends with the same parameters.
 
 Host syncs happen only at log, evaluation and checkpoint steps.
+
+Data parallel. The step runs on a 1-D device mesh (``mesh``, by default every
+device of the job: :func:`jaxrace.data.parallel.batch_mesh`): each batch is
+split along its leading axis over the devices, the parameters and optimiser
+state are replicated, and the same jitted step is partitioned by XLA, the
+gradient's mean over the batch becoming an all-reduce (no ``pmap``). The
+parameters a step computes are those of one device at the same global batch,
+up to the order of float additions. Under ``jax.distributed`` every process
+runs ``fit`` with the same arguments; batches may come whole on every process
+(each takes its rows) or already split (a Loader built with the mesh, each
+process computing only its rows). Process 0 alone writes the run folder
+(config.json, metrics.jsonl, the checkpoints, which must be on a filesystem
+every process reads); every process reads it on resume. A checkpoint holds
+one copy of the replicated arrays, so a run resumes on any number of
+devices: the restored copy is placed on the new mesh.
 """
 
 from __future__ import annotations
@@ -37,7 +52,10 @@ import jax.random as jr
 import numpy as np
 import optax
 
+from jax.sharding import Mesh
+
 from jaxrace.config import integer, number
+from jaxrace.data.parallel import batch_mesh, check_divisible, local_copy, replicate, replicated, shard_global
 from jaxrace.errors import JaxraceError
 from jaxrace.models.checkpoint import Checkpointer
 
@@ -295,9 +313,52 @@ def _config_json(run_config) -> dict | None:
     return json.loads(json.dumps(_jsonable(run_config)))
 
 
+class TrainStep:
+    """The jitted steps of :func:`fit` on a mesh (also what ``benchmarks/train_throughput.py`` times).
+
+    ``single(params, opt_state, n, batch)`` runs global step n on one batch;
+    ``multi(params, opt_state, n, batches)`` runs steps n, n + 1, ... on a
+    tuple of batches under ``lax.scan``. Both donate the parameters and
+    optimiser state and return ``(params, opt_state, (loss, aux, grad_norm))``
+    with a leading step axis on the outputs, all replicated over the mesh.
+    The step key is ``fold_in(PRNGKey(seed), n)``. Batches must already be
+    laid out over the mesh (:func:`jaxrace.data.parallel.shard_global`).
+    """
+
+    def __init__(self, loss_fn: LossFn, tx: optax.GradientTransformation, seed: int, mesh: Mesh):
+        base_key = jr.PRNGKey(seed)
+
+        def one_step(carry, batch):
+            p, o, n = carry
+            (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(p, batch, jr.fold_in(base_key, n))
+            updates, o = tx.update(grads, o, p)
+            p = optax.apply_updates(p, updates)
+            return (p, o, n + 1), (loss, dict(aux), optax.tree.norm(grads))
+
+        def multi(p, o, n, batches):
+            stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *batches)
+            (p, o, n), outs = jax.lax.scan(one_step, (p, o, n), stacked)
+            return p, o, outs
+
+        def single(p, o, n, batch):
+            (p, o, _), out = one_step((p, o, n), batch)
+            return p, o, jax.tree.map(lambda x: x[None], out)
+
+        self.mesh = mesh
+        self.single = jax.jit(single, donate_argnums=(0, 1), out_shardings=replicated(mesh))
+        self.multi = jax.jit(multi, donate_argnums=(0, 1), out_shardings=replicated(mesh))
+
+    def __call__(self, params, opt_state, n: int, batches: list):
+        """Steps n .. n + len(batches) - 1 (placed batches)."""
+        step = replicate(np.int32(n), self.mesh)
+        if len(batches) == 1:
+            return self.single(params, opt_state, step, batches[0])
+        return self.multi(params, opt_state, step, tuple(batches))
+
+
 def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], Iterator[Any]], *,
         config: FitConfig, eval_fn: Callable[[PyTree], Mapping[str, float]] | None = None,
-        run_config: Any = None) -> FitResult:
+        run_config: Any = None, mesh: Mesh | None = None) -> FitResult:
     """Train ``params`` to minimise ``loss_fn``; resume ``run_dir`` if it holds a run.
 
     Args:
@@ -312,15 +373,22 @@ def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], 
       eval_fn: ``params -> dict of floats``, run at each evaluation step.
       run_config: a dataclass or dict written to ``config.json``; a resumed
         run must have the same one.
+      mesh: the devices (:func:`jaxrace.data.parallel.batch_mesh`; default
+        every device of the job). Not part of the configuration: a run
+        resumes on another device count. eval_fn gets the parameters
+        replicated over it.
 
     Returns:
-      :class:`FitResult`.
+      :class:`FitResult` (the parameters as this process's single-device arrays).
 
     Raises:
       JaxraceError: ``run_dir`` holds a run with a different configuration,
-        or the loss becomes non-finite.
+        a batch does not split evenly over the devices, or the loss becomes
+        non-finite.
     """
     cfg = config
+    mesh = batch_mesh() if mesh is None else mesh
+    writer = jax.process_index() == 0  # (the one process that writes the run folder)
     os.makedirs(run_dir, exist_ok=True)
     cfg_path = os.path.join(run_dir, "config.json")
     wanted = _config_json({"run": run_config, "fit": cfg}) if run_config is not None else _config_json({"fit": cfg})
@@ -330,7 +398,7 @@ def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], 
         if have != wanted:
             raise JaxraceError(f"{run_dir} holds a run with a different configuration; "
                                f"use a new folder or the same settings to resume")
-    else:
+    elif writer:
         tmp = cfg_path + ".tmp"
         with open(tmp, "w") as f:
             json.dump(wanted, f, indent=2)
@@ -340,56 +408,39 @@ def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], 
     tx = make_optimizer(cfg.optim, cfg.steps)
     lr_at = learning_rate(cfg.optim, cfg.steps)
     opt_state = tx.init(params)
-    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), max_to_keep=cfg.max_to_keep)
+    ck_dir = os.path.join(run_dir, "checkpoints")
+    os.makedirs(ck_dir, exist_ok=True)
+    ckpt = Checkpointer(ck_dir, max_to_keep=cfg.max_to_keep, read_only=not writer)
     log = MetricsLog(os.path.join(run_dir, "metrics.jsonl"))
     step = 0
     latest = ckpt.latest_step()
     if latest is not None:
         restored = ckpt.restore(latest, {"params": params, "opt_state": opt_state, "step": jnp.int32(0)})
         params, opt_state, step = restored["params"], restored["opt_state"], int(restored["step"])
-        log.truncate(step)
-    else:
-        log.truncate(-1)
-    base_key = jr.PRNGKey(cfg.seed)
-
-    def one_step(carry, batch):
-        p, o, n = carry
-        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(p, batch, jr.fold_in(base_key, n))
-        updates, o = tx.update(grads, o, p)
-        p = optax.apply_updates(p, updates)
-        return (p, o, n + 1), (loss, dict(aux), optax.tree.norm(grads))
-
-    def multi(p, o, n, stacked):
-        (p, o, n), outs = jax.lax.scan(one_step, (p, o, n), stacked)
-        return p, o, outs
-
-    def single(p, o, n, batch):
-        (p, o, _), out = one_step((p, o, n), batch)
-        return p, o, jax.tree.map(lambda x: x[None], out)
-
-    jit_multi = jax.jit(multi, donate_argnums=(0, 1))
-    jit_single = jax.jit(single, donate_argnums=(0, 1))
+    if writer:
+        log.truncate(-1 if latest is None else step)
+    # One copy per device: the initial or restored values, the same on every process.
+    params, opt_state = replicate((params, opt_state), mesh)
+    train_step = TrainStep(loss_fn, tx, cfg.seed, mesh)
 
     chunk_end = _boundaries(cfg)
     history: list[dict] = []
     pending: list = []  # device outputs since the last log line
     window_t0 = time.perf_counter()
     window_samples = 0
-    bar = Progress(cfg.steps, desc=os.path.basename(os.path.normpath(run_dir)) or "train", enabled=cfg.progress)
+    bar = Progress(cfg.steps, desc=os.path.basename(os.path.normpath(run_dir)) or "train",
+                   enabled=cfg.progress and writer)
     stream = batches(step)
     ck_every = cfg.checkpoint_every or cfg.eval_every
     try:
         while step < cfg.steps:
             end = chunk_end(step)
             chunk = [next(stream) for _ in range(end - step)]
-            window_samples += sum(_batch_size(b) for b in chunk)
-            n = jnp.int32(step)
-            if len(chunk) == 1:
-                params, opt_state, out = jit_single(params, opt_state, n, chunk[0])
-            else:
-                stacked = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *chunk)
-                params, opt_state, out = jit_multi(params, opt_state, n, stacked)
-            pending.append(out)
+            for b in chunk:
+                check_divisible(_batch_size(b), mesh, "a training batch of")
+                window_samples += _batch_size(b)
+            params, opt_state, out = train_step(params, opt_state, step, [shard_global(b, mesh) for b in chunk])
+            pending.append(local_copy(out))
             step = end
             if step % cfg.log_every == 0 or step == cfg.steps:
                 losses = np.concatenate([np.asarray(o[0]) for o in pending])
@@ -401,21 +452,23 @@ def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], 
                 gnorm = float(np.mean(np.concatenate([np.asarray(o[2]) for o in pending])))
                 dt = time.perf_counter() - window_t0
                 rec = {"step": step, "split": "train", "loss": float(np.mean(losses)), **aux,
-                       "grad_norm": gnorm, "lr": float(lr_at(step - 1)),
+                       "grad_norm": gnorm, "lr": float(lr_at(step - 1)), "devices": mesh.size,
                        "samples_per_s": window_samples / dt if dt > 0 else float("nan")}
-                log.write(rec)
+                if writer:
+                    log.write(rec)
                 history.append(rec)
                 bar.update(step, loss=rec["loss"])
                 pending, window_samples, window_t0 = [], 0, time.perf_counter()
             if eval_fn is not None and ((cfg.eval_every and step % cfg.eval_every == 0) or step == cfg.steps):
                 rec = {"step": step, "split": "val", **{k: float(v) for k, v in eval_fn(params).items()}}
-                log.write(rec)
+                if writer:
+                    log.write(rec)
                 history.append(rec)
                 window_t0 = time.perf_counter()
-            if (ck_every and step % ck_every == 0) or step == cfg.steps:
-                ckpt.save(step, {"params": params, "opt_state": opt_state, "step": jnp.int32(step)})
+            if writer and ((ck_every and step % ck_every == 0) or step == cfg.steps):
+                ckpt.save(step, local_copy({"params": params, "opt_state": opt_state, "step": jnp.int32(step)}))
                 window_t0 = time.perf_counter()
     finally:
         bar.close()
         ckpt.close()
-    return FitResult(params=params, step=step, history=history)
+    return FitResult(params=local_copy(params), step=step, history=history)
