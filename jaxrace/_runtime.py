@@ -41,6 +41,16 @@ thread shares the cores with the simulation and a fixed split of the worlds
 leaves one core waiting while the writer runs on the other: a shard's chunk
 alone runs clearly faster on one device per core, the whole run only a
 little (docs/performance.md).
+
+Several processes. :func:`start_distributed` starts ``jax.distributed`` the
+way JAX documents it: every process is told the coordinator's address
+(process 0's host and a free port), the process count and its own id
+(``--coordinator``, ``--num-processes``, ``--process-id``, or the
+environment: ``JAX_COORDINATOR_ADDRESS``, ``JAXRACE_NUM_PROCESSES``,
+``JAXRACE_PROCESS_ID``), or with ``--distributed`` alone JAX finds them
+itself where it can (Slurm, Open MPI, Kubernetes, Cloud TPU).
+:func:`add_process_options` adds those flags (and ``--devices``) to a
+program's parser; the ``train/`` scripts use it.
 """
 
 from __future__ import annotations
@@ -49,6 +59,12 @@ import os
 import sys
 
 TUNABLE = "glibc.malloc.hugetlb"
+COORDINATOR = "JAX_COORDINATOR_ADDRESS"  # (read by jax.distributed itself too)
+NUM_PROCESSES = "JAXRACE_NUM_PROCESSES"
+PROCESS_ID = "JAXRACE_PROCESS_ID"
+# How long a finished process waits at exit for the others (jax.distributed's
+# shutdown barrier): process 0 writes and evaluates after the others are done.
+SHUTDOWN_TIMEOUT_S = 24 * 3600
 THP_MODE_FILE = "/sys/kernel/mm/transparent_hugepage/enabled"
 OPT_OUT = "JAXRACE_HUGE_PAGES"
 CPU_DEVICES = "JAXRACE_CPU_DEVICES"
@@ -147,3 +163,94 @@ def use_cpu_cores() -> int | None:
     except RuntimeError:  # (JAX's backends have started: too late)
         return None
     return count
+
+
+def distributed_settings(environ, *, coordinator: str | None = None, num_processes: int | None = None,
+                         process_id: int | None = None, auto: bool = False) -> dict | None:
+    """The keyword arguments for ``jax.distributed.initialize``, or None for one process (module docstring).
+
+    Flags win over the environment. With ``auto`` the values left unset are
+    left to JAX's cluster detection.
+
+    Raises:
+      JaxraceError: a value that is not a count, an id outside the count, or
+        an incomplete set without ``auto``.
+    """
+    from jaxrace.errors import JaxraceError
+
+    def whole(flag, env, value):
+        if value is None and environ.get(env, "").strip():
+            try:
+                value = int(environ[env])
+            except ValueError:
+                raise JaxraceError(f"{env} must be a whole number, got {environ[env]!r}") from None
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
+            raise JaxraceError(f"{flag} must be a whole number >= 0, got {value!r}")
+        return value
+
+    coordinator = coordinator or environ.get(COORDINATOR) or None
+    num_processes = whole("--num-processes", NUM_PROCESSES, num_processes)
+    process_id = whole("--process-id", PROCESS_ID, process_id)
+    if not auto and coordinator is None and num_processes is None and process_id is None:
+        return None
+    if num_processes is not None and num_processes < 1:
+        raise JaxraceError(f"--num-processes must be at least 1, got {num_processes}")
+    if num_processes is not None and process_id is not None and process_id >= num_processes:
+        raise JaxraceError(f"--process-id {process_id} is not one of the {num_processes} processes "
+                           f"(0..{num_processes - 1})")
+    if coordinator is not None and (":" not in coordinator or not coordinator.rsplit(":", 1)[1].isdigit()):
+        raise JaxraceError(f"--coordinator must be HOST:PORT (process 0's host), got {coordinator!r}")
+    if not auto:
+        missing = [flag for flag, v in (("--coordinator", coordinator), ("--num-processes", num_processes),
+                                        ("--process-id", process_id)) if v is None]
+        if missing:
+            raise JaxraceError(f"several processes need {', '.join(missing)} too (or --distributed to let JAX "
+                               "find them on Slurm, Open MPI, Kubernetes or a TPU pod)")
+    return {"coordinator_address": coordinator, "num_processes": num_processes, "process_id": process_id,
+            "shutdown_timeout_seconds": SHUTDOWN_TIMEOUT_S}
+
+
+def start_distributed(*, coordinator: str | None = None, num_processes: int | None = None,
+                      process_id: int | None = None, auto: bool = False) -> bool:
+    """Starts ``jax.distributed`` if the flags or the environment ask for it; whether it did.
+
+    Call it before the first JAX computation.
+
+    Raises:
+      JaxraceError: bad settings (:func:`distributed_settings`), or JAX could not start.
+    """
+    settings = distributed_settings(os.environ, coordinator=coordinator, num_processes=num_processes,
+                                    process_id=process_id, auto=auto)
+    if settings is None or settings["num_processes"] == 1:
+        return False
+    import jax
+
+    from jaxrace.errors import JaxraceError
+
+    try:
+        jax.distributed.initialize(**settings)
+    except (ValueError, RuntimeError) as e:
+        raise JaxraceError(f"jax.distributed could not start ({str(e).splitlines()[0]}); check --coordinator, "
+                           "--num-processes and --process-id") from e
+    return True
+
+
+def add_process_options(parser) -> None:
+    """``--devices`` and the ``jax.distributed`` flags (:func:`start_from_args` reads them)."""
+    g = parser.add_argument_group("devices and processes")
+    g.add_argument("--devices", type=int, default=None, metavar="N",
+                   help="local devices each process trains on (default all)")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help=f"process 0's address for jax.distributed (default ${COORDINATOR})")
+    g.add_argument("--num-processes", type=int, default=None, metavar="P",
+                   help=f"processes in the job (default ${NUM_PROCESSES}; 1: no jax.distributed)")
+    g.add_argument("--process-id", type=int, default=None, metavar="K",
+                   help=f"this process, 0..P-1 (default ${PROCESS_ID})")
+    g.add_argument("--distributed", action="store_true",
+                   help="start jax.distributed with what JAX finds (Slurm, Open MPI, Kubernetes, TPU pods)")
+
+
+def start_from_args(args) -> bool:
+    """:func:`start_distributed` from the flags of :func:`add_process_options`."""
+    return start_distributed(coordinator=args.coordinator, num_processes=args.num_processes,
+                             process_id=args.process_id, auto=args.distributed)

@@ -4,7 +4,10 @@
     python train/baselines.py --data /tmp/d --out /tmp/b --small --steps 300 bc mtp  # CPU recipe
 
 Each baseline trains into ``<out>/<name>/`` (``run/`` and ``planner/``); a
-rerun resumes. The logic is :func:`jaxrace.learn.baselines.train_baseline`;
+rerun resumes, on any number of devices. Training is data parallel over every
+local device (``--devices N`` for fewer) and, with the ``jax.distributed``
+flags (``--coordinator``, ``--num-processes``, ``--process-id``; docs/learning.md),
+over several processes, process 0 writing the folders. The logic is :func:`jaxrace.learn.baselines.train_baseline`;
 every option is a field the baselines' training configs share (the
 baseline's own value when left out).
 """
@@ -16,6 +19,7 @@ import json
 import sys
 
 from jaxrace._cache import enable_compilation_cache
+from jaxrace._runtime import add_process_options, start_from_args
 from jaxrace.config import add_options, apply_options, run_command
 from jaxrace.errors import JaxraceError
 from jaxrace.learn import baselines as LB
@@ -32,19 +36,27 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--small", action="store_true", help="reduced-scale CPU settings")
     add_options(p, LB.BCTrainConfig, OPTIONS, show_defaults=False)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_process_options(p)
     return p
 
 
 def run(args) -> None:
+    start_from_args(args)  # (jax.distributed, when asked: before any JAX computation)
+    import jax
+
+    from jaxrace.data.parallel import batch_mesh
+
     enable_compilation_cache()
+    mesh = batch_mesh(args.devices)
     for name in args.names:
         if name not in LB.TRAIN_CONFIGS:
             raise JaxraceError(f"unknown baseline {name!r}; choose from {sorted(LB.TRAIN_CONFIGS)}")
         base = LB.small_config(name) if args.small else LB.TRAIN_CONFIGS[name]()
         _, result = LB.train_baseline(name, args.data, f"{args.out}/{name}", apply_options(base, args, OPTIONS),
-                                      progress=not args.quiet)
+                                      progress=not args.quiet, mesh=mesh)
         val = [r for r in result.history if r.get("split") == "val"]
-        print(json.dumps({"baseline": name, "step": result.step, **(val[-1] if val else {})}))
+        if jax.process_index() == 0:
+            print(json.dumps({"baseline": name, "step": result.step, **(val[-1] if val else {})}))
 
 
 def main(argv=None) -> int:

@@ -9,6 +9,12 @@ Closed-loop runs go to ``<out>/finetuned`` and ``<out>/learned_qr``. The
 logic is :mod:`jaxrace.learn.rcp` and :mod:`jaxrace.learn.finetune`, and
 the options are fields of their configs; ``jaxrace evaluate rcp
 --checkpoint <out>/policy`` evaluates the result.
+
+The supervised run is data parallel over every local device (``--devices N``
+for fewer) and, with the ``jax.distributed`` flags (``--coordinator``,
+``--num-processes``, ``--process-id``; docs/learning.md), over several
+processes; a rerun resumes on any number of devices. Process 0 writes the
+folders and runs the closed-loop stages on its own devices.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import os
 import sys
 
 from jaxrace._cache import enable_compilation_cache
+from jaxrace._runtime import add_process_options, start_from_args
 from jaxrace.config import add_options, apply_options, run_command
 from jaxrace.data.features import track_from_shared
 from jaxrace.data.store import Dataset
@@ -41,15 +48,25 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--qr", action="store_true", help="then learn Q/R per speed band (with the residual)")
     add_options(p, FinetuneConfig, CLOSED_LOOP_OPTIONS, FinetuneConfig(steps=CLOSED_LOOP_STEPS))
     p.add_argument("--quiet", action="store_true")
+    add_process_options(p)
     return p
 
 
 def run(args) -> None:
+    start_from_args(args)  # (jax.distributed, when asked: before any JAX computation)
+    import jax
+
+    from jaxrace.data.parallel import batch_mesh
+
     enable_compilation_cache()
     if args.opt_max_offset is not None and args.opt_max_offset <= 0:
         args.opt_max_offset = None  # --max-offset 0 (or less): every lane
     cfg = apply_options(RCPConfig(), args, OPTIONS)
-    model, result = train_rcp_on_dataset(args.data, args.out, cfg, progress=not args.quiet)
+    model, result = train_rcp_on_dataset(args.data, args.out, cfg, progress=not args.quiet,
+                                         mesh=batch_mesh(args.devices),
+                                         log=print if jax.process_index() == 0 else (lambda *a, **k: None))
+    if jax.process_index() != 0:
+        return
     print(f"supervised: step {result.step}, policy in {os.path.join(args.out, 'policy')}")
     if not (args.finetune or args.qr):
         return

@@ -2,11 +2,16 @@
 
     python train/tpp.py --data data/lvms --out runs/tpp                           # full recipe (GPU)
     python train/tpp.py --data /tmp/d --out /tmp/tpp --preset cpu                 # short CPU recipe
+    python train/tpp.py --data DIR --out RUN --coordinator HOST0:1234 --num-processes 2 --process-id K
 
-A rerun with the same settings resumes the run folder. The run folder holds
-config.json, metrics.jsonl, checkpoints/, model/ and the open-loop
-evaluation (eval.json, eval.md). The logic is :func:`jaxrace.learn.tpp.train`
-and :func:`jaxrace.eval.open_loop.evaluate_run`; every option is a field of
+A rerun with the same settings resumes the run folder, on any number of
+devices. Training is data parallel over every local device (``--devices N``
+for fewer) and, with the ``jax.distributed`` flags (the third line, run once
+per process; docs/learning.md), over several processes; process 0 writes
+the run folder and the evaluation. The run folder holds config.json,
+metrics.jsonl, checkpoints/, model/ and the open-loop evaluation (eval.json,
+eval.md). The logic is :func:`jaxrace.learn.tpp.train` and
+:func:`jaxrace.eval.open_loop.evaluate_run`; every option is a field of
 :class:`jaxrace.learn.tpp.TPPConfig` (the preset's value when left out).
 """
 
@@ -16,6 +21,7 @@ import argparse
 import sys
 
 from jaxrace._cache import enable_compilation_cache
+from jaxrace._runtime import add_process_options, start_from_args
 from jaxrace.config import add_options, apply_options, run_command
 from jaxrace.eval.open_loop import evaluate_run
 from jaxrace.learn.tpp import PRESETS, TPPConfig, train
@@ -33,13 +39,21 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=sorted(PRESETS), default="full", help="recipe (default full)")
     add_options(p, TPPConfig, OPTIONS, PRESETS["full"]())
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_process_options(p)
     return p
 
 
 def run(args) -> None:
+    start_from_args(args)  # (jax.distributed, when asked: before any JAX computation)
+    import jax
+
+    from jaxrace.data.parallel import batch_mesh
+
     enable_compilation_cache()
-    train(args.data, args.out, apply_options(PRESETS[args.preset](), args, OPTIONS), progress=not args.quiet)
-    evaluate_run(args.data, args.out)
+    train(args.data, args.out, apply_options(PRESETS[args.preset](), args, OPTIONS), progress=not args.quiet,
+          mesh=batch_mesh(args.devices))
+    if jax.process_index() == 0:
+        evaluate_run(args.data, args.out)
 
 
 def main(argv=None) -> int:

@@ -33,6 +33,7 @@ from flax import nnx
 from jaxrace.config import instance, integer, number
 from jaxrace.data.features import FeatureConfig
 from jaxrace.data.loader import Loader
+from jaxrace.data.parallel import batch_mesh, check_divisible, local_copy
 from jaxrace.data.store import Dataset, split
 from jaxrace.errors import JaxraceError
 from jaxrace.learn import trainer as T
@@ -201,7 +202,7 @@ def evaluate_batches(metrics_fn, params, batches, horizons_s, max_batches: int =
         total = out if total is None else jax.tree.map(jnp.add, total, out)
     if total is None:
         raise JaxraceError("no validation batches")
-    return summarize(jax.device_get(total), horizons_s)
+    return summarize(jax.device_get(local_copy(total)), horizons_s)
 
 
 def _dataset_identity(ds) -> dict:
@@ -214,7 +215,8 @@ def _dataset_identity(ds) -> dict:
 # Training.
 
 
-def train_baseline(name: str, data_dir: str, out_dir: str, config=None, *, progress: bool = True, log=print):
+def train_baseline(name: str, data_dir: str, out_dir: str, config=None, *, progress: bool = True, log=print,
+                   mesh=None):
     """Trains baseline ``name`` on the dataset folder ``data_dir``; resumes ``out_dir``.
 
     Args:
@@ -225,6 +227,8 @@ def train_baseline(name: str, data_dir: str, out_dir: str, config=None, *, progr
         :data:`TRAIN_CONFIGS`).
       progress: progress bar on stderr.
       log: one-line messages.
+      mesh: the devices of the data-parallel run (default every device of
+        the job, as :func:`jaxrace.learn.tpp.train`); process 0 writes.
 
     Returns:
       (the trained planner model, the harness's FitResult).
@@ -238,17 +242,19 @@ def train_baseline(name: str, data_dir: str, out_dir: str, config=None, *, progr
     cfg = TRAIN_CONFIGS[name]() if config is None else config
     if not isinstance(cfg, TRAIN_CONFIGS[name]):
         raise JaxraceError(f"baseline {name!r} takes a {TRAIN_CONFIGS[name].__name__}, got {type(cfg).__name__}")
+    mesh = batch_mesh() if mesh is None else mesh
+    check_divisible(cfg.batch_size, mesh, f"--batch-size ({type(cfg).__name__}.batch_size)")
     ds = Dataset(data_dir)
     if cfg.val_fraction > 0 and len(ds) > 1:
         train_ids, val_ids = split(ds, cfg.val_fraction, cfg.seed)
     else:
         train_ids, val_ids = np.arange(len(ds)), np.zeros(0, np.int64)
     train = Loader(ds, train_ids, cfg.features, batch_size=cfg.batch_size, seed=cfg.seed, kind="tpp",
-                   dropout=True)
+                   dropout=True, mesh=mesh)
     val = None
     if len(val_ids):
         val = Loader(ds, val_ids, cfg.features, batch_size=cfg.batch_size, seed=cfg.seed, kind="tpp",
-                     shuffle=False, dropout=False, drop_last=False)
+                     shuffle=False, dropout=False, drop_last=False, mesh=mesh)
     log(f"{name}: {train.num_samples} training samples in {len(train_ids)} races, "
         f"{0 if val is None else val.num_samples} validation samples in {len(val_ids)} races")
 
@@ -267,9 +273,10 @@ def train_baseline(name: str, data_dir: str, out_dir: str, config=None, *, progr
     run_cfg = {"baseline": name, "train": cfg, "dataset": _dataset_identity(ds),
                "num_train": train.num_samples}
     result = T.fit(os.path.join(out_dir, RUN_DIR), params, loss_fn, T.loader_batches(train), config=fit_cfg,
-                   eval_fn=eval_fn, run_config=run_cfg)
+                   eval_fn=eval_fn, run_config=run_cfg, mesh=mesh)
     model = nnx.merge(graphdef, result.params, rest)
-    save_planner(os.path.join(out_dir, PLANNER_DIR), name, model)
+    if jax.process_index() == 0:
+        save_planner(os.path.join(out_dir, PLANNER_DIR), name, model)
     return model, result
 
 

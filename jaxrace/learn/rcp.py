@@ -38,6 +38,7 @@ from jaxrace.config import integer, number
 from jaxrace.control.forward import ForwardConfig, make_forward_controller, raceline_reference
 from jaxrace.control.lqr import gain_at
 from jaxrace.data import features as Fe
+from jaxrace.data.parallel import batch_mesh, check_divisible, local_copy, replicate
 from jaxrace.data.store import Dataset, split
 from jaxrace.errors import JaxraceError
 from jaxrace.learn import trainer as T
@@ -293,23 +294,31 @@ def make_loss_fn(graphdef, stats, steer_weight: float, input_noise: float = 0.0)
 
 
 def train_rcp(train: RCPSamples, run_dir: str, config: RCPConfig = RCPConfig(), *, val: RCPSamples | None = None,
-              progress: bool = True) -> tuple[ResidualMLP, T.FitResult]:
+              progress: bool = True, mesh=None) -> tuple[ResidualMLP, T.FitResult]:
     """Trains a residual on samples; resumes ``run_dir``; writes ``run_dir/policy``.
+
+    Args:
+      mesh: the devices of the data-parallel run (default every device of
+        the job): each batch is split over them (under ``jax.distributed``
+        every process holds the samples and takes its rows of each batch),
+        the validation samples are on every device. Process 0 writes.
 
     Returns:
       (the trained model, the harness's FitResult).
     """
+    mesh = batch_mesh() if mesh is None else mesh
+    check_divisible(config.batch_size, mesh, "--batch (RCPConfig.batch_size)")
     model = make_rcp_model(config.model, config.seed)
     normalize_model(model, train)
     graphdef, params, stats = split_model(model)
     loss_fn = make_loss_fn(graphdef, stats, config.steer_weight, config.input_noise)
     eval_fn = None
     if val is not None and len(val) > 0:
-        vdev = jax.tree.map(jnp.asarray, val)
-        val_loss = jax.jit(lambda p: loss_fn(p, vdev, None))
+        vdev = replicate(jax.tree.map(np.asarray, val), mesh)
+        val_loss = jax.jit(lambda p, v: loss_fn(p, v, None))
 
         def eval_fn(p):
-            loss, aux = val_loss(p)
+            loss, aux = jax.device_get(local_copy(val_loss(p, vdev)))
             return {"loss": float(loss), **{k: float(v) for k, v in aux.items()}}
 
     optim = T.OptimConfig(lr=config.lr, weight_decay=config.weight_decay, warmup_steps=config.warmup_steps,
@@ -320,14 +329,15 @@ def train_rcp(train: RCPSamples, run_dir: str, config: RCPConfig = RCPConfig(), 
         "in_mean": np.asarray(stats["in_mean"][...]).round(6).tolist(),
         "out_scale": np.asarray(stats["out_scale"][...]).round(6).tolist()}}
     result = T.fit(run_dir, params, loss_fn, sample_batches(train, config.batch_size, config.seed),
-                   config=fit_cfg, eval_fn=eval_fn, run_config=run_cfg)
+                   config=fit_cfg, eval_fn=eval_fn, run_config=run_cfg, mesh=mesh)
     model = nnx.merge(graphdef, result.params, stats)
-    save_policy(os.path.join(run_dir, "policy"), Policy(model=model), {"trained": "supervised"})
+    if jax.process_index() == 0:
+        save_policy(os.path.join(run_dir, "policy"), Policy(model=model), {"trained": "supervised"})
     return model, result
 
 
 def train_rcp_on_dataset(dataset_dir: str, run_dir: str, config: RCPConfig = RCPConfig(), *,
-                         progress: bool = True, log=print) -> tuple[ResidualMLP, T.FitResult]:
+                         progress: bool = True, log=print, mesh=None) -> tuple[ResidualMLP, T.FitResult]:
     """Splits a dataset folder by race, selects samples and trains (see :func:`train_rcp`)."""
     ds = Dataset(dataset_dir)
     if config.val_fraction > 0 and len(ds) > 1:
@@ -342,5 +352,5 @@ def train_rcp_on_dataset(dataset_dir: str, run_dir: str, config: RCPConfig = RCP
     if len(train) < config.batch_size:
         raise JaxraceError(f"{dataset_dir}: only {len(train)} RCP training samples pass the selection, "
                            f"fewer than a batch of {config.batch_size}; generate more data")
-    return train_rcp(train, run_dir, config, val=val, progress=progress)
+    return train_rcp(train, run_dir, config, val=val, progress=progress, mesh=mesh)
 

@@ -29,6 +29,7 @@ from flax import nnx
 from jaxrace.config import instance, integer, number
 from jaxrace.data.features import FeatureConfig
 from jaxrace.data.loader import Loader
+from jaxrace.data.parallel import batch_mesh, check_divisible, host_value, local_copy
 from jaxrace.data.store import Dataset, split
 from jaxrace.errors import JaxraceError
 from jaxrace.learn.trainer import FitConfig, FitResult, OptimConfig, fit, loader_batches
@@ -129,10 +130,10 @@ def target_statistics(loader: Loader, num_batches: int, base_path=None) -> tuple
     for k, b in enumerate(loader.epoch(0)):
         if k >= num_batches:
             break
-        fut = np.asarray(b.tpp.future, np.float64)
+        fut = host_value(b.tpp.future).astype(np.float64)
         if base_path is not None:
-            fut = fut - np.asarray(base_path(b.tpp), np.float64)
-        w = np.asarray(b.weight, np.float64)
+            fut = fut - host_value(base_path(b.tpp)).astype(np.float64)
+        w = host_value(b.weight).astype(np.float64)
         s1 = s1 + np.einsum("b,bhd->hd", w, fut)
         s2 = s2 + np.einsum("b,bhd->hd", w, fut * fut)
         n += w.sum()
@@ -177,7 +178,7 @@ def make_eval_fn(graphdef, rest, loader: Loader, num_batches: int, features: Fea
         for k, b in enumerate(loader.epoch(0)):
             if k >= num_batches:
                 break
-            l, nll, w = jax.device_get(batch_metrics(params, b.tpp, jnp.asarray(b.weight)))
+            l, nll, w = jax.device_get(local_copy(batch_metrics(params, b.tpp, jnp.asarray(b.weight))))
             tot_loss, tot_nll, n = tot_loss + float(l), tot_nll + nll, n + float(w)
         out = {"loss": tot_loss / n}
         out.update({f"nll_{h:g}s": float(v / n) for h, v in zip(features.horizons_s, tot_nll)})
@@ -227,18 +228,27 @@ class TrainResult:
     fit: FitResult
 
 
-def train(data_dir: str, run_dir: str, cfg: TPPConfig, *, progress: bool = True) -> TrainResult:
+def train(data_dir: str, run_dir: str, cfg: TPPConfig, *, progress: bool = True, mesh=None) -> TrainResult:
     """Train a TPP on the dataset folder ``data_dir``; resume ``run_dir`` if it holds this run.
+
+    Args:
+      mesh: the devices of the data-parallel run (default every device of
+        the job, :func:`jaxrace.data.parallel.batch_mesh`); each batch is
+        split over them, and under ``jax.distributed`` each process
+        computes its rows. Process 0 writes the run folder and the model.
 
     Returns:
       :class:`TrainResult`; the run folder also holds the model.
 
     Raises:
       JaxraceError: a bad dataset folder, too few samples, a run folder of
-        another configuration.
+        another configuration, a batch that does not split over the devices.
     """
     if not isinstance(cfg, TPPConfig):
         raise JaxraceError(f"cfg must be a TPPConfig, got {type(cfg).__name__}")
+    mesh = batch_mesh() if mesh is None else mesh
+    check_divisible(cfg.batch_size, mesh, "--batch-size (TPPConfig.batch_size)")
+    check_divisible(cfg.eval_batch_size, mesh, "TPPConfig.eval_batch_size")
     ds = Dataset(data_dir)
     if len(ds) < 2:
         raise JaxraceError(f"{data_dir} holds {len(ds)} race; training needs at least 2 (train and validation)")
@@ -247,9 +257,9 @@ def train(data_dir: str, run_dir: str, cfg: TPPConfig, *, progress: bool = True)
         raise JaxraceError(f"{data_dir}: {len(ds)} races leave an empty train or validation split at "
                            f"val_fraction {cfg.val_fraction}")
     train_loader = Loader(ds, train_ids, cfg.features, batch_size=cfg.batch_size, seed=cfg.seed, kind="tpp",
-                          dropout=True)
+                          dropout=True, mesh=mesh)
     val_loader = Loader(ds, val_ids, cfg.features, batch_size=cfg.eval_batch_size, seed=cfg.seed, kind="tpp",
-                        dropout=False, drop_last=False)
+                        dropout=False, drop_last=False, mesh=mesh)
     model = build_model(cfg)
     model.set_standardization(*target_statistics(train_loader, cfg.standardization_batches, model.base_path))
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
@@ -259,7 +269,8 @@ def train(data_dir: str, run_dir: str, cfg: TPPConfig, *, progress: bool = True)
                         progress=progress)
     result = fit(run_dir, params, make_loss_fn(graphdef, rest, cfg.features), loader_batches(train_loader),
                  config=fit_cfg, eval_fn=make_eval_fn(graphdef, rest, val_loader, cfg.val_batches, cfg.features),
-                 run_config=_config_tree(cfg))
+                 run_config=_config_tree(cfg), mesh=mesh)
     model = nnx.merge(graphdef, result.params, rest)
-    save_params(os.path.join(run_dir, RUN_MODEL_DIR), nnx.state(model))
+    if jax.process_index() == 0:
+        save_params(os.path.join(run_dir, RUN_MODEL_DIR), nnx.state(model))
     return TrainResult(model=model, fit=result)
