@@ -57,7 +57,7 @@ import jax.random as jr
 
 from jaxrace.race import grid
 from jaxrace.race import reference as ref
-from jaxrace.race.devices import block_races, in_blocks, over_devices, put_races
+from jaxrace.race.devices import block_races, in_blocks, over_devices, put_races, split_devices
 from jaxrace.race.rollout import params_axes
 from jaxrace.race.state import RaceConfig
 from jaxrace.race.step import race_step
@@ -105,10 +105,7 @@ def default_block(num_races: int, num_cars: int, devices) -> int | None:
 def pick_devices(num_races: int, count: int | None = None):
     """The first ``count`` local devices (default all), fewer until they split the races evenly."""
     devices = jax.local_devices()
-    count = len(devices) if count is None else min(count, len(devices))
-    while num_races % count:
-        count -= 1
-    return devices[:count]
+    return list(split_devices(num_races, devices if count is None else devices[:count]))
 
 
 def _compiled(params, state0, controls, num_steps, config, devices, block):

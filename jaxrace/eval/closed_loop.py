@@ -11,6 +11,12 @@ personalities, ...) drives every slot but 0 and the ego driver slot 0
 controller, an expert, a learned planner with its controller, a PPO policy).
 The ego's controls are read at slot 0 only.
 
+The races are split over the local devices (:mod:`jaxrace.race.devices`,
+as the simulator benchmark splits them: ``jax.shard_map`` over a 1-D mesh,
+as many devices as divide the race count), each device running its block;
+races do not interact, so the results are those of one device up to float
+rounding.
+
 One ``lax.scan`` (in jitted chunks) carries the race, both drivers' states,
 the race metrics of :mod:`jaxrace.eval.race_metrics` (laps, overtakes,
 contacts with their attribution rule, wall time, spins), the courtesy tally
@@ -58,6 +64,7 @@ from jaxrace.eval.courtesy import (
 )
 from jaxrace.eval.race_metrics import RaceMetrics, init_metrics, update_metrics
 from jaxrace.eval.races import race_steps
+from jaxrace.race.devices import over_devices, put_races, split_devices
 from jaxrace.race.grid import place_ego, race_batch
 from jaxrace.race.rollout import Driver, mix_drivers, params_axes
 from jaxrace.race.state import RaceConfig, RaceParams, RaceState
@@ -164,14 +171,23 @@ def evaluation_rollout(params: RaceParams, carry: EvalCarry, driver: Driver, key
     return carry
 
 
-@functools.partial(jax.jit, static_argnames=("driver", "num_steps", "race_config", "courtesy_config"))
+@functools.partial(jax.jit, static_argnames=("driver", "num_steps", "race_config", "courtesy_config", "devices"))
 def batched_evaluation_rollout(params: RaceParams, carry: EvalCarry, driver: Driver, keys, *, num_steps: int,
                                race_config: RaceConfig = RaceConfig(),
-                               courtesy_config: CourtesyConfig = CourtesyConfig()) -> EvalCarry:
-    """:func:`evaluation_rollout` over a batch of races sharing a track (leading axis B)."""
+                               courtesy_config: CourtesyConfig = CourtesyConfig(),
+                               devices: tuple | None = None) -> EvalCarry:
+    """:func:`evaluation_rollout` over a batch of races sharing a track (leading axis B).
+
+    ``devices``: split the races over these (a tuple; their count divides B;
+    the arguments placed by :func:`jaxrace.race.devices.put_races`); None: one device.
+    """
     fn = functools.partial(evaluation_rollout, driver=driver, num_steps=num_steps, race_config=race_config,
                            courtesy_config=courtesy_config)
-    return jax.vmap(lambda p, c, k: fn(p, c, key=k), in_axes=(params_axes(params), 0, 0))(params, carry, keys)
+    axes = params_axes(params)
+    batched = jax.vmap(lambda p, c, k: fn(p, c, key=k), in_axes=(axes, 0, 0))
+    if devices is None:
+        return batched(params, carry, keys)
+    return over_devices(batched, (axes, 0, 0), 0, devices)(params, carry, keys)
 
 
 def _grid_slots(key, config: ClosedLoopConfig, num_races: int):
@@ -219,7 +235,7 @@ def measure_latency(driver: Driver, params: RaceParams, state: RaceState, driver
 
 
 def run_closed_loop(track, ego: Driver | None, *, num_races: int = 16, config: ClosedLoopConfig = ClosedLoopConfig(),
-                    seed: int = 0, latency: bool = False, progress=None) -> dict:
+                    seed: int = 0, latency: bool = False, progress=None, devices=None) -> dict:
     """Races ``ego`` (slot 0) against the opponents on a batch of races.
 
     Args:
@@ -231,11 +247,13 @@ def run_closed_loop(track, ego: Driver | None, *, num_races: int = 16, config: C
       seed: seeds the grid, the drivers and the race.
       latency: also time one ego ``act`` call on the whole batch.
       progress: optional callable ``(chunk, num_chunks)`` called between chunks.
+      devices: the devices to split the races over (default the local
+        devices; as many of them as divide ``num_races``).
 
     Returns:
       dict with the final EvalCarry (``carry``, device arrays), the ego's grid
-      positions ``slots`` (B,), ``steps``, ``wall_s``, ``first_chunk_s`` and
-      ``latency_ms`` (or None).
+      positions ``slots`` (B,), ``steps``, ``wall_s``, ``first_chunk_s``,
+      ``latency_ms`` (or None) and ``devices`` (the count used).
     """
     integer("num_races", num_races)
     require_raceline(track)
@@ -254,11 +272,15 @@ def run_closed_loop(track, ego: Driver | None, *, num_races: int = 16, config: C
         latency_ms = measure_latency(ego, params, state, dstate[1])
     carry = jax.vmap(lambda s, d: init_carry(s, d, config.laps))(state, dstate)
     keys = jr.split(k_run, num_races)
+    devices = split_devices(num_races, devices)
+    split = devices if len(devices) > 1 else None
+    if split:
+        params, carry, keys = put_races((params, carry, keys), (params_axes(params), 0, 0), devices)
     t0 = time.perf_counter()
     first = None
     for i in range(num_chunks):
         carry = batched_evaluation_rollout(params, carry, driver, keys, num_steps=chunk, race_config=config.race,
-                                           courtesy_config=config.courtesy)
+                                           courtesy_config=config.courtesy, devices=split)
         if i == 0:
             jax.block_until_ready(carry)
             first = time.perf_counter() - t0
@@ -266,7 +288,7 @@ def run_closed_loop(track, ego: Driver | None, *, num_races: int = 16, config: C
             progress(i + 1, num_chunks)
     jax.block_until_ready(carry)
     return {"carry": carry, "slots": slots, "steps": num_chunks * chunk, "wall_s": time.perf_counter() - t0,
-            "first_chunk_s": first, "latency_ms": latency_ms, "config": config}
+            "first_chunk_s": first, "latency_ms": latency_ms, "config": config, "devices": len(devices)}
 
 
 def finishing_positions(carry: EvalCarry) -> np.ndarray:

@@ -13,6 +13,13 @@ NLL uses the planner's ``log_prob`` (already per point); a planner without a
 density gets NaN. A planner with ``plan_and_log_prob(features)`` (the TPP)
 answers both at once. Metric names are ``f"{metric}_{h:g}s"``, e.g. ``rmse_1.5s``.
 
+The samples of a batch are split over the local devices (as the simulator
+splits races, :mod:`jaxrace.race.devices`: ``jax.shard_map`` over a 1-D
+mesh, as many devices as divide the batch), each device planning its
+block; every planner treats samples independently (the TPP's random starts
+are shared by all samples), so the metrics are those of one device up to
+float rounding.
+
 :func:`evaluate_run` makes the table of a TPP training run (the TPP beside
 a constant-velocity extrapolation on the run's validation scenes).
 """
@@ -35,6 +42,7 @@ from jaxrace.errors import JaxraceError
 from jaxrace.learn.tpp import TPPConfig, load_model
 from jaxrace.models.planner import ConstantVelocity, Planner
 from jaxrace.models.tpp import TPP, TPPPlanner
+from jaxrace.race.devices import over_devices, put_races, split_devices
 
 METRICS = ("rmse", "nll", "ade", "fde")
 
@@ -74,7 +82,15 @@ def _unpack(item) -> tuple[TPPFeatures, np.ndarray]:
     return f, np.asarray(item.weight, np.float32)
 
 
-def evaluate(planner: Planner, batches: Iterable[Any], max_batches: int | None = None) -> dict[str, float]:
+def _answer(planner: Planner):
+    """``features -> (plans, log_prob or None)`` of a planner (one encoder pass where it has one)."""
+    if hasattr(planner, "plan_and_log_prob"):
+        return planner.plan_and_log_prob
+    return lambda f: (planner.plan(f), planner.log_prob(f))
+
+
+def evaluate(planner: Planner, batches: Iterable[Any], max_batches: int | None = None,
+             devices=None) -> dict[str, float]:
     """Open-loop metrics of ``planner`` over ``batches``.
 
     Args:
@@ -82,6 +98,8 @@ def evaluate(planner: Planner, batches: Iterable[Any], max_batches: int | None =
       batches: TPPFeatures batches, or :class:`~jaxrace.data.loader.Batch`
         objects (their ``weight`` masks padding).
       max_batches: stop after this many (None: all).
+      devices: the devices to split each batch over (default the local
+        devices; as many of them as divide the batch size).
 
     Returns:
       {"rmse_1s": ..., "nll_1s": ..., "ade_1s": ..., "fde_1s": ..., ...,
@@ -92,6 +110,7 @@ def evaluate(planner: Planner, batches: Iterable[Any], max_batches: int | None =
     nh = len(hp)
     sums = {m: np.zeros(nh) for m in METRICS}
     total, has_density = 0.0, True
+    answer, split = _answer(planner), {}  # (batch size -> the split call and its devices)
     for k, item in enumerate(batches):
         if max_batches is not None and k >= max_batches:
             break
@@ -99,10 +118,12 @@ def evaluate(planner: Planner, batches: Iterable[Any], max_batches: int | None =
         if f.future.shape[1:] != (cfg.num_future, 2):
             raise JaxraceError(f"features have {f.future.shape[1]} future points, the planner "
                                f"expects {cfg.num_future}")
-        if hasattr(planner, "plan_and_log_prob"):  # one encoder pass for both
-            plan, lp = planner.plan_and_log_prob(f)
-        else:
-            plan, lp = planner.plan(f), planner.log_prob(f)
+        size = int(f.future.shape[0])
+        if size not in split:
+            use = split_devices(size, devices)
+            split[size] = (jax.jit(over_devices(answer, (0,), 0, use)), use) if len(use) > 1 else (answer, None)
+        call, use = split[size]
+        plan, lp = call(f if use is None else put_races(f, 0, use))
         msd, ade, fde = jax.device_get(path_errors(plan, f.future, hp))
         if lp is None:
             has_density = False

@@ -5,7 +5,9 @@ around the reference, and :func:`jaxrace.control.laps.update_lap` measures
 each one's lap time and mean tracking error |ey - ey_ref(s)|. A lap that
 does not complete within the horizon (a spin, a retirement) counts as not
 finished: it has no lap time, and its tracking error is left out of the
-averages.
+averages. The laps are split over the local devices (as the simulator splits
+races, :mod:`jaxrace.race.devices`); laps do not interact, so the figures are
+those of one device up to float rounding.
 
 :func:`rcp_table` is the study's Table II, extended: the forward controller
 alone, with the supervised residual, with the fine-tuned residual, with
@@ -38,6 +40,7 @@ from jaxrace.learn.finetune import ClosedLoop, FinetuneConfig
 from jaxrace.learn.rcp import RCPConfig, train_rcp_on_dataset
 from jaxrace.models.rcp import split_model
 from jaxrace.policies.rcp import REFERENCES, Policy, load_policy, make_reference, policy_driver, residual_fn
+from jaxrace.race.devices import over_devices, put_races, split_devices
 from jaxrace.race.rollout import Driver, params_axes
 from jaxrace.race.state import RaceConfig, RaceParams, RaceState
 from jaxrace.race.step import race_step
@@ -73,10 +76,10 @@ def horizon_steps(track: Track, ref: Reference, config: LapConfig) -> int:
     return int(math.ceil(config.horizon_factor * lap / config.race.dt))
 
 
-@functools.partial(jax.jit, static_argnames=("driver", "num_steps", "race_config"))
+@functools.partial(jax.jit, static_argnames=("driver", "num_steps", "race_config", "devices"))
 def _lap_rollouts(params: RaceParams, state: RaceState, ref_ey, driver: Driver, num_steps: int,
-                  race_config: RaceConfig):
-    def one(p: RaceParams, st: RaceState):
+                  race_config: RaceConfig, devices: tuple | None = None):
+    def one(p: RaceParams, st: RaceState, ref_ey):
         track = p.track
         ds0 = driver.init(jr.PRNGKey(0), p, st)
 
@@ -91,7 +94,11 @@ def _lap_rollouts(params: RaceParams, state: RaceState, ref_ey, driver: Driver, 
         (_, _, m), _ = jax.lax.scan(body, (st, ds0, init_lap(st.active.shape[0])), jnp.arange(num_steps))
         return m
 
-    return jax.vmap(one, in_axes=(params_axes(params), 0))(params, state)
+    axes = params_axes(params)
+    laps = jax.vmap(one, in_axes=(axes, 0, None))
+    if devices is None:
+        return laps(params, state, ref_ey)
+    return over_devices(laps, (axes, 0, None), 0, devices)(params, state, ref_ey)
 
 
 def run_laps(track: Track, driver: Driver, ref: Reference, config: LapConfig = LapConfig(),
@@ -110,7 +117,11 @@ def run_laps(track: Track, driver: Driver, ref: Reference, config: LapConfig = L
     """
     vehicle = av21() if vehicle is None else vehicle
     params, state = start_states(jr.PRNGKey(config.seed), track, ref, vehicle, config)
-    m = _lap_rollouts(params, state, ref.ey, driver, horizon_steps(track, ref, config), config.race)
+    devices = split_devices(config.num_laps)
+    split = devices if len(devices) > 1 else None
+    if split:
+        params, state = put_races((params, state), (params_axes(params), 0), devices)
+    m = _lap_rollouts(params, state, ref.ey, driver, horizon_steps(track, ref, config), config.race, split)
     m = jax.tree.map(lambda x: np.asarray(x)[:, 0], m)
     err = m.err_sum / np.maximum(m.steps, 1)
     return LapResult(tracking_error=err, lap_time=np.where(m.done, m.lap_time, np.nan), finished=m.done,

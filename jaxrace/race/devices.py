@@ -96,6 +96,16 @@ def put_races(tree, axes, devices: Sequence[Any] | None = None):
                                   is_leaf=lambda s: isinstance(s, PartitionSpec))
 
 
+def split_devices(num_races: int, devices: Sequence[Any] | None = None) -> tuple:
+    """The most of ``devices`` (default all local devices), first ones first, that split ``num_races``
+    evenly: every device gets the same number of races (one device at worst)."""
+    devices = tuple(jax.local_devices() if devices is None else devices)
+    count = min(len(devices), max(int(num_races), 1))
+    while num_races % count:
+        count -= 1
+    return devices[:count]
+
+
 def check_divisible(num_races: int, devices: Sequence[Any] | None = None) -> int:
     """The device count, after checking that ``num_races`` races split evenly over it."""
     n = race_mesh(devices).size
