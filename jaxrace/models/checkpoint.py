@@ -39,6 +39,12 @@ def _this_process() -> ocp.options.MultiprocessingOptions:
                                               barrier_sync_key_prefix=f"jaxrace-process-{me}")
 
 
+def _host(tree: PyTree) -> PyTree:
+    """Host copies of the arrays to write: with several processes orbax writes only NumPy from one
+    of them (a device array of one process is refused)."""
+    return jax.device_get(tree)
+
+
 def _abstract(like: PyTree) -> PyTree:
     """Shapes, dtypes and target devices of a restore: those of ``like``'s arrays on this process,
     else this process's first device."""
@@ -72,7 +78,7 @@ class Checkpointer:
         return self.manager.latest_step()
 
     def save(self, step: int, tree: PyTree) -> None:
-        self.manager.save(int(step), args=ocp.args.StandardSave(tree), force=True)
+        self.manager.save(int(step), args=ocp.args.StandardSave(_host(tree)), force=True)
         self.manager.wait_until_finished()
 
     def restore(self, step: int, like: PyTree) -> PyTree:
@@ -85,7 +91,7 @@ class Checkpointer:
 def save_params(path: str, params: PyTree) -> None:
     """Write a parameter pytree to the orbax folder ``path`` (replaced if present)."""
     ckpt = ocp.StandardCheckpointer(multiprocessing_options=_this_process())
-    ckpt.save(os.path.abspath(path), params, force=True)
+    ckpt.save(os.path.abspath(path), _host(params), force=True)
     ckpt.wait_until_finished()
     ckpt.close()
 
