@@ -14,7 +14,14 @@ Models (the ``model`` field):
 * ``tpp``: the whole TPP (three 1-D MobileNetV3 encoders and the conditional
   NAF), the step-weighted loss of :func:`jaxrace.learn.tpp.make_loss_fn`, on
   synthetic features of the default :class:`~jaxrace.data.features.FeatureConfig`
-  (``--tpp-preset``: ``full`` the paper's encoders, ``cpu`` the CPU recipe's).
+  (``--tpp-preset``: ``full`` the paper's encoders, ``cpu`` the CPU recipe's),
+  through the training harness's own data-parallel step
+  (:class:`jaxrace.learn.trainer.TrainStep`), the global batch split over
+  one device and over every local device (``--devices``; on a CPU each core
+  is a device, :func:`jaxrace._runtime.use_cpu_cores`), the two timed
+  alternately in one process: one row per device count (``devices``), the
+  rows on several devices with ``one_device_median_samples_per_s`` and
+  ``devices_speedup_median`` (the ratio of the medians).
 * ``naf``: the conditional NAF alone, -mean log q of a (B, 2H) target given a
   fixed (B, 384) context (the TPP's sizes).
 * ``flowjax_bnaf``: flowjax's block neural autoregressive flow, its closest
@@ -40,6 +47,7 @@ Usage:
   python benchmarks/train_throughput.py                       # all models, batch 512, a few steps
   python benchmarks/train_throughput.py --models naf flowjax_bnaf --steps 20
   python benchmarks/train_throughput.py --tpp-preset cpu --batch 128
+  python benchmarks/train_throughput.py --models tpp --devices 1 8      # one GPU and eight
 """
 
 from __future__ import annotations
@@ -61,7 +69,8 @@ from flax import nnx
 from jaxrace.data.features import FeatureConfig, TPPFeatures
 from jaxrace.errors import JaxraceError
 from jaxrace.learn.tpp import cpu_recipe, full_recipe, make_loss_fn
-from jaxrace.learn.trainer import OptimConfig, make_optimizer
+from jaxrace.data.parallel import batch_mesh, replicate, shard_global
+from jaxrace.learn.trainer import OptimConfig, TrainStep, make_optimizer
 from jaxrace.models.naf import ConditionalNAF, NAFConfig
 from jaxrace.models.tpp import TPP, TPPPlanner
 from jaxrace.results import Rows, add_save_option, run_program
@@ -149,7 +158,35 @@ def optimizer(steps: int):
 # Models.
 
 
-def bench_tpp(features: FeatureConfig, preset: str, batch: int, steps: int, repeats: int) -> tuple[dict, TPP]:
+class _OnMesh:
+    """The harness's train step compiled for one device count, with its state and batch placed."""
+
+    def __init__(self, loss_fn, tx, params, batch, count: int):
+        mesh = batch_mesh(devices=jax.local_devices()[:count])
+        self.step = TrainStep(loss_fn, tx, 0, mesh)
+        self.params, self.opt_state = replicate((jax.tree.map(np.asarray, params), tx.init(params)), mesh)
+        self.batch = shard_global(batch, mesh)
+        self.n = replicate(np.int32(0), mesh)
+        t0 = time.perf_counter()
+        self.compiled = self.step.single.lower(self.params, self.opt_state, self.n, self.batch).compile()
+        self.compile_s = time.perf_counter() - t0
+        self.run(1)  # warm-up
+
+    def run(self, steps: int) -> dict[str, float]:
+        """Seconds, process CPU and kernel seconds, minor faults and the last loss of ``steps`` steps."""
+        r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+        for _ in range(steps):
+            self.params, self.opt_state, out = self.compiled(self.params, self.opt_state, self.n, self.batch)
+        jax.block_until_ready(out)
+        seconds, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF)
+        return {"s": seconds, "cpu_s": r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime,
+                "sys_s": r1.ru_stime - r0.ru_stime, "minflt": r1.ru_minflt - r0.ru_minflt,
+                "loss": float(np.asarray(out[0])[0])}
+
+
+def bench_tpp(features: FeatureConfig, preset: str, batch: int, steps: int, repeats: int,
+              device_counts: tuple[int, ...] = (1,)) -> tuple[list[dict], TPP]:
+    """One row per device count, timed alternately (module docstring)."""
     cfg = {"full": full_recipe, "cpu": cpu_recipe}[preset]()
     model = TPP(features, cfg.model, rngs=nnx.Rngs(0))
     f = synthetic_features(features, batch)
@@ -158,16 +195,31 @@ def bench_tpp(features: FeatureConfig, preset: str, batch: int, steps: int, repe
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
     loss_fn = make_loss_fn(graphdef, rest, features)
     tx = optimizer(steps)
-    key = jr.PRNGKey(0)
-
-    def step(p, o, b):
-        (loss, _), g = jax.value_and_grad(loss_fn, has_aux=True)(p, b, key)
-        u, o = tx.update(g, o, p)
-        return jax.tree.map(lambda a, d: a + d, p, u), o, loss
-
+    host_batch = jax.tree.map(np.asarray, Batch(f, jnp.ones(batch)))
+    runs = {c: _OnMesh(loss_fn, tx, params, host_batch, c) for c in device_counts}
+    out = {c: [] for c in device_counts}
+    load = os.getloadavg()[0]
+    for _ in range(repeats):
+        for c, run in runs.items():
+            out[c].append(run.run(steps))
     n = count_params(params)
-    timing = time_step(step, (params, tx.init(params)), (Batch(f, jnp.ones(batch)),), steps, repeats)
-    return _record("tpp", batch, n, timing, steps, preset=preset), model
+    rows = []
+    for c, run in runs.items():
+        loss = out[c][-1]["loss"]
+        if not np.isfinite(loss):
+            raise JaxraceError(f"non-finite loss {loss} during the benchmark on {c} devices")
+        times = [o["s"] for o in out[c]]
+        per = lambda key: sum(o[key] for o in out[c]) / (steps * repeats)  # noqa: E731
+        timing = {"compile_s": run.compile_s, "best_s": min(times), "median_s": statistics.median(times),
+                  "loss": loss, "cpu_s_per_step": per("cpu_s"), "sys_s_per_step": per("sys_s"),
+                  "minflt_per_step": per("minflt")}
+        rec = _record("tpp", batch, n, timing, steps, preset=preset, devices=c, loadavg_1min=load)
+        if c > 1 and 1 in runs:
+            one = statistics.median(o["s"] for o in out[1])
+            rec["one_device_median_samples_per_s"] = batch * steps / one
+            rec["devices_speedup_median"] = one / timing["median_s"]
+        rows.append(rec)
+    return rows, model
 
 
 def _target_and_context(features: FeatureConfig, batch: int, context: int):
@@ -288,6 +340,8 @@ def main(argv=None) -> int:
     p.add_argument("--tpp-preset", choices=("full", "cpu"), default="full",
                    help="TPP and NAF sizes: the paper's (full) or the CPU recipe's")
     p.add_argument("--plan-batch", type=int, default=64, help="scenes per batched planning call (default 64)")
+    p.add_argument("--devices", type=int, nargs="+", default=None, metavar="N",
+                   help="device counts of the tpp rows (default 1 and every local device)")
     add_save_option(p, "train_throughput")
     args = p.parse_args(argv)
     for name in ("batch", "steps", "repeats", "plan_batch"):
@@ -300,13 +354,21 @@ def main(argv=None) -> int:
         except ImportError:
             print('error: flowjax is not installed (pip install -e ".[bench]")', file=sys.stderr)
             return 2
+    local = jax.local_device_count()
+    counts = tuple(dict.fromkeys(args.devices or (1, local)))
+    bad = [c for c in counts if not 1 <= c <= local or args.batch % c]
+    if bad:
+        print(f"error: --devices {bad[0]}: each count must be in 1..{local} and divide --batch {args.batch}",
+              file=sys.stderr)
+        return 2
     results = Rows("train_throughput", args.save)
     features = FeatureConfig()
     model = None
     naf_params = None
     for m in args.models:
         if m == "tpp":
-            rec, _ = bench_tpp(features, args.tpp_preset, args.batch, args.steps, args.repeats)
+            results.emit(*bench_tpp(features, args.tpp_preset, args.batch, args.steps, args.repeats, counts)[0])
+            continue
         elif m == "naf":
             rec = bench_naf(features, args.tpp_preset, args.batch, args.steps, args.repeats)
             naf_params = rec["params"]
@@ -330,5 +392,8 @@ def main(argv=None) -> int:
 if __name__ == "__main__":
     from jaxrace._runtime import use_huge_pages
 
+    from jaxrace._runtime import use_cpu_cores
+
     use_huge_pages()  # (starts the program again once; jaxrace._runtime)
+    use_cpu_cores()  # one device per core on a CPU, for the tpp rows' device counts (jaxrace._runtime)
     sys.exit(run_program(main))
