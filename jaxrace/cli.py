@@ -155,7 +155,8 @@ def _cmd_race(args) -> int:
         raise JaxraceError(f"--png must name a .png file, got {args.png!r}")
     track = race_track(args.track, crossover=args.allow_crossover)
     out, _ = run_races(track, driver=args.driver, num_races=args.races, num_cars=args.cars, laps=args.laps,
-                       start=args.start, seed=args.seed, randomize=args.randomize, progress=not args.json)
+                       start=args.start, seed=args.seed, randomize=args.randomize,
+                       progress=not (args.json or args.quiet))
     if args.png:
         _race_picture(track, args, out)
     if args.json:
@@ -204,6 +205,7 @@ def _add_race(sub):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--png", help="also save a picture of one race here")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_save(p, "race")
     p.set_defaults(func=_cmd_race)
 
@@ -221,7 +223,7 @@ def _cmd_generate(args) -> int:
 
     config = GenerateConfig(hours=args.hours, track=args.track, max_cars=args.cars, seed=args.seed,
                             races_per_shard=args.races_per_shard, episode_steps=args.episode_steps,
-                            randomize=args.randomize)
+                            episodes_per_start=args.episodes_per_start, randomize=args.randomize)
     manifest = generate(args.out, config, progress=not args.quiet)
     totals = manifest["totals"]
     print(f"wrote {pathlib.Path(args.out).resolve()}: {totals['shards']} shards, {totals['races']} races, "
@@ -238,7 +240,9 @@ def _inspect_text(folder) -> str:
     summary = ds.summary()
     lines = [f"dataset {folder}"]
     for key, value in summary.items():
-        if isinstance(value, dict):
+        if key == "interactions":
+            lines += _interaction_lines(value)
+        elif isinstance(value, dict):
             inner = ", ".join(f"{k}: {v}" for k, v in value.items())
             lines.append(f"  {key}: {inner}")
         elif isinstance(value, float):
@@ -248,16 +252,42 @@ def _inspect_text(folder) -> str:
     return "\n".join(lines)
 
 
+def _figure(v) -> str:
+    """A count or rate for a table: integers whole, other numbers to 4 significant digits, no exponent."""
+    if v is None:
+        return "-"
+    if isinstance(v, int) or abs(v) >= 1000:
+        return f"{v:,.0f}"
+    return f"{v:.4g}"
+
+
+def _interaction_lines(per_track: dict) -> list[str]:
+    """The racing of each track as a table: counts, per car-hour, per car per 10 laps."""
+    lines = []
+    for track, row in per_track.items():
+        lines.append(f"  racing on {track}: {row['races']} races, {row['car_hours']:.4g} car-hours, "
+                     f"{row['laps']} laps")
+        lines.append(f"    {'':<18}{'count':>10}{'per car-hour':>14}{'per car per 10 laps':>21}")
+        for key, value in row.items():
+            if isinstance(value, dict):
+                lines.append(f"    {key:<18}{_figure(value['count']):>10}{_figure(value['per_car_hour']):>14}"
+                             f"{_figure(value['per_car_per_10_laps']):>21}")
+        shares = [f"{key} {row[key]:.3f}" for key in row if key.endswith("_share") and row[key] is not None]
+        if shares:
+            lines.append(f"    shares of the samples: {', '.join(shares)}")
+    return lines
+
+
 def _cmd_inspect(args) -> int:
+    if args.verify:
+        from jaxrace.data.store import Dataset
+
+        Dataset(args.folder, verify=True).check_stats()  # checksums, then every race counted again
     if args.json:
         from jaxrace.data.store import Dataset
 
-        print(json.dumps(Dataset(args.folder, verify=args.verify).summary(), sort_keys=True, default=str))
+        print(json.dumps(Dataset(args.folder).summary(), sort_keys=True, default=str))
     else:
-        if args.verify:
-            from jaxrace.data.store import Dataset
-
-            Dataset(args.folder, verify=True)
         print(_inspect_text(args.folder))
     return 0
 
@@ -272,12 +302,16 @@ def _add_data(sub):
     p.add_argument("--races-per-shard", type=int, default=512,
                    help="most races per jitted chunk and shard (default 512; the plan may use fewer)")
     p.add_argument("--episode-steps", type=int, default=1000, help="steps per race (100 Hz)")
+    p.add_argument("--episodes-per-start", type=int, default=16,
+                   help="races recorded from each rolling start: the first is the start, each later one "
+                        "continues the race under way (default %(default)s; 1: every race a fresh start)")
     p.add_argument("--randomize", type=float, default=0.0, help="relative jitter of vehicle parameters")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_generate)
     q = sub.add_parser("inspect", help="summarise a dataset folder")
     q.add_argument("folder")
-    q.add_argument("--verify", action="store_true", help="check every shard's checksum")
+    q.add_argument("--verify", action="store_true",
+                   help="check every shard's checksum and count every race's stats again from its records")
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=_cmd_inspect)
 
@@ -389,6 +423,8 @@ def _add_evaluate(sub) -> None:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--json", action="store_true", help="print the result as JSON instead of markdown")
     t.add_argument("--quiet", action="store_true", help="no progress output")
+    t.add_argument("--png", action="store_true",
+                   help="also draw Table I and the training curves to WORK/table1.png and WORK/training_curves.png")
     _add_save(t, "tables")
     t.set_defaults(func=_cmd_evaluate_tables)
     c = esub.add_parser("closed-loop", help="an ego driver racing ten expert opponents: positions, overtakes, "
@@ -404,13 +440,17 @@ def _add_evaluate(sub) -> None:
     c.add_argument("--grid-slot", default="mid", help="mid (default), random, front, back or a number")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--json", action="store_true", help="print JSON lines instead of markdown")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.add_argument("--png", help="also draw the results per driver to this .png file")
     _add_save(c, "closed_loop")
     c.set_defaults(func=_cmd_evaluate_closed_loop)
 
 
 def _cmd_evaluate_tables(args) -> int:
-    from jaxrace.eval.tables import TablesConfig, make_tables, to_markdown
+    from jaxrace.eval.tables import TablesConfig, make_tables, to_markdown, training_curves
 
+    if args.save:  # (the training curves go to their own results file)
+        check_writable("training_curves")
     cfg = TablesConfig(preset=args.preset, hours=args.hours, seed=args.seed, tpp_steps=args.tpp_steps,
                        baseline_steps=args.baseline_steps, ablation_steps=args.ablation_steps,
                        eval_batches=args.eval_batches, rcp_laps=args.rcp_laps,
@@ -418,8 +458,18 @@ def _cmd_evaluate_tables(args) -> int:
     log = (lambda *a, **k: None) if args.quiet else (lambda *a, **k: print(*a, file=sys.stderr, **k))
     result = make_tables(args.work, cfg, data_dir=args.data, progress=not args.quiet, log=log)
     print(json.dumps(result, indent=1, default=str) if args.json else to_markdown(result))
-    _save(args, _tables_rows(result))
+    rows, curves = _tables_rows(result), training_curves(args.work, args.preset)
+    _save(args, rows)
+    if args.save and curves:
+        save("training_curves", curves, argv=args.command_line)
     log(f"saved {os.path.join(args.work, 'tables.json')} and tables.md ({result['seconds']:.0f} s)")
+    if args.png:
+        from jaxrace.viz import results_plots as P
+
+        for name, data, plot in (("table1", P.table1_data(rows), P.plot_table1),
+                                 ("training_curves", P.training_curves_data(curves), P.plot_training_curves)):
+            if data is not None:
+                log(f"wrote {plot(data, os.path.join(args.work, name + '.png'))}")
     return 0
 
 
@@ -443,6 +493,7 @@ def _option_value(text: str):
 def _cmd_evaluate_closed_loop(args) -> int:
     from jaxrace.drivers.registry import make_driver
     from jaxrace.eval.closed_loop import ClosedLoopConfig, json_rows, markdown_table, report_rows, run_closed_loop
+    from jaxrace.progress import bar as progress_bar
     from jaxrace.race.tracks import race_track
 
     options = {}
@@ -453,16 +504,29 @@ def _cmd_evaluate_closed_loop(args) -> int:
         options[key] = _option_value(value)
     if args.races < 1:
         raise JaxraceError(f"--races must be >= 1, got {args.races}")
+    if args.png and not args.png.lower().endswith(".png"):
+        raise JaxraceError(f"--png must name a .png file, got {args.png!r}")
     slot = int(args.grid_slot) if args.grid_slot.isdigit() else args.grid_slot
     track = race_track(args.track)
     config = ClosedLoopConfig(num_cars=args.cars, laps=args.laps, grid_slot=slot)
     ego = make_driver(args.ego, track, **options)
-    result = run_closed_loop(track, ego, num_races=args.races, config=config, seed=args.seed, latency=True)
+    with progress_bar(1, "racing", enabled=not args.quiet, unit="chunk") as bar:
+        def moved(done, total):  # (between jitted chunks)
+            bar.total = total
+            bar.update(done - bar.n)
+
+        result = run_closed_loop(track, ego, num_races=args.races, config=config, seed=args.seed, latency=True,
+                                 progress=moved)
     rows = report_rows(result, ego_label=args.ego)
     # (the ego's name on every row: the pooled opponents' row says whose race it was)
     context = {"ego": args.ego, "track": track.name, "races": args.races, "laps": args.laps, "cars": args.cars}
     print(json_rows(rows, **context) if args.json else markdown_table(rows))
     _save(args, [{**r, **context} for r in rows])
+    if args.png:
+        from jaxrace.viz import results_plots as P
+
+        path = P.plot_closed_loop(P.closed_loop_data([{**r, **context} for r in rows]), args.png)
+        print(f"wrote {path}", file=sys.stderr)
     return 0
 
 

@@ -2,7 +2,8 @@
 
 ``docs/datasets.md`` is a specification a third party can write a reader
 from; its minimal reader (the Python block that defines ``read_shard``)
-uses only the ``mcap`` package and NumPy. Run on a shard that
+uses only the ``mcap`` package, its protobuf decoder (``mcap-protobuf-support``)
+and NumPy. Run on a shard that
 :func:`jaxrace.data.store.write_shard` wrote, with races that store fewer
 slots than the shard has (format version 2), it must give the same arrays,
 dtypes and fills as :func:`jaxrace.data.store.read_shard`.
@@ -42,6 +43,8 @@ def _records(num_races=3, num_steps=3100, num_cars=5, seed=0):
     out["contact"] = rng.integers(-1, num_cars, out["contact"].shape).astype(np.int8)
     out["active"] = np.ones_like(out["active"])
     for k in range(num_races):
+        contact = out["contact"][k]
+        contact[contact >= k + 2] = -1  # (a partner is a car of the race)
         for name, f in F.CAR_FIELDS.items():
             out[name][k, :, k + 2:] = f.fill
     return out

@@ -7,6 +7,8 @@ batches and leaves a run folder behind::
       config.json        the caller's configuration (``run_config``), checked on resume
       metrics.jsonl      one JSON object per line: train lines every ``log_every``
                          steps, ``"split": "val"`` lines at each evaluation
+      events.out.tfevents.*  the same scalars for TensorBoard, when tensorboardX
+                         is installed (:class:`MetricsLog`)
       checkpoints/<step> orbax checkpoints of {params, opt_state, step} (jaxrace.models.checkpoint)
 
 The train step is ``jax.value_and_grad`` of the caller's ``loss_fn`` followed
@@ -42,7 +44,6 @@ import dataclasses
 import json
 import math
 import os
-import sys
 import time
 from typing import Any, Callable, Iterator, Mapping
 
@@ -51,13 +52,13 @@ import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 import optax
-
 from jax.sharding import Mesh
 
 from jaxrace.config import integer, number
 from jaxrace.data.parallel import batch_mesh, check_divisible, local_copy, replicate, replicated, shard_global
 from jaxrace.errors import JaxraceError
 from jaxrace.models.checkpoint import Checkpointer
+from jaxrace.progress import bar as progress_bar
 
 PyTree = Any
 LossFn = Callable[[PyTree, Any, jax.Array], tuple[jax.Array, Mapping[str, jax.Array]]]
@@ -120,17 +121,31 @@ def make_optimizer(config: OptimConfig, total_steps: int) -> optax.GradientTrans
 
 
 class MetricsLog:
-    """Append-only JSON-lines file, flushed per line.
+    """Append-only JSON-lines file, flushed per line, and the same scalars as TensorBoard events.
 
     ``truncate(step)`` drops lines logged after ``step`` (used on resume, so
     the file of a resumed run equals that of an uninterrupted one, except
     the wall-clock fields).
+
+    TensorBoard: when ``tensorboardX`` is installed (the ``tensorboard``
+    extra) and ``tensorboard`` is true, every numeric field of every record
+    also goes to an event file in the same folder, tagged
+    ``<split>/<field>`` (``train/loss``, ``val/nll_1s``; a record without a
+    split is ``train``) at the record's step, so ``tensorboard --logdir``
+    on the run folder (or a folder of runs) shows the curves. A resumed run
+    opens a new event file that purges the events after its step, as the
+    JSON lines are truncated. Without tensorboardX only the JSON lines are
+    written.
     """
 
-    def __init__(self, path: str):
+    def __init__(self, path: str, tensorboard: bool = True):
         self.path = path
+        self._tensorboard = tensorboard
+        self._board = None
+        self._purge_step: int | None = None
 
     def truncate(self, step: int) -> None:
+        self._purge_step = step + 1 if step >= 0 else None
         if not os.path.exists(self.path):
             return
         with open(self.path) as f:
@@ -149,8 +164,33 @@ class MetricsLog:
         os.replace(tmp, self.path)
 
     def write(self, record: Mapping[str, Any]) -> None:
+        record = _jsonable(record)
         with open(self.path, "a") as f:
-            f.write(json.dumps(_jsonable(record)) + "\n")
+            f.write(json.dumps(record) + "\n")
+        board = self._events()
+        if board is not None and "step" in record:
+            split = record.get("split", "train")
+            for key, value in record.items():
+                if key not in ("step", "split") and isinstance(value, (int, float)) and not isinstance(value, bool):
+                    board.add_scalar(f"{split}/{key}", value, int(record["step"]))
+            board.flush()
+
+    def close(self) -> None:
+        """Closes the event file, if one was opened (the JSON lines need nothing)."""
+        if self._board is not None:
+            self._board.close()
+            self._board = None
+
+    def _events(self):
+        """The TensorBoard writer, opened on first use; None without tensorboardX (or when off)."""
+        if self._board is None and self._tensorboard:
+            try:
+                from tensorboardX import SummaryWriter
+            except ImportError:
+                self._tensorboard = False
+                return None
+            self._board = SummaryWriter(os.path.dirname(os.path.abspath(self.path)), purge_step=self._purge_step)
+        return self._board
 
 
 def read_metrics(run_dir: str) -> list[dict]:
@@ -176,42 +216,6 @@ def _jsonable(x):
     if isinstance(x, float) and not math.isfinite(x):
         return str(x)
     return x
-
-
-class Progress:
-    """A one-line progress bar on stderr: redrawn in place on a terminal,
-    a plain line every ``every`` fraction otherwise (logs stay short)."""
-
-    def __init__(self, total: int, desc: str = "train", enabled: bool = True, every: float = 0.1,
-                 stream=None):
-        self.total = max(int(total), 1)
-        self.desc = desc
-        self.enabled = enabled
-        self.stream = stream or sys.stderr
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self.every = every
-        self._next = 0.0
-        self.t0 = time.perf_counter()
-
-    def update(self, done: int, **fields) -> None:
-        if not self.enabled:
-            return
-        frac = min(done / self.total, 1.0)
-        if not self.tty and frac < self._next and done < self.total:
-            return
-        self._next = frac + self.every
-        elapsed = time.perf_counter() - self.t0
-        eta = elapsed / frac * (1 - frac) if frac > 0 else float("nan")
-        bar = "#" * int(frac * 20)
-        extra = " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in fields.items())
-        line = f"{self.desc} [{bar:<20}] {done}/{self.total} {elapsed:.0f}s eta {eta:.0f}s {extra}"
-        self.stream.write(("\r" + line) if self.tty else (line + "\n"))
-        self.stream.flush()
-
-    def close(self) -> None:
-        if self.enabled and self.tty:
-            self.stream.write("\n")
-            self.stream.flush()
 
 
 # ---------------------------------------------------------------------------
@@ -261,7 +265,7 @@ class FitConfig:
         evaluation and at the end).
       log_every: a train line in metrics.jsonl every this many steps.
       steps_per_call: optimiser steps per jitted call (lax.scan).
-      progress: draw a progress bar on stderr.
+      progress: draw a progress bar on stderr (only on a terminal: :mod:`jaxrace.progress`).
       max_to_keep: checkpoints kept.
     """
 
@@ -428,8 +432,8 @@ def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], 
     pending: list = []  # device outputs since the last log line
     window_t0 = time.perf_counter()
     window_samples = 0
-    bar = Progress(cfg.steps, desc=os.path.basename(os.path.normpath(run_dir)) or "train",
-                   enabled=cfg.progress and writer)
+    bar = progress_bar(cfg.steps, os.path.basename(os.path.normpath(run_dir)) or "train",
+                       enabled=cfg.progress and writer, initial=step)
     stream = batches(step)
     ck_every = cfg.checkpoint_every or cfg.eval_every
     try:
@@ -441,6 +445,7 @@ def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], 
                 window_samples += _batch_size(b)
             params, opt_state, out = train_step(params, opt_state, step, [shard_global(b, mesh) for b in chunk])
             pending.append(local_copy(out))
+            bar.update(end - step)  # (per jitted chunk, from the host: no device value needed)
             step = end
             if step % cfg.log_every == 0 or step == cfg.steps:
                 losses = np.concatenate([np.asarray(o[0]) for o in pending])
@@ -457,7 +462,7 @@ def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], 
                 if writer:
                     log.write(rec)
                 history.append(rec)
-                bar.update(step, loss=rec["loss"])
+                bar.set_postfix(loss=f"{rec['loss']:.4g}")
                 pending, window_samples, window_t0 = [], 0, time.perf_counter()
             if eval_fn is not None and ((cfg.eval_every and step % cfg.eval_every == 0) or step == cfg.steps):
                 rec = {"step": step, "split": "val", **{k: float(v) for k, v in eval_fn(params).items()}}
@@ -470,5 +475,6 @@ def fit(run_dir: str, params: PyTree, loss_fn: LossFn, batches: Callable[[int], 
                 window_t0 = time.perf_counter()
     finally:
         bar.close()
+        log.close()
         ckpt.close()
     return FitResult(params=local_copy(params), step=step, history=history)
