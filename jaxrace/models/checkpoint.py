@@ -23,6 +23,14 @@ A checkpoint saved before checksums existed (no ``jaxrace_checksums.json``)
 is still loaded, with a warning naming the folder: its files cannot be
 verified, the finite check still runs. Saving it again (or, once trusted,
 :func:`write_checksums` on the folder) adds the checksums.
+
+Every orbax object here works for this process alone (orbax's
+``active_processes``), so under ``jax.distributed`` one process writes a
+checkpoint without the others joining in (training writes from process 0,
+:func:`jaxrace.learn.trainer.fit`), and any process reads one. Arrays are
+read onto this process's first device, or onto the devices of the ``like``
+arrays, never onto the devices recorded when they were written: a
+checkpoint of a run on two devices restores on one.
 """
 
 from __future__ import annotations
@@ -192,6 +200,31 @@ def _check_finite(path: str, tree: PyTree) -> None:
                            f"{', ...' if len(bad) > 3 else ''}); the checkpoint is damaged")
 
 
+def _this_process() -> ocp.options.MultiprocessingOptions:
+    """Orbax's options for a checkpointer of this process only (no barriers with the others)."""
+    me = jax.process_index()
+    return ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me},
+                                              barrier_sync_key_prefix=f"jaxrace-process-{me}")
+
+
+def _host(tree: PyTree) -> PyTree:
+    """Host copies of the arrays to write: with several processes orbax writes only NumPy from one
+    of them (a device array of one process is refused)."""
+    return jax.device_get(tree)
+
+
+def _abstract(like: PyTree) -> PyTree:
+    """Shapes, dtypes and target devices of a restore: those of ``like``'s arrays on this process,
+    else this process's first device."""
+    here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+    def one(x):
+        sharding = x.sharding if isinstance(x, jax.Array) and x.is_fully_addressable else here
+        return jax.ShapeDtypeStruct(np.shape(x), jnp.asarray(x).dtype, sharding=sharding)
+
+    return jax.tree.map(one, like)
+
+
 class Checkpointer:
     """Orbax checkpoints of a pytree under ``directory/<step>``, synchronous.
 
@@ -200,15 +233,17 @@ class Checkpointer:
       max_to_keep: newest checkpoints kept.
       config: the run's configuration, recorded with every step's checksums
         (:func:`write_checksums`) and compared on restore.
+      read_only: restore only (the processes of a job other than the one that writes).
     """
 
-    def __init__(self, directory: str, max_to_keep: int = 2, config: Any = None):
+    def __init__(self, directory: str, max_to_keep: int = 2, config: Any = None, read_only: bool = False):
         self.directory = os.path.abspath(directory)
         self.config = config
         self.manager = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, enable_async_checkpointing=False,
-                                                 create=True))
+                                                 create=not read_only, read_only=read_only,
+                                                 multiprocessing_options=_this_process()))
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
@@ -217,16 +252,15 @@ class Checkpointer:
         return os.path.join(self.directory, str(int(step)))
 
     def save(self, step: int, tree: PyTree) -> None:
-        self.manager.save(int(step), args=ocp.args.StandardSave(tree), force=True)
+        self.manager.save(int(step), args=ocp.args.StandardSave(_host(tree)), force=True)
         self.manager.wait_until_finished()
         write_checksums(self._step_dir(step), self.config)
 
     def restore(self, step: int, like: PyTree) -> PyTree:
         """Step ``step``'s tree, shaped like ``like``, after checking its files (:func:`verify_checksums`)."""
         verify_checksums(self._step_dir(step), self.config)
-        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), jnp.asarray(x).dtype), like)
         try:
-            tree = self.manager.restore(int(step), args=ocp.args.StandardRestore(abstract))
+            tree = self.manager.restore(int(step), args=ocp.args.StandardRestore(_abstract(like)))
         except (ValueError, KeyError, TypeError, OSError) as e:
             raise JaxraceError(f"{self._step_dir(step)}: checkpoint cannot be restored "
                                f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from e
@@ -243,8 +277,8 @@ def save_params(path: str, params: PyTree, config: Any = None) -> None:
     ``config``: the JSON-able configuration the parameters belong to
     (recorded; :func:`load_params` compares it).
     """
-    ckpt = ocp.StandardCheckpointer()
-    ckpt.save(os.path.abspath(path), params, force=True)
+    ckpt = ocp.StandardCheckpointer(multiprocessing_options=_this_process())
+    ckpt.save(os.path.abspath(path), _host(params), force=True)
     ckpt.wait_until_finished()
     ckpt.close()
     write_checksums(path, config)
@@ -266,8 +300,8 @@ def load_params(path: str, like: PyTree, config: Any = None, config_file: str | 
         holds non-finite values.
     """
     verify_checksums(path, config, config_file)
-    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), jnp.asarray(x).dtype), like)
-    ckpt = ocp.StandardCheckpointer()
+    abstract = _abstract(like)
+    ckpt = ocp.StandardCheckpointer(multiprocessing_options=_this_process())
     try:
         # Compared before reading: a restore that fails part-way leaves orbax's
         # pending reads to be garbage-collected later, with a warning.
