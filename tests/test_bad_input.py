@@ -346,6 +346,11 @@ TRAIN_CASES = [
     ("rcp", ["--data", "{data:good}", "--out", "{file}"], "argument --out: {file}: exists and is not a folder"),
     ("baselines", ["--data", "{data:good}", "--out", "{tmp}/o", "nobody"], "unknown baseline 'nobody'"),
     ("ppo", ["--out", "{file}/x"], "argument --out: {file}/x: {file} is a file, not a folder"),
+    ("tpp", ["--data", "{data:good}", "--out", "{tmp}/o", "--devices", "0"], "--devices must be a whole number in 1.."),
+    ("rcp", ["--data", "{data:good}", "--out", "{tmp}/o", "--num-processes", "2", "--process-id", "2"],
+     "--process-id 2 is not one of the 2 processes"),
+    ("baselines", ["--data", "{data:good}", "--out", "{tmp}/o", "--coordinator", "nowhere"],
+     "--coordinator must be HOST:PORT"),
 ]
 
 
