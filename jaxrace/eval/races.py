@@ -15,6 +15,8 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 
+from jaxrace import resources
+from jaxrace.config import number
 from jaxrace.drivers.registry import make_driver
 from jaxrace.errors import JaxraceError
 from jaxrace.eval.race_metrics import batched_metrics_rollout, summarize
@@ -43,14 +45,21 @@ def run_races(track, *, driver: str = "expert", num_races: int = 256, num_cars: 
     if laps < 1:
         raise JaxraceError(f"--laps must be at least 1, got {laps}")
     require_raceline(track)
+    number("--randomize", randomize, 0.0, 1.0, high_open=True)
     num_steps = race_steps(track, laps, config.dt)
     chunk = min(chunk_steps, num_steps)
     num_chunks = math.ceil(num_steps / chunk)
     key = jr.PRNGKey(seed)
     k_batch, k_drv, k_run = jr.split(key, 3)
-    params, state = race_batch(k_batch, track, num_races, num_cars, num_cars, start, randomize=randomize)
     drv = make_driver(driver, track)
-    dstate = jax.vmap(lambda k, s: drv.init(k, params, s))(jr.split(k_drv, num_races), state)
+
+    def setup():
+        params, state = race_batch(k_batch, track, num_races, num_cars, num_cars, start, randomize=randomize)
+        dstate = jax.vmap(lambda k, s: drv.init(k, params, s))(jr.split(k_drv, num_races), state)
+        return params, state, dstate
+
+    resources.check_arrays_fit(f"--races {num_races} x --cars {num_cars} (the race and driver states)", setup)
+    params, state, dstate = setup()
     keys = jr.split(k_run, num_races)
     metrics = None
     t0 = time.perf_counter()

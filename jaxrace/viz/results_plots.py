@@ -22,6 +22,8 @@ import math
 import pathlib
 from typing import Any, Mapping, Sequence
 
+from jaxrace.paths import atomic_file
+
 FIGURE_VERSION = 1  # bump when a figure's drawing changes, so committed pictures are redrawn
 HASH_KEY = "jaxrace-data-sha256"
 MACHINE = ("device_kind", "cpu", "cores", "backend")
@@ -70,10 +72,8 @@ def _figure(width: float, height: float):
 def save(fig, path, data) -> pathlib.Path:
     """Writes ``fig`` as a PNG at ``path`` with the hash of ``data``; atomically (temporary name, rename)."""
     path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, format="png", metadata={HASH_KEY: data_hash(data), "Software": None})
-    tmp.replace(path)
+    with atomic_file(path, ".png") as tmp:  # (no .tmp.png left behind when drawing fails)
+        fig.savefig(tmp, format="png", metadata={HASH_KEY: data_hash(data), "Software": None})
     return path
 
 
