@@ -121,6 +121,9 @@ def main():
             }
             row["meets_bars"] = meets_bars(driver, row)
             results.emit(row)
+        # Each track compiles its own race programs (its tables are constants
+        # of them); dropping them keeps thirty tracks within the host's memory.
+        jax.clear_caches()
 
 
 if __name__ == "__main__":

@@ -61,7 +61,7 @@ from jaxrace.track.frenet import interp_periodic
 from jaxrace.track.speed import speed_profile
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import CarState, Controls
-from jaxrace.vehicle.params import VehicleParams, av21, cornering_stiffness, resistance_accel
+from jaxrace.vehicle.params import VehicleParams, av21, cornering_stiffness, drivetrain_drag_force, resistance_accel
 
 RCP_LOOKAHEADS_M = (4.0, 10.0, 15.0, 24.0)
 
@@ -233,8 +233,10 @@ def lqr_steer(ctrl: ForwardController, car: CarState, x, kappa, kappa_tyre, max_
 
     ``max_correction_accel`` (m/s^2), when given, bounds the feedback
     ``u - delta*`` to the steer that changes the lateral acceleration by that
-    much, ``(L + K_us vx^2) a / vx^2``: a skilled driver corrects within the
-    grip the turn leaves instead of yanking the wheel.
+    much, ``(L + K_us vx^2) a / vx^2``, when it tightens the turn, and lets it
+    unwind to that much opposite lock (:func:`clip_correction`): a skilled
+    driver corrects within the grip the turn leaves instead of yanking the
+    wheel, and countersteers a slide.
     """
     k = gain_at(ctrl.schedule, car.vx)
     delta_ss, epsi_ss, k_us = steady_turn(ctrl, car.vx, kappa, kappa_tyre)
@@ -242,7 +244,7 @@ def lqr_steer(ctrl: ForwardController, car: CarState, x, kappa, kappa_tyre, max_
     if k.shape[-1] == 5:
         u = u - k[4] * (car.steer - delta_ss)
     if max_correction_accel is not None:
-        u = delta_ss + clip_correction(ctrl, car.vx, k_us, u - delta_ss, max_correction_accel)
+        u = delta_ss + clip_correction(ctrl, car.vx, k_us, u - delta_ss, max_correction_accel, delta_ss)
     return u
 
 
@@ -264,12 +266,20 @@ def steady_turn(ctrl: ForwardController, vx, kappa, kappa_tyre):
     return delta_ss, epsi_ss, k_us
 
 
-def clip_correction(ctrl: ForwardController, vx, k_us, correction, max_correction_accel):
-    """``correction`` (rad) clipped to the steer that changes the lateral acceleration by at most
-    ``max_correction_accel`` (m/s^2) at speed ``vx``: ``(L + K_us vx^2) a / vx^2``."""
+def clip_correction(ctrl: ForwardController, vx, k_us, correction, max_correction_accel, delta_ss=0.0):
+    """``correction`` (rad) around the steady steer ``delta_ss`` bounded by ``l = (L + K_us vx^2) a / vx^2``,
+    the steer that changes the lateral acceleration by ``a = max_correction_accel`` (m/s^2) at speed ``vx``.
+
+    Tightening the turn is bounded by ``l`` (more steer than the turn needs
+    asks the front tyres for grip the turn has already used); unwinding it
+    may go through straight ahead to ``l`` of opposite lock, since taking
+    steer off never overloads the front tyres and a car whose rear slides
+    needs the countersteer to catch it. The steer ends in
+    ``[min(delta_ss, 0) - l, max(delta_ss, 0) + l]``.
+    """
     vx2 = vx * vx
     limit = (ctrl.schedule.wheelbase + k_us * vx2) * max_correction_accel / jnp.maximum(vx2, 25.0)
-    return jnp.clip(correction, -limit, limit)
+    return jnp.clip(correction, -limit - jnp.maximum(delta_ss, 0.0), limit + jnp.maximum(-delta_ss, 0.0))
 
 
 def grip_budget(vehicle: VehicleParams, vx, ay, bank=0.0, usage=0.95):
@@ -284,6 +294,15 @@ def grip_budget(vehicle: VehicleParams, vx, ay, bank=0.0, usage=0.95):
     Accelerating also unloads the front axle (m ax h / L), which must still
     carry its share ay_tyre lr / L of the lateral force: that caps the drive
     side at ``(n_f lr + down_f L / m - |ay_tyre| lr / (usage mu_y)) / h``.
+    Braking loads the front and unloads the rear axle, which carries its
+    share ``y_r = |ay_tyre| lf / L`` of the lateral force, the rear share of
+    the brakes and the drivetrain's drag (engine braking, on the rear
+    wheels): per unit mass ``x_r = (1 - bias) a + bias a_dt`` at a
+    deceleration ``a`` (a = a_dt is engine braking alone) under a load
+    ``n_r = (g_road lf + down_r L / m) / L - a h / L``. Its friction
+    ellipse ``(x_r / mu_x)^2 + (y_r / mu_y,r)^2 <= usage^2 n_r^2`` is a
+    quadratic in ``a`` whose larger root caps the braking side: without it a
+    car braking into a corner saturates the rear tyres and spins.
 
     Returns:
       (most deceleration, most acceleration), both >= 0, m/s^2.
@@ -310,7 +329,26 @@ def grip_budget_banked(vehicle: VehicleParams, vx, ay, cos_bank, sin_bank, usage
     down_f = q * vehicle.cl_a_front
     front = (g_road * vehicle.lr + down_f * vehicle.wheelbase / vehicle.mass
              - jnp.abs(ay_tyre) * vehicle.lr / (usage * mu_y)) / vehicle.cog_height
-    return ellipse, jnp.clip(front, 0.0, ellipse)
+    return jnp.minimum(ellipse, _rear_brake_limit(vehicle, vx, q, g_road, ay_tyre, usage)), jnp.clip(front, 0.0, ellipse)
+
+
+def _rear_brake_limit(vehicle: VehicleParams, vx, q, g_road, ay_tyre, usage):
+    """Most deceleration the rear axle's friction ellipse allows (:func:`grip_budget`), m/s^2, >= 0."""
+    wheelbase = vehicle.wheelbase
+    n0 = (g_road * vehicle.lf + q * vehicle.cl_a_rear * wheelbase / vehicle.mass) / wheelbase
+    k = vehicle.cog_height / wheelbase
+    mx = vehicle.mu * vehicle.d_x
+    y = jnp.abs(ay_tyre) * vehicle.lf / (wheelbase * vehicle.mu * vehicle.d_r)
+    c = 1.0 - vehicle.brake_bias_front
+    e = vehicle.brake_bias_front * drivetrain_drag_force(vehicle, vx) / vehicle.mass
+    u2 = usage * usage
+    # ((c a + e) / mx)^2 + y^2 <= u^2 (n0 - k a)^2  as  A a^2 + B a + C <= 0, B > 0
+    a2 = c * c / (mx * mx) - u2 * k * k
+    b = 2.0 * c * e / (mx * mx) + 2.0 * u2 * n0 * k
+    c0 = e * e / (mx * mx) + y * y - u2 * n0 * n0
+    disc = b * b - 4.0 * a2 * c0
+    root = jnp.sqrt(jnp.where(disc > 0.0, disc, 1.0))  # the where keeps NaN out of the VJP
+    return jnp.where(c0 < 0.0, -2.0 * c0 / (b + root), 0.0)
 
 
 def forward_accel(config: ForwardConfig, vehicle: VehicleParams, track: Track, ref: Reference, car: CarState,

@@ -760,7 +760,7 @@ def steer_at(ctrl, vx, steer, x, kappa, kappa_tyre, max_correction_accel=None):
     if len(k) == 5:
         u = u - k[4] * (steer - delta_ss)
     if max_correction_accel is not None:
-        u = delta_ss + clip_correction(ctrl, vx, k_us, u - delta_ss, max_correction_accel)
+        u = delta_ss + clip_correction(ctrl, vx, k_us, u - delta_ss, max_correction_accel, delta_ss)
     return u
 
 
