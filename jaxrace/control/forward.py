@@ -233,10 +233,8 @@ def lqr_steer(ctrl: ForwardController, car: CarState, x, kappa, kappa_tyre, max_
 
     ``max_correction_accel`` (m/s^2), when given, bounds the feedback
     ``u - delta*`` to the steer that changes the lateral acceleration by that
-    much, ``(L + K_us vx^2) a / vx^2``, when it tightens the turn, and lets it
-    unwind to that much opposite lock (:func:`clip_correction`): a skilled
-    driver corrects within the grip the turn leaves instead of yanking the
-    wheel, and countersteers a slide.
+    much, ``(L + K_us vx^2) a / vx^2``: a skilled driver corrects within the
+    grip the turn leaves instead of yanking the wheel.
     """
     k = gain_at(ctrl.schedule, car.vx)
     delta_ss, epsi_ss, k_us = steady_turn(ctrl, car.vx, kappa, kappa_tyre)
@@ -244,7 +242,7 @@ def lqr_steer(ctrl: ForwardController, car: CarState, x, kappa, kappa_tyre, max_
     if k.shape[-1] == 5:
         u = u - k[4] * (car.steer - delta_ss)
     if max_correction_accel is not None:
-        u = delta_ss + clip_correction(ctrl, car.vx, k_us, u - delta_ss, max_correction_accel, delta_ss)
+        u = delta_ss + clip_correction(ctrl, car.vx, k_us, u - delta_ss, max_correction_accel)
     return u
 
 
@@ -266,20 +264,12 @@ def steady_turn(ctrl: ForwardController, vx, kappa, kappa_tyre):
     return delta_ss, epsi_ss, k_us
 
 
-def clip_correction(ctrl: ForwardController, vx, k_us, correction, max_correction_accel, delta_ss=0.0):
-    """``correction`` (rad) around the steady steer ``delta_ss`` bounded by ``l = (L + K_us vx^2) a / vx^2``,
-    the steer that changes the lateral acceleration by ``a = max_correction_accel`` (m/s^2) at speed ``vx``.
-
-    Tightening the turn is bounded by ``l`` (more steer than the turn needs
-    asks the front tyres for grip the turn has already used); unwinding it
-    may go through straight ahead to ``l`` of opposite lock, since taking
-    steer off never overloads the front tyres and a car whose rear slides
-    needs the countersteer to catch it. The steer ends in
-    ``[min(delta_ss, 0) - l, max(delta_ss, 0) + l]``.
-    """
+def clip_correction(ctrl: ForwardController, vx, k_us, correction, max_correction_accel):
+    """``correction`` (rad) clipped to the steer that changes the lateral acceleration by at most
+    ``max_correction_accel`` (m/s^2) at speed ``vx``: ``(L + K_us vx^2) a / vx^2``."""
     vx2 = vx * vx
     limit = (ctrl.schedule.wheelbase + k_us * vx2) * max_correction_accel / jnp.maximum(vx2, 25.0)
-    return jnp.clip(correction, -limit - jnp.maximum(delta_ss, 0.0), limit + jnp.maximum(-delta_ss, 0.0))
+    return jnp.clip(correction, -limit, limit)
 
 
 def grip_budget(vehicle: VehicleParams, vx, ay, bank=0.0, usage=0.95):
@@ -351,6 +341,21 @@ def _rear_brake_limit(vehicle: VehicleParams, vx, q, g_road, ay_tyre, usage):
     return jnp.where(c0 < 0.0, -2.0 * c0 / (b + root), 0.0)
 
 
+def clip_to_grip(vehicle: VehicleParams, vx, accel, brake, drive):
+    """The request ``accel`` (m/s^2) clipped so that the tyres' longitudinal acceleration lies in ``[-brake, drive]``.
+
+    The tyres see the request less the drivetrain's drag (``a_dt =
+    drivetrain_drag_force / m``, on the rear wheels, with the throttle open
+    or closed), so the clip is ``a_dt + clip(accel - a_dt, -brake, drive)``:
+    where the grip is used up by the turn (both bounds 0) the request is
+    the throttle that cancels the engine braking, not a closed throttle
+    whose engine braking would load the saturated rear tyres and spin the
+    car.
+    """
+    a_dt = drivetrain_drag_force(vehicle, vx) / vehicle.mass
+    return a_dt + jnp.clip(accel - a_dt, -brake, drive)
+
+
 def forward_accel(config: ForwardConfig, vehicle: VehicleParams, track: Track, ref: Reference, car: CarState,
                   s, speed_scale=None):
     """Acceleration command of one car toward the reference speed profile.
@@ -364,7 +369,7 @@ def forward_accel(config: ForwardConfig, vehicle: VehicleParams, track: Track, r
     ax_ff = interp_periodic(track, ref.ax, s) * scale * scale
     accel = ax_ff + config.speed_gain * (v_target - car.vx) + resistance_accel(vehicle, car.vx)
     brake, drive = grip_budget(vehicle, car.vx, car.vx * car.r, interp_periodic(track, track.bank, s))
-    return jnp.clip(accel, -brake, drive)
+    return clip_to_grip(vehicle, car.vx, accel, brake, drive)
 
 
 def forward_control(ctrl: ForwardController, config: ForwardConfig, vehicle: VehicleParams, track: Track,

@@ -103,6 +103,7 @@ from jaxrace.constants import GRAVITY
 from jaxrace.control.forward import (
     ForwardConfig,
     clip_correction,
+    clip_to_grip,
     grip_budget_banked,
     make_forward_controller,
     raceline_reference,
@@ -113,6 +114,7 @@ from jaxrace.race.rollout import Driver
 from jaxrace.race.step import materialised
 from jaxrace.track.frenet import interp_periodic
 from jaxrace.track.raceline import closed_curvature
+from jaxrace.track.lines import PROFILE_GRIP_MARGIN
 from jaxrace.track.speed import speed_profile
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import Controls
@@ -198,7 +200,7 @@ class ExpertConfig:
     q: tuple[float, float, float, float] = (2.0, 0.0, 6.0, 0.0)
     r: float = 12.0
     grip_usage: float = 0.98
-    grip_fraction: float = 0.95  # of the car's friction used by the speed target
+    grip_fraction: float = 1.0  # of the car's friction used by the speed target (less PROFILE_GRIP_MARGIN)
     speed_gain: float = 3.0
     dt: float = 0.01
 
@@ -385,13 +387,16 @@ def _any_j(pair):
 def _grip_profile(track: Track, vehicle: VehicleParams, grip_fraction: float):
     """Race line speed with cornering and braking limits only (no power limit), m/s.
 
-    Computed with the friction scaled by ``grip_fraction``: the experts drive
-    a few per cent inside the car's limit, which leaves the margin any real
-    driver keeps for the transients the point-mass envelope does not see.
+    Computed with the friction scaled by ``grip_fraction`` and less the
+    race line's ``PROFILE_GRIP_MARGIN`` (m/s^2): the experts drive inside
+    the car's limit by the grip their corrections and the transients the
+    point-mass envelope does not see need. Only the power limit separates
+    it from the race line's own profile: on a power-limited oval it is
+    above top speed, so the experts run flat out there.
     """
     limits = ggv_from_vehicle(vehicle)
     limits = limits._replace(power_w=1e9, max_drive_accel=60.0, v_max=150.0, mu=limits.mu * grip_fraction,
-                             max_brake_accel=limits.max_brake_accel * grip_fraction)
+                             max_brake_accel=limits.max_brake_accel * grip_fraction, grip_margin=PROFILE_GRIP_MARGIN)
     kappa, ds = closed_curvature(np.asarray(track.raceline_xy(), np.float64))
     profile = speed_profile(kappa, ds, limits, bank=np.asarray(track.bank, np.float64))
     return jnp.asarray(profile.v, jnp.float32), jnp.asarray(profile.ax, jnp.float32)
@@ -760,7 +765,7 @@ def steer_at(ctrl, vx, steer, x, kappa, kappa_tyre, max_correction_accel=None):
     if len(k) == 5:
         u = u - k[4] * (steer - delta_ss)
     if max_correction_accel is not None:
-        u = delta_ss + clip_correction(ctrl, vx, k_us, u - delta_ss, max_correction_accel, delta_ss)
+        u = delta_ss + clip_correction(ctrl, vx, k_us, u - delta_ss, max_correction_accel)
     return u
 
 
@@ -828,5 +833,4 @@ def skilled_control(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleP
     cos_h, sin_h = sincos(here["bank"])
     brake, drive = grip_budget_banked(veh, vx, vx * cars.r, cos_h, sin_h, config.grip_usage)
     # Flat out means what the engine can give, not more.
-    drive = jnp.minimum(drive, drive_force_limit(veh, vx) / veh.mass)
-    return steer, jnp.clip(accel, -brake, drive)
+    return steer, jnp.minimum(clip_to_grip(veh, vx, accel, brake, drive), drive_force_limit(veh, vx) / veh.mass)
