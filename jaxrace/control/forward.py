@@ -350,7 +350,9 @@ def clip_to_grip(vehicle: VehicleParams, vx, accel, brake, drive):
     where the grip is used up by the turn (both bounds 0) the request is
     the throttle that cancels the engine braking, not a closed throttle
     whose engine braking would load the saturated rear tyres and spin the
-    car.
+    car. The experts clip this way; the forward controller clips the
+    request itself (it has no model of the drivetrain in its loop), one of
+    the simplifications the residual policy can learn to correct.
     """
     a_dt = drivetrain_drag_force(vehicle, vx) / vehicle.mass
     return a_dt + jnp.clip(accel - a_dt, -brake, drive)
@@ -369,7 +371,7 @@ def forward_accel(config: ForwardConfig, vehicle: VehicleParams, track: Track, r
     ax_ff = interp_periodic(track, ref.ax, s) * scale * scale
     accel = ax_ff + config.speed_gain * (v_target - car.vx) + resistance_accel(vehicle, car.vx)
     brake, drive = grip_budget(vehicle, car.vx, car.vx * car.r, interp_periodic(track, track.bank, s))
-    return clip_to_grip(vehicle, car.vx, accel, brake, drive)
+    return jnp.clip(accel, -brake, drive)
 
 
 def forward_control(ctrl: ForwardController, config: ForwardConfig, vehicle: VehicleParams, track: Track,

@@ -86,7 +86,6 @@ from jaxrace.config import integer, number
 from jaxrace.control.forward import (
     RCP_LOOKAHEADS_M,
     ForwardConfig,
-    clip_to_grip,
     grip_budget_banked,
     make_forward_controller,
     raceline_reference,
@@ -401,7 +400,7 @@ def lane_forward_commands(track, vehicle=None, config: ForwardConfig = ForwardCo
         accel = ax_ff + config.speed_gain * (v_target - vx) + resistance_accel(veh, vx)
         cos_b, sin_b = sincos(here["bank"])
         brake, drive = grip_budget_banked(veh, vx, vx * cars.r, cos_b, sin_b)
-        return jnp.stack(steer, axis=-1), clip_to_grip(veh, vx, accel, brake, drive)
+        return jnp.stack(steer, axis=-1), jnp.clip(accel, -brake, drive)
 
     batched = race_minor(commands)
     return lambda params, state, offset: batched(params.vehicle, state.cars, state.s, state.ey, state.epsi,
