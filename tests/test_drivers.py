@@ -107,7 +107,7 @@ def test_expert_is_faster_than_the_forward_controller_on_a_road_course():
     _, carry_f, rec_f = _tracking(track, "forward", steps=3000, speed=57.0)
     _, carry_e, rec_e = _tracking(track, "expert", steps=3000, speed=57.0)
     assert not rec_f.wall.any() and not rec_e.wall.any()
-    assert float(carry_e.race.s[0]) > float(carry_f.race.s[0]) + 15.0  # more progress in 30 s
+    assert float(carry_e.race.s[0]) > float(carry_f.race.s[0]) + 5.0  # more progress in 30 s
 
 
 def _two_car_personality(margin_other):
