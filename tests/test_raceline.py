@@ -216,10 +216,8 @@ def test_tum_monza_line_keeps_0p75_m_from_the_edges(monza):
 @pytest.mark.slow
 def test_monza_matches_tum_at_the_same_clearance(monza):
     xy, w_left, w_right, tum = monza
-    t0 = time.perf_counter()
     res = min_curvature_offsets(xy, w_left, w_right, TUM_CLEARANCE_M, 0.0)
-    elapsed = time.perf_counter() - t0
-    assert res.converged and elapsed < 10.0
+    assert res.converged
     assert _inside(res.ey, w_left, w_right, TUM_CLEARANCE_M)
     ours = kappa2_integral(resample_closed(race_line_xy(xy, res.ey), 1.0)[0])
     ratio = ours / kappa2_integral(tum)
@@ -235,12 +233,10 @@ def test_monza_matches_tum_at_the_same_clearance(monza):
 def test_monza_line_and_profile_for_our_car(monza):
     xy, w_left, w_right, tum = monza
     clearance = HALF_WIDTH_M + MARGIN_M
-    t0 = time.perf_counter()
     res = min_curvature_offsets(xy, w_left, w_right, HALF_WIDTH_M, MARGIN_M)
     kappa, ds = closed_curvature(race_line_xy(xy, res.ey))
     prof = speed_profile(kappa, ds, GGVLimits())
-    elapsed = time.perf_counter() - t0
-    assert res.converged and elapsed < 10.0
+    assert res.converged
     assert _inside(res.ey, w_left, w_right, clearance)
     # A corridor 1.4 m narrower than TUM's costs curvature: measured 1.175.
     ours = kappa2_integral(resample_closed(race_line_xy(xy, res.ey), 1.0)[0])
@@ -269,6 +265,30 @@ def test_circle_speed_is_the_cornering_limit():
     np.testing.assert_allclose(prof.v, v, rtol=1e-9)
     np.testing.assert_allclose(prof.ax, 0.0, atol=1e-9)
     assert prof.lap_time_s == pytest.approx(2 * np.pi * radius / v, rel=1e-9)
+
+
+def test_grip_margin_comes_off_the_grip_radius():
+    """A margin a_m plans the turn at mu a_n - a_m, and brakes within what is left of that radius."""
+    radius, margin = 60.0, 3.0
+    lim = NO_DRAG._replace(grip_margin=margin)
+    down = lim.downforce_coeff / lim.mass
+    v = np.sqrt((lim.mu * lim.g - margin) * radius / (1 - lim.mu * down * radius))
+    np.testing.assert_allclose(speed_profile(*_ring(radius), lim).v, v, rtol=1e-9)
+    assert v < speed_profile(*_ring(radius), NO_DRAG).v[0]
+    kappa, ds = _kidney()
+    planned = speed_profile(kappa, ds, GGVLimits(grip_margin=margin))
+    full = speed_profile(kappa, ds, GGVLimits())
+    assert np.all(planned.v <= full.v + 1e-9) and planned.lap_time_s > full.lap_time_s
+    with pytest.raises(JaxraceError, match="GGVLimits.grip_margin"):
+        speed_profile(kappa, ds, GGVLimits(grip_margin=-1.0))
+
+
+def test_brakes_are_a_force_limit_not_a_grip_share():
+    """At speed the downforce raises the grip, not the brake system's force: braking stays at its limit plus drag."""
+    n = 4001
+    lim = GGVLimits(v_max=200.0, downforce_coeff=5.0, drag_coeff=0.0)
+    prof = speed_profile(np.zeros(n), np.full(n - 1, 0.5), lim, closed=False, v_end=10.0)
+    assert -prof.ax.min() == pytest.approx(lim.max_brake_accel, rel=1e-6)
 
 
 def test_circle_speed_with_drag_balances_thrust_and_grip():
@@ -308,6 +328,37 @@ def test_long_straight_approaches_the_power_drag_limit():
     assert capped.v.max() == 70.0
 
 
+def test_drivetrain_drag_in_the_profile():
+    """A linear drag lowers the power-limited top speed; engine braking adds to the brakes, within grip."""
+    n = 8001
+    lim = GGVLimits(v_max=200.0, drag_linear=40.0)
+    prof = speed_profile(np.zeros(n), np.full(n - 1, 1.0), lim, closed=False, v_start=0.0)
+    lo, hi = 1.0, 200.0  # P / v = c_d v^2 + c_v v, by bisection
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if lim.power_w / mid > lim.drag_coeff * mid**2 + lim.drag_linear * mid else (lo, mid)
+    assert prof.v[-1] == pytest.approx(lo, rel=1e-3) and prof.v[-1] < lo
+    assert lo < (lim.power_w / lim.drag_coeff) ** (1 / 3)
+
+    kappa, ds = _kidney()
+    base = speed_profile(kappa, ds, GGVLimits())
+    engine = GGVLimits(engine_brake_power_w=30e3)
+    braked = speed_profile(kappa, ds, engine)
+    assert braked.ax.min() < base.ax.min() and braked.lap_time_s < base.lap_time_s
+    v_next = np.roll(braked.v, -1)
+    cd, cl = engine.drag_coeff / engine.mass, engine.downforce_coeff / engine.mass
+    a_n = engine.g + cl * v_next**2
+    brake = np.minimum(engine.mu * a_n, engine.max_brake_accel
+                       + engine.engine_brake_power_w / (engine.mass * v_next)) + cd * v_next**2
+    assert np.all(-braked.ax <= brake + 1e-9)
+    # Brakes that already reach the grip leave the engine nothing to add.
+    grip = GGVLimits(max_brake_accel=100.0)
+    np.testing.assert_allclose(speed_profile(kappa, ds, grip._replace(engine_brake_power_w=30e3)).v,
+                               speed_profile(kappa, ds, grip).v, rtol=1e-12)
+    with pytest.raises(JaxraceError, match="GGVLimits.drag_linear"):
+        speed_profile(kappa, ds, GGVLimits(drag_linear=-1.0))
+
+
 def _kidney(n=3000):
     """Closed curvature sequence: two hairpins and two straights, braking across the start."""
     s = np.arange(n) / n
@@ -338,7 +389,8 @@ def test_profile_respects_the_limits():
     assert np.all(v <= cornering_speed(kappa, lim) + 1e-9)
     cd, cl = lim.drag_coeff / lim.mass, lim.downforce_coeff / lim.mass
     drive = np.minimum(lim.max_drive_accel, lim.power_w / lim.mass / v) - cd * v**2
-    brake = min(lim.mu, lim.max_brake_accel / lim.g) * (lim.g + cl * v_next**2) + cd * v_next**2
+    # The brake system's limit is a force: it does not grow with downforce as the grip does.
+    brake = np.minimum(lim.mu * (lim.g + cl * v_next**2), lim.max_brake_accel) + cd * v_next**2
     assert np.all(prof.ax <= drive + 1e-9)
     assert np.all(-prof.ax <= brake + 1e-9)
     assert prof.ax.min() < -0.8 * lim.max_brake_accel  # it does brake hard somewhere

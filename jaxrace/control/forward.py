@@ -18,10 +18,19 @@ racing-facts.md 4.1). The command is
 
     steer = -K(vx) [e_y(d), de_y, e_psi, de_psi] + delta_ff(vx, kappa_ref(s))
 
-with delta_ff = (L + K_us vx^2) kappa + K_2 e_psi_ss the steady-turn
-feed-forward (kinematic, understeer and the heading-error offset), K from the DARE of the discretised error model at the control period,
-scheduled over speed (:mod:`jaxrace.control.lqr`), and the kinematic plus
-understeer feed-forward. It has no bank compensation and no actuator-delay
+with delta_ff = (L + K_us(vx) vx^2) kappa + K_2 e_psi_ss the steady-turn
+feed-forward (kinematic, understeer and the heading-error offset), K from
+the DARE of the discretised error model at the control period, scheduled
+over speed (:mod:`jaxrace.control.lqr`). The gains are designed on the axle
+stiffness at static load; the feed-forward's understeer gradient K_us(vx)
+and heading-error offset use the stiffness at the loads of steady running
+at the car's speed (downforce, and the rearward transfer of the drive force
+that holds the speed; `jaxrace.vehicle.params.cornering_stiffness`),
+interpolated on the same speed grid: the AV-21's tyres stiffen with load
+and its downforce sits further back than its weight, so K_us grows from
+about 2e-4 rad per m/s^2 standing to about 7e-4 at 70-80 m/s, and a
+static-load feed-forward would leave the feedback nearly half the steer
+of a fast turn. It has no bank compensation and no actuator-delay
 preview; that is deliberate, since the expert's skilled controller has both,
 and the difference is what a residual policy can learn.
 
@@ -45,14 +54,14 @@ import numpy as np
 from flax import struct
 
 from jaxrace.constants import GRAVITY
-from jaxrace.control.lqr import GainSchedule, build_gain_schedule, gain_at
+from jaxrace.control.lqr import GainSchedule, build_gain_schedule, gain_at, understeer_gradient
 from jaxrace.race.rollout import Driver
-from jaxrace.race.tracks import require_raceline
+from jaxrace.race.tracks import profile_limits, require_raceline
 from jaxrace.track.frenet import interp_periodic
 from jaxrace.track.speed import speed_profile
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import CarState, Controls
-from jaxrace.vehicle.params import VehicleParams, av21, cornering_stiffness, ggv_from_vehicle, resistance_accel
+from jaxrace.vehicle.params import VehicleParams, av21, cornering_stiffness, drivetrain_drag_force, resistance_accel
 
 RCP_LOOKAHEADS_M = (4.0, 10.0, 15.0, 24.0)
 
@@ -100,7 +109,7 @@ def centerline_reference(track: Track, vehicle: VehicleParams | None = None) -> 
     """The centre line with its own forward-backward speed profile."""
     kappa = np.asarray(track.curvature, np.float64)
     ds = np.full(track.num_points, float(track.ds))
-    profile = speed_profile(kappa, ds, ggv_from_vehicle(vehicle), bank=np.asarray(track.bank, np.float64))
+    profile = speed_profile(kappa, ds, profile_limits(vehicle), bank=np.asarray(track.bank, np.float64))
     return make_reference(track, np.zeros(track.num_points), profile.v, profile.ax)
 
 
@@ -140,11 +149,23 @@ class ForwardConfig:
 
 @struct.dataclass
 class ForwardController:
-    """Traced data of the forward controller: the gain schedule and its vehicle model."""
+    """Traced data of the forward controller: the gain schedule and its vehicle model.
+
+    Attributes:
+      schedule: LQR gains on the speed grid (S,), designed on the axle
+        stiffness at static load.
+      wheelbase: () L = lf + lr, m.
+      understeer: () K_us at static load, rad per m/s^2.
+      understeer_at_speed: (S,) K_us at the loads of steady running at each
+        grid speed, rad per m/s^2: the feed-forward's.
+      epsi_ss_gradient_at_speed: (S,) lf m / (cr L) at those loads, s^2/m.
+    """
 
     schedule: GainSchedule
     wheelbase: jnp.ndarray
     understeer: jnp.ndarray
+    understeer_at_speed: jnp.ndarray
+    epsi_ss_gradient_at_speed: jnp.ndarray
 
 
 def make_forward_controller(vehicle: VehicleParams | None = None, config: ForwardConfig = ForwardConfig(),
@@ -163,8 +184,12 @@ def make_forward_controller(vehicle: VehicleParams | None = None, config: Forwar
         r = config.r * jnp.maximum(speeds / config.r_ref_speed, 1.0) ** config.r_growth
     schedule = build_gain_schedule(speeds, q, r, dt, vehicle.mass, vehicle.lf, vehicle.lr, vehicle.iz, cf, cr,
                                    steer_tau=vehicle.steer_tau if config.steer_lag else None)
+    cf_v, cr_v = cornering_stiffness(vehicle, schedule.speeds)
+    wheelbase = vehicle.lf + vehicle.lr
     return ForwardController(schedule=schedule, wheelbase=schedule.wheelbase,
-                             understeer=schedule.understeer_gradient)
+                             understeer=schedule.understeer_gradient,
+                             understeer_at_speed=understeer_gradient(vehicle.mass, vehicle.lf, vehicle.lr, cf_v, cr_v),
+                             epsi_ss_gradient_at_speed=vehicle.lf * vehicle.mass / (cr_v * wheelbase))
 
 
 def error_state(track: Track, ref: Reference, car: CarState, s, ey, epsi, lookahead, offset=0.0, slope=None):
@@ -200,9 +225,10 @@ def forward_steer(ctrl: ForwardController, track: Track, ref: Reference, car: Ca
 def lqr_steer(ctrl: ForwardController, car: CarState, x, kappa, kappa_tyre, max_correction_accel=None):
     """LQR steer around the steady turn: ``delta* - K (x - x*)``.
 
-    ``delta* = L kappa + K_us vx^2 kappa_tyre`` is the steady road-wheel
+    ``delta* = L kappa + K_us(vx) vx^2 kappa_tyre`` is the steady road-wheel
     angle (``kappa_tyre`` lets a caller correct the tyre demand for
-    banking) and x* its steady error state (e_psi = e_psi_ss; with the
+    banking; ``K_us(vx)`` at the loads of the speed, see the module
+    docstring) and x* its steady error state (e_psi = e_psi_ss; with the
     steering-lag design also delta = delta*).
 
     ``max_correction_accel`` (m/s^2), when given, bounds the feedback
@@ -210,19 +236,40 @@ def lqr_steer(ctrl: ForwardController, car: CarState, x, kappa, kappa_tyre, max_
     much, ``(L + K_us vx^2) a / vx^2``: a skilled driver corrects within the
     grip the turn leaves instead of yanking the wheel.
     """
-    sched = ctrl.schedule
-    k = gain_at(sched, car.vx)
-    vx2 = car.vx * car.vx
-    delta_ss = sched.wheelbase * kappa + sched.understeer_gradient * vx2 * kappa_tyre
-    epsi_ss = -sched.lr * kappa + sched.epsi_ss_gradient * vx2 * kappa_tyre
+    k = gain_at(ctrl.schedule, car.vx)
+    delta_ss, epsi_ss, k_us = steady_turn(ctrl, car.vx, kappa, kappa_tyre)
     u = delta_ss - jnp.dot(k[:4], x) + k[2] * epsi_ss
     if k.shape[-1] == 5:
         u = u - k[4] * (car.steer - delta_ss)
     if max_correction_accel is not None:
-        limit = ((sched.wheelbase + sched.understeer_gradient * vx2) * max_correction_accel
-                 / jnp.maximum(vx2, 25.0))
-        u = delta_ss + jnp.clip(u - delta_ss, -limit, limit)
+        u = delta_ss + clip_correction(ctrl, car.vx, k_us, u - delta_ss, max_correction_accel)
     return u
+
+
+def steady_turn(ctrl: ForwardController, vx, kappa, kappa_tyre):
+    """The steady turn at speed ``vx`` (m/s, any shape): ``(delta*, e_psi*, K_us(vx))``.
+
+    ``delta* = L kappa + K_us(vx) vx^2 kappa_tyre`` (rad) and ``e_psi* =
+    -lr kappa + (lf m / (cr L))(vx) vx^2 kappa_tyre`` (rad), with the
+    understeer gradient and the heading-error gradient at the loads of
+    steady running at that speed, linear between the grid speeds and
+    clamped at the ends. The one feed-forward of every LQR steer (the
+    forward controller's and the experts').
+    """
+    sched = ctrl.schedule
+    vx2 = vx * vx
+    k_us = jnp.interp(vx, sched.speeds, ctrl.understeer_at_speed)
+    delta_ss = sched.wheelbase * kappa + k_us * vx2 * kappa_tyre
+    epsi_ss = -sched.lr * kappa + jnp.interp(vx, sched.speeds, ctrl.epsi_ss_gradient_at_speed) * vx2 * kappa_tyre
+    return delta_ss, epsi_ss, k_us
+
+
+def clip_correction(ctrl: ForwardController, vx, k_us, correction, max_correction_accel):
+    """``correction`` (rad) clipped to the steer that changes the lateral acceleration by at most
+    ``max_correction_accel`` (m/s^2) at speed ``vx``: ``(L + K_us vx^2) a / vx^2``."""
+    vx2 = vx * vx
+    limit = (ctrl.schedule.wheelbase + k_us * vx2) * max_correction_accel / jnp.maximum(vx2, 25.0)
+    return jnp.clip(correction, -limit, limit)
 
 
 def grip_budget(vehicle: VehicleParams, vx, ay, bank=0.0, usage=0.95):
@@ -237,6 +284,15 @@ def grip_budget(vehicle: VehicleParams, vx, ay, bank=0.0, usage=0.95):
     Accelerating also unloads the front axle (m ax h / L), which must still
     carry its share ay_tyre lr / L of the lateral force: that caps the drive
     side at ``(n_f lr + down_f L / m - |ay_tyre| lr / (usage mu_y)) / h``.
+    Braking loads the front and unloads the rear axle, which carries its
+    share ``y_r = |ay_tyre| lf / L`` of the lateral force, the rear share of
+    the brakes and the drivetrain's drag (engine braking, on the rear
+    wheels): per unit mass ``x_r = (1 - bias) a + bias a_dt`` at a
+    deceleration ``a`` (a = a_dt is engine braking alone) under a load
+    ``n_r = (g_road lf + down_r L / m) / L - a h / L``. Its friction
+    ellipse ``(x_r / mu_x)^2 + (y_r / mu_y,r)^2 <= usage^2 n_r^2`` is a
+    quadratic in ``a`` whose larger root caps the braking side: without it a
+    car braking into a corner saturates the rear tyres and spins.
 
     Returns:
       (most deceleration, most acceleration), both >= 0, m/s^2.
@@ -263,7 +319,43 @@ def grip_budget_banked(vehicle: VehicleParams, vx, ay, cos_bank, sin_bank, usage
     down_f = q * vehicle.cl_a_front
     front = (g_road * vehicle.lr + down_f * vehicle.wheelbase / vehicle.mass
              - jnp.abs(ay_tyre) * vehicle.lr / (usage * mu_y)) / vehicle.cog_height
-    return ellipse, jnp.clip(front, 0.0, ellipse)
+    return jnp.minimum(ellipse, _rear_brake_limit(vehicle, vx, q, g_road, ay_tyre, usage)), jnp.clip(front, 0.0, ellipse)
+
+
+def _rear_brake_limit(vehicle: VehicleParams, vx, q, g_road, ay_tyre, usage):
+    """Most deceleration the rear axle's friction ellipse allows (:func:`grip_budget`), m/s^2, >= 0."""
+    wheelbase = vehicle.wheelbase
+    n0 = (g_road * vehicle.lf + q * vehicle.cl_a_rear * wheelbase / vehicle.mass) / wheelbase
+    k = vehicle.cog_height / wheelbase
+    mx = vehicle.mu * vehicle.d_x
+    y = jnp.abs(ay_tyre) * vehicle.lf / (wheelbase * vehicle.mu * vehicle.d_r)
+    c = 1.0 - vehicle.brake_bias_front
+    e = vehicle.brake_bias_front * drivetrain_drag_force(vehicle, vx) / vehicle.mass
+    u2 = usage * usage
+    # ((c a + e) / mx)^2 + y^2 <= u^2 (n0 - k a)^2  as  A a^2 + B a + C <= 0, B > 0
+    a2 = c * c / (mx * mx) - u2 * k * k
+    b = 2.0 * c * e / (mx * mx) + 2.0 * u2 * n0 * k
+    c0 = e * e / (mx * mx) + y * y - u2 * n0 * n0
+    disc = b * b - 4.0 * a2 * c0
+    root = jnp.sqrt(jnp.where(disc > 0.0, disc, 1.0))  # the where keeps NaN out of the VJP
+    return jnp.where(c0 < 0.0, -2.0 * c0 / (b + root), 0.0)
+
+
+def clip_to_grip(vehicle: VehicleParams, vx, accel, brake, drive):
+    """The request ``accel`` (m/s^2) clipped so that the tyres' longitudinal acceleration lies in ``[-brake, drive]``.
+
+    The tyres see the request less the drivetrain's drag (``a_dt =
+    drivetrain_drag_force / m``, on the rear wheels, with the throttle open
+    or closed), so the clip is ``a_dt + clip(accel - a_dt, -brake, drive)``:
+    where the grip is used up by the turn (both bounds 0) the request is
+    the throttle that cancels the engine braking, not a closed throttle
+    whose engine braking would load the saturated rear tyres and spin the
+    car. The experts clip this way; the forward controller clips the
+    request itself (it has no model of the drivetrain in its loop), one of
+    the simplifications the residual policy can learn to correct.
+    """
+    a_dt = drivetrain_drag_force(vehicle, vx) / vehicle.mass
+    return a_dt + jnp.clip(accel - a_dt, -brake, drive)
 
 
 def forward_accel(config: ForwardConfig, vehicle: VehicleParams, track: Track, ref: Reference, car: CarState,

@@ -63,6 +63,11 @@ approaches at lateral speed v_lat moves in by v_lat^2 / (2 a) (a =
 reaches the edge instead of at the clip, where the race line sweeping to the
 edge at 5-7 m/s would leave the steering's lag and feedback bound to stop it
 in the edge margin (it hit the wall and bounced off into the car alongside).
+The moved edge stops at the race line: a car on the line follows the line
+(whose own drift toward the edge slows before it gets there; a margin on
+it made the experts leave the line and weave at every turn exit, which the
+residual policy then learned), and a car held outside the line toward the
+edge (by a car alongside or a pass) keeps the margin down to the line.
 
 Personality (per car, traced arrays): aggression, courtesy, precision,
 reaction_s, speed_margin, noise (steer noise std, rad; an AR(1) process with
@@ -97,15 +102,19 @@ from flax import struct
 from jaxrace.constants import GRAVITY
 from jaxrace.control.forward import (
     ForwardConfig,
+    clip_correction,
+    clip_to_grip,
     grip_budget_banked,
     make_forward_controller,
     raceline_reference,
+    steady_turn,
 )
 from jaxrace.race.collision import sincos
 from jaxrace.race.rollout import Driver
 from jaxrace.race.step import materialised
 from jaxrace.track.frenet import interp_periodic
 from jaxrace.track.raceline import closed_curvature
+from jaxrace.track.lines import PROFILE_GRIP_MARGIN
 from jaxrace.track.speed import speed_profile
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import Controls
@@ -191,7 +200,7 @@ class ExpertConfig:
     q: tuple[float, float, float, float] = (2.0, 0.0, 6.0, 0.0)
     r: float = 12.0
     grip_usage: float = 0.98
-    grip_fraction: float = 0.95  # of the car's friction used by the speed target
+    grip_fraction: float = 1.0  # of the car's friction used by the speed target (less PROFILE_GRIP_MARGIN)
     speed_gain: float = 3.0
     dt: float = 0.01
 
@@ -378,13 +387,16 @@ def _any_j(pair):
 def _grip_profile(track: Track, vehicle: VehicleParams, grip_fraction: float):
     """Race line speed with cornering and braking limits only (no power limit), m/s.
 
-    Computed with the friction scaled by ``grip_fraction``: the experts drive
-    a few per cent inside the car's limit, which leaves the margin any real
-    driver keeps for the transients the point-mass envelope does not see.
+    Computed with the friction scaled by ``grip_fraction`` and less the
+    race line's ``PROFILE_GRIP_MARGIN`` (m/s^2): the experts drive inside
+    the car's limit by the grip their corrections and the transients the
+    point-mass envelope does not see need. Only the power limit separates
+    it from the race line's own profile: on a power-limited oval it is
+    above top speed, so the experts run flat out there.
     """
     limits = ggv_from_vehicle(vehicle)
     limits = limits._replace(power_w=1e9, max_drive_accel=60.0, v_max=150.0, mu=limits.mu * grip_fraction,
-                             max_brake_accel=limits.max_brake_accel * grip_fraction)
+                             max_brake_accel=limits.max_brake_accel * grip_fraction, grip_margin=PROFILE_GRIP_MARGIN)
     kappa, ds = closed_curvature(np.asarray(track.raceline_xy(), np.float64))
     profile = speed_profile(kappa, ds, limits, bank=np.asarray(track.bank, np.float64))
     return jnp.asarray(profile.v, jnp.float32), jnp.asarray(profile.ax, jnp.float32)
@@ -730,7 +742,13 @@ def tactical_layer(config: ExpertConfig, table: TrackTable, veh: VehicleParams, 
 
 
 def steer_at(ctrl, vx, steer, x, kappa, kappa_tyre, max_correction_accel=None):
-    """:func:`jaxrace.control.forward.lqr_steer` on arrays of cars (any shape; x a list of 4 arrays)."""
+    """:func:`jaxrace.control.forward.lqr_steer` on arrays of cars (any shape; x a list of 4 arrays).
+
+    The same steer: the feed-forward and the correction bound are the
+    forward controller's own functions; only the gain lookup differs (a
+    compare-all search instead of a binary one, which XLA:CPU runs as
+    scalar code on a batch).
+    """
     sched = ctrl.schedule
     speeds, gains = sched.speeds, sched.gains
     # Linear between grid speeds, clamped at the ends (gain_at with a compare-all search).
@@ -742,16 +760,12 @@ def steer_at(ctrl, vx, steer, x, kappa, kappa_tyre, max_correction_accel=None):
     g0 = jnp.take(gains, idx, axis=0)
     g1 = jnp.take(gains, idx + 1, axis=0)
     k = [(1.0 - w) * g0[..., m] + w * g1[..., m] for m in range(gains.shape[-1])]
-    vx2 = vx * vx
-    delta_ss = sched.wheelbase * kappa + sched.understeer_gradient * vx2 * kappa_tyre
-    epsi_ss = -sched.lr * kappa + sched.epsi_ss_gradient * vx2 * kappa_tyre
+    delta_ss, epsi_ss, k_us = steady_turn(ctrl, vx, kappa, kappa_tyre)
     u = delta_ss - (k[0] * x[0] + k[1] * x[1] + k[2] * x[2] + k[3] * x[3]) + k[2] * epsi_ss
     if len(k) == 5:
         u = u - k[4] * (steer - delta_ss)
     if max_correction_accel is not None:
-        limit = ((sched.wheelbase + sched.understeer_gradient * vx2) * max_correction_accel
-                 / jnp.maximum(vx2, 25.0))
-        u = delta_ss + jnp.clip(u - delta_ss, -limit, limit)
+        u = delta_ss + clip_correction(ctrl, vx, k_us, u - delta_ss, max_correction_accel)
     return u
 
 
@@ -782,8 +796,15 @@ def skilled_control(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleP
         m_r = jnp.square(jnp.minimum(ey_dot, 0.0)) * (0.5 / config.edge_approach_accel)
 
     def path_ey(at, off):  # the followed path: race line + offset, kept inside the track
-        hi = at["w_left"] - half - m_l
-        return jnp.clip(at["rl"] + off, jnp.minimum(-(at["w_right"] - half) + m_r, hi), hi)
+        # The drift margin never moves the path inside the race line: the
+        # line is a path the car can follow (its own sweep to the edge
+        # slows down before it gets there), and a car on it that kept
+        # v_lat^2 / (2 a) from the edge left the line at every turn exit.
+        hi_edge, lo_edge = at["w_left"] - half, -(at["w_right"] - half)
+        rl = at["rl"]
+        hi = jnp.maximum(hi_edge - m_l, jnp.minimum(rl, hi_edge))
+        lo = jnp.minimum(lo_edge + m_r, jnp.maximum(rl, lo_edge))
+        return jnp.clip(rl + off, jnp.minimum(lo, hi), hi)
 
     ey_la, ey_here = path_ey(la, offset), path_ey(here, offset_here)
     # Heading of the followed path (the chord to the look-ahead point):
@@ -812,5 +833,4 @@ def skilled_control(config: ExpertConfig, table: TrackTable, ctrl, veh: VehicleP
     cos_h, sin_h = sincos(here["bank"])
     brake, drive = grip_budget_banked(veh, vx, vx * cars.r, cos_h, sin_h, config.grip_usage)
     # Flat out means what the engine can give, not more.
-    drive = jnp.minimum(drive, drive_force_limit(veh, vx) / veh.mass)
-    return steer, jnp.clip(accel, -brake, drive)
+    return steer, jnp.minimum(clip_to_grip(veh, vx, accel, brake, drive), drive_force_limit(veh, vx) / veh.mass)
