@@ -58,6 +58,8 @@ from __future__ import annotations
 import os
 import sys
 
+from jaxrace.errors import JaxraceError
+
 TUNABLE = "glibc.malloc.hugetlb"
 COORDINATOR = "JAX_COORDINATOR_ADDRESS"  # (read by jax.distributed itself too)
 NUM_PROCESSES = "JAXRACE_NUM_PROCESSES"
@@ -176,8 +178,6 @@ def distributed_settings(environ, *, coordinator: str | None = None, num_process
       JaxraceError: a value that is not a count, an id outside the count, or
         an incomplete set without ``auto``.
     """
-    from jaxrace.errors import JaxraceError
-
     def whole(flag, env, value):
         if value is None and environ.get(env, "").strip():
             try:
@@ -224,8 +224,6 @@ def start_distributed(*, coordinator: str | None = None, num_processes: int | No
     if settings is None or settings["num_processes"] == 1:
         return False
     import jax
-
-    from jaxrace.errors import JaxraceError
 
     try:
         jax.distributed.initialize(**settings)

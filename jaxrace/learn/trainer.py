@@ -190,7 +190,14 @@ class MetricsLog:
             except ImportError:
                 self._tensorboard = False
                 return None
-            self._board = SummaryWriter(os.path.dirname(os.path.abspath(self.path)), purge_step=self._purge_step)
+            folder = os.path.dirname(os.path.abspath(self.path))
+            # The event file is named by the second it opens in and the host: a
+            # resume within the same second would reopen (and truncate) the
+            # killed session's file, so each session's name also counts the
+            # files already there.
+            count = sum(name.startswith("events.out.tfevents.") for name in os.listdir(folder)) \
+                if os.path.isdir(folder) else 0
+            self._board = SummaryWriter(folder, purge_step=self._purge_step, filename_suffix=f".{count}")
         return self._board
 
 
