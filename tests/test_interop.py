@@ -23,29 +23,9 @@ from google.protobuf import descriptor_pb2
 
 from jaxrace.data import format as F
 from jaxrace.data import store as S
+from shard_records import synthetic_records
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-
-
-def _records(num_races=3, num_steps=3100, num_cars=5, seed=0):
-    """Records in their storage dtypes; race k has k + 2 cars (the later slots hold the fills), and
-    3100 steps of 5 slots are more than one message holds, so every race comes in two blocks."""
-    rng = np.random.default_rng(seed)
-    out = {}
-    for name, f in F.CAR_FIELDS.items():
-        shape = (num_races, num_steps, num_cars) + f.shape
-        if f.np_dtype.kind == "f":
-            out[name] = (rng.standard_normal(shape) * 100.0).astype(f.np_dtype)
-        else:
-            out[name] = rng.integers(0, 100, size=shape).astype(f.np_dtype)
-    out["contact"] = rng.integers(-1, num_cars, out["contact"].shape).astype(np.int8)
-    out["active"] = np.ones_like(out["active"])
-    for k in range(num_races):
-        contact = out["contact"][k]
-        contact[contact >= k + 2] = -1  # (a partner is a car of the race)
-        for name, f in F.CAR_FIELDS.items():
-            out[name][k, :, k + 2:] = f.fill
-    return out
 
 
 SHARED = {"name": "test", "length_m": 812.5, "xy": np.arange(16, dtype=np.float32).reshape(8, 2),
@@ -55,7 +35,7 @@ SHARED = {"name": "test", "length_m": 812.5, "xy": np.arange(16, dtype=np.float3
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     folder = tmp_path_factory.mktemp("interop")
-    info = S.write_shard(S.shard_path(folder, 0), _records(), [{"track": "test", "seed": k} for k in range(3)],
+    info = S.write_shard(S.shard_path(folder, 0), synthetic_records(), [{"track": "test", "seed": k} for k in range(3)],
                          SHARED)
     S.write_manifest(folder, {"seed": 0}, [info])
     return folder
@@ -155,7 +135,7 @@ def _message_classes():
 
 def test_the_numpy_codec_writes_what_protobuf_serializes():
     classes = _message_classes()
-    rec = _records(num_races=1, num_steps=40)
+    rec = synthetic_records(num_races=1, num_steps=40)
     race = {name: np.ascontiguousarray(a[0, :, :4]) for name, a in rec.items()}
     for race_index, step_start in ((0, 0), (7, 1200)):  # (zeros are not written in proto3)
         ours = F.encode_car_steps(race_index, step_start, 0.01, race)

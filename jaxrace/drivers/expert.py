@@ -112,13 +112,13 @@ from jaxrace.control.forward import (
 from jaxrace.race.collision import sincos
 from jaxrace.race.rollout import Driver
 from jaxrace.race.step import materialised
+from jaxrace.race.tracks import profile_limits
 from jaxrace.track.frenet import interp_periodic
 from jaxrace.track.raceline import closed_curvature
-from jaxrace.track.lines import PROFILE_GRIP_MARGIN
 from jaxrace.track.speed import speed_profile
 from jaxrace.track.track import Track
 from jaxrace.vehicle.dynamics import Controls
-from jaxrace.vehicle.params import VehicleParams, av21, drive_force_limit, ggv_from_vehicle, resistance_accel
+from jaxrace.vehicle.params import VehicleParams, av21, drive_force_limit, resistance_accel
 
 FOLLOW, DRAFT, OVERTAKE_LEFT, OVERTAKE_RIGHT, DEFEND, YIELD, AVOID = range(7)
 TACTICS = ("follow", "draft", "overtake_left", "overtake_right", "defend", "yield", "avoid")
@@ -394,9 +394,9 @@ def _grip_profile(track: Track, vehicle: VehicleParams, grip_fraction: float):
     it from the race line's own profile: on a power-limited oval it is
     above top speed, so the experts run flat out there.
     """
-    limits = ggv_from_vehicle(vehicle)
+    limits = profile_limits(vehicle)
     limits = limits._replace(power_w=1e9, max_drive_accel=60.0, v_max=150.0, mu=limits.mu * grip_fraction,
-                             max_brake_accel=limits.max_brake_accel * grip_fraction, grip_margin=PROFILE_GRIP_MARGIN)
+                             max_brake_accel=limits.max_brake_accel * grip_fraction)
     kappa, ds = closed_curvature(np.asarray(track.raceline_xy(), np.float64))
     profile = speed_profile(kappa, ds, limits, bank=np.asarray(track.bank, np.float64))
     return jnp.asarray(profile.v, jnp.float32), jnp.asarray(profile.ax, jnp.float32)
