@@ -63,7 +63,7 @@ from jaxrace.control.forward import RCP_LOOKAHEADS_M, ForwardConfig
 from jaxrace.data.format import SAMPLE_RATE_HZ
 from jaxrace.errors import JaxraceError
 from jaxrace.race import events
-from jaxrace.track.frenet import interp_periodic, wrap_angle
+from jaxrace.track.frenet import interp_periodic, periodic_rows, wrap_angle
 from jaxrace.track.track import Track
 
 PAST_INTERVALS_S = (0.01, 0.02, 0.05)  # the original study's ablation
@@ -343,6 +343,15 @@ def track_from_shared(shared: Mapping[str, Any]) -> Track:
                  ds=jnp.asarray(length / n, jnp.float32), name=str(shared.get("name", "track")))
 
 
+def same_track(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
+    """Whether two shards' shared geometries (``Dataset.track()``) are the same track: name,
+    centre line and race line equal."""
+    if a.get("name") != b.get("name") or np.shape(a.get("xy")) != np.shape(b.get("xy")):
+        return False
+    return bool(np.array_equal(np.asarray(a["xy"]), np.asarray(b["xy"]))
+                and np.array_equal(np.asarray(a.get("raceline_ey")), np.asarray(b.get("raceline_ey"))))
+
+
 def _check_race(race: Mapping[str, Any], fields: Sequence[str]) -> tuple[int, int]:
     missing = [f for f in fields if f not in race]
     if missing:
@@ -507,15 +516,16 @@ def _window(origin, pose):
 
 def _line_table(track: Track, use_raceline: bool):
     """(N, 4 + L) per track point: centre x, y, unit left normal, then the offsets
-    ey of the L lines (race line, left edge, right edge)."""
+    ey of the L lines (race line, left edge, right edge); (K * N, 4 + L) for stacked tracks."""
     normals = jnp.stack([-jnp.sin(track.heading), jnp.cos(track.heading)], axis=-1)
     offsets = [track.w_left, -track.w_right]
     if use_raceline:
         offsets.insert(0, track.raceline_ey)
-    return jnp.concatenate([track.xy, normals, jnp.stack(offsets, axis=-1)], axis=-1)
+    table = jnp.concatenate([track.xy, normals, jnp.stack(offsets, axis=-1)], axis=-1)
+    return table.reshape(-1, table.shape[-1])
 
 
-def lines_ahead(track: Track, s, use_raceline: bool = True):
+def lines_ahead(track: Track, s, use_raceline: bool = True, which=None):
     """World xy of the race line and both edges at progress ``s`` (any lap).
 
     The same map as :func:`jaxrace.track.frenet.from_frenet` with ey from
@@ -527,35 +537,36 @@ def lines_ahead(track: Track, s, use_raceline: bool = True):
     feature cost on CPU.
 
     Args:
-      track: the track.
+      track: the track, or tracks stacked by :func:`~jaxrace.track.track.stack_tracks`.
       s: (A,) progress, m.
       use_raceline: include the race line (first).
+      which: None for one track; for stacked tracks, () int, the track s is on.
 
     Returns:
       (A, L, 2): L = 3 lines (race line, left edge, right edge), or 2 (edges).
     """
-    n_pts = track.xy.shape[0]
     table = _line_table(track, use_raceline)
-    u = jnp.mod(jnp.asarray(s, jnp.float32), track.length) / track.ds
-    i = jnp.floor(u).astype(jnp.int32) % n_pts
-    frac = (u - jnp.floor(u))[..., None]
-    a, b = table[i], table[(i + 1) % n_pts]
+    i, j, frac = periodic_rows(track, jnp.asarray(s, jnp.float32), which)
+    frac = frac[..., None]
+    a, b = table[i], table[j]
     v = a + frac * (b - a)
     n_hat = v[..., 2:4] / jnp.linalg.norm(v[..., 2:4], axis=-1, keepdims=True)
     return v[..., None, 0:2] + v[..., 4:, None] * n_hat[..., None, :]
 
 
-def tpp_features(config: FeatureConfig, track: Track, race: RaceArrays, t, car, key=None) -> TPPFeatures:
+def tpp_features(config: FeatureConfig, track: Track, race: RaceArrays, t, car, key=None, which=None
+                 ) -> TPPFeatures:
     """TPP features of one sample (jit- and vmap-able).
 
     Args:
       config: static settings.
-      track: the race's track.
+      track: the race's track, or tracks stacked by :func:`~jaxrace.track.track.stack_tracks`.
       race: its records (rows = steps).
       t: () int row of the current step; needs past_steps rows before and
         future_steps after it (:func:`valid_samples`).
       car: () int ego car slot.
       key: PRNG key for motion dropout; None (or motion_dropout 0) keeps the past.
+      which: None for one track; for stacked tracks, () int, the sample's track.
 
     Returns:
       TPPFeatures (shapes in its docstring).
@@ -600,7 +611,7 @@ def tpp_features(config: FeatureConfig, track: Track, race: RaceArrays, t, car, 
 
     # Race line and edges ahead, on the centre line's arc length.
     s_pts = race.s[t, car] + config.ahead_step_m * jnp.arange(1, config.num_ahead + 1, dtype=jnp.float32)
-    lines = lines_ahead(track, s_pts, config.use_raceline)  # (A, L, 2)
+    lines = lines_ahead(track, s_pts, config.use_raceline, which)  # (A, L, 2)
     env = _ego_frame(origin, lines).reshape(config.num_ahead, -1)
 
     return TPPFeatures(
@@ -609,18 +620,19 @@ def tpp_features(config: FeatureConfig, track: Track, race: RaceArrays, t, car, 
         future_by_horizon=tuple(future[:n] for n in config.horizon_points), speed=now[car, 3])
 
 
-def rcp_features(track: Track, race: RaceArrays, t, car) -> RCPFeatures:
+def rcp_features(track: Track, race: RaceArrays, t, car, which=None) -> RCPFeatures:
     """RCP inputs and target of one sample (jit- and vmap-able; needs ``race.rcp``).
 
     Args:
-      track: the race's track (its race line gives the cross-track error).
+      track: the race's track (its race line gives the cross-track error), or stacked tracks.
       race: records with the rcp channels.
       t: () int row; car: () int car slot.
+      which: None for one track; for stacked tracks, () int, the sample's track.
     """
     if race.rcp is None:
         raise JaxraceError("RCP features need RaceArrays built with rcp=True")
     rec = race.rcp[t, car]  # RCP_CHANNELS
-    cross = rec[0] - interp_periodic(track, track.raceline_ey, race.s[t, car])
+    cross = rec[0] - interp_periodic(track, track.raceline_ey, race.s[t, car], which)
     speed = race.pose[t, car, 3]
     fwd_steer, fwd_accel = rec[2:6], rec[6]
     forward = jnp.stack([fwd_steer[DEFAULT_LOOKAHEAD_INDEX], fwd_accel])
@@ -635,16 +647,18 @@ def rcp_features(track: Track, race: RaceArrays, t, car) -> RCPFeatures:
 # Batches.
 
 
-def _batch(config, kind, dropout, track, race, t, car, key):
+def _batch(config, kind, dropout, track, race, t, car, key, which):
+    # ``which`` None (one track) is a pytree without leaves: vmap passes it through as None.
     tpp = rcp = None
     if kind in ("tpp", "both"):
         if dropout and config.motion_dropout > 0:
             keys = key if key.ndim == 2 else jr.split(key, t.shape[0])
-            tpp = jax.vmap(lambda ti, ci, ki: tpp_features(config, track, race, ti, ci, ki))(t, car, keys)
+            tpp = jax.vmap(lambda ti, ci, ki, wi: tpp_features(config, track, race, ti, ci, ki, wi))(
+                t, car, keys, which)
         else:
-            tpp = jax.vmap(lambda ti, ci: tpp_features(config, track, race, ti, ci))(t, car)
+            tpp = jax.vmap(lambda ti, ci, wi: tpp_features(config, track, race, ti, ci, which=wi))(t, car, which)
     if kind in ("rcp", "both"):
-        rcp = jax.vmap(lambda ti, ci: rcp_features(track, race, ti, ci))(t, car)
+        rcp = jax.vmap(lambda ti, ci, wi: rcp_features(track, race, ti, ci, wi))(t, car, which)
     return tpp, rcp
 
 
@@ -652,19 +666,21 @@ _batch_jit = jax.jit(_batch, static_argnums=(0, 1, 2))
 KINDS = ("tpp", "rcp", "both")
 
 
-def batch_features(config: FeatureConfig, track: Track, race: RaceArrays, t, car, key=None, kind: str = "tpp"
-                   ) -> tuple[TPPFeatures | None, RCPFeatures | None]:
+def batch_features(config: FeatureConfig, track: Track, race: RaceArrays, t, car, key=None, kind: str = "tpp",
+                   which=None) -> tuple[TPPFeatures | None, RCPFeatures | None]:
     """Features of a batch of samples in one jitted call.
 
     Args:
       config: static settings.
-      track: the track of every sample.
+      track: the track of every sample, or the tracks of a mixed batch stacked by
+        :func:`~jaxrace.track.track.stack_tracks` (then ``which`` says each sample's).
       race: records, rows = steps (several races stacked in time).
       t: (B,) int rows; car: (B,) int car slots.
       key: PRNG key for motion dropout (split per sample), or (B, 2) keys,
         one per sample (a process's rows of a larger batch draw what the
         whole batch would: ``jr.split(key, size)[rows]``); None: no dropout.
       kind: "tpp", "rcp" or "both".
+      which: (B,) int, the track of each sample among stacked tracks; None for one track.
 
     Returns:
       (TPPFeatures with a leading B axis or None, RCPFeatures (B, ...) or None).
@@ -678,9 +694,20 @@ def batch_features(config: FeatureConfig, track: Track, race: RaceArrays, t, car
     car = car.astype(jnp.int32) if isinstance(car, jax.Array) else np.asarray(car, np.int32)
     if t.ndim != 1 or t.shape != car.shape:
         raise JaxraceError(f"t and car must be equal-length 1-D index arrays, got {t.shape} and {car.shape}")
+    num_tracks = np.shape(track.length)[0] if np.ndim(track.length) == 1 else None  # stacked: (K,)
+    if (num_tracks is None) != (which is None):
+        raise JaxraceError("which (each sample's track) goes with stacked tracks (stack_tracks), and only with them")
+    if which is not None:
+        which = which.astype(jnp.int32) if isinstance(which, jax.Array) else np.asarray(which, np.int32)
+        if which.shape != t.shape:
+            raise JaxraceError(f"which must give the track of each of the {t.shape[0]} samples, "
+                               f"got shape {which.shape}")
+        if isinstance(which, np.ndarray) and which.size and not 0 <= which.min() <= which.max() < num_tracks:
+            raise JaxraceError(f"which must be in 0..{num_tracks - 1} (the stacked tracks), "
+                               f"got {which.min()}..{which.max()}")
     dropout = key is not None
     if key is None:
         key = jr.PRNGKey(0)
     if jnp.ndim(key) == 2 and jnp.shape(key)[0] != t.shape[0]:
         raise JaxraceError(f"{jnp.shape(key)[0]} per-sample keys for {t.shape[0]} samples")
-    return _batch_jit(config, kind, dropout, track, race, t, car, key)
+    return _batch_jit(config, kind, dropout, track, race, t, car, key, which)

@@ -159,13 +159,41 @@ def to_frenet(track: Track, xy, yaw=0.0, s_hint=None):
     return jax.lax.cond(jnp.abs(local[1]) > limit, fallback, lambda _: local, None)
 
 
-def interp_periodic(track: Track, values, s):
-    """Linear interpolation of a per-point array (N, ...) at progress s (any lap)."""
-    n_pts = track.xy.shape[0]
-    u = jnp.mod(s, track.length) / track.ds
+def periodic_rows(track: Track, s, which=None):
+    """Rows (i, j) of the two track points around progress s (any lap) and the fraction t between them.
+
+    Args:
+      track: one track, or K tracks stacked by :func:`~jaxrace.track.track.stack_tracks`
+        (per-point arrays (K, N, ...), ``length`` and ``ds`` (K,)).
+      s: progress, m (any shape).
+      which: None for one track; for stacked tracks the track of each s (its shape, int), and the
+        rows then index the per-point arrays flattened to (K * N, ...).
+
+    Returns:
+      (i, j, t): int32 rows and the fraction, each of s's shape.
+    """
+    n_pts = track.xy.shape[-2]
+    length, ds = track.length, track.ds
+    if which is not None:
+        length, ds = length[which], ds[which]
+    u = jnp.mod(s, length) / ds
     i = jnp.floor(u).astype(jnp.int32) % n_pts
     t = u - jnp.floor(u)
     j = (i + 1) % n_pts
+    if which is not None:
+        base = jnp.asarray(which, jnp.int32) * n_pts
+        i, j = base + i, base + j
+    return i, j, t
+
+
+def interp_periodic(track: Track, values, s, which=None):
+    """Linear interpolation of a per-point array (N, ...) at progress s (any lap).
+
+    With stacked tracks (:func:`periodic_rows`' ``which``), ``values`` is (K, N, ...).
+    """
+    i, j, t = periodic_rows(track, s, which)
+    if which is not None:
+        values = values.reshape((-1,) + values.shape[2:])
     t = t.reshape(t.shape + (1,) * (values.ndim - 1))
     return values[i] * (1.0 - t) + values[j] * t
 

@@ -22,6 +22,7 @@ non-positive widths, an implausible size, a centre line that meets itself
 from __future__ import annotations
 
 import dataclasses
+from typing import Sequence
 
 import jax.numpy as jnp
 import numpy as np
@@ -165,3 +166,27 @@ def track_arrays64(track: Track) -> dict[str, np.ndarray]:
     """The track's arrays as float64 NumPy (host-side helpers)."""
     return {f.name: np.asarray(getattr(track, f.name), np.float64)
             for f in dataclasses.fields(track) if f.metadata.get("pytree_node", True)}
+
+
+def stack_tracks(tracks: Sequence[Track]) -> Track:
+    """K tracks as one :class:`Track` whose per-point arrays are stacked, (K, N, ...), for lookups
+    that pick a track per sample (:func:`jaxrace.track.frenet.periodic_rows` with ``which``).
+
+    N is the most points of any track; a track of n < N points is repeated cyclically (point m
+    holds point m mod n), so the rows periodic_rows finds modulo N (i = floor(s / ds) and i + 1)
+    hold the points that modulo n finds on the track alone: the lookups of track k give its own
+    values. ``length`` and ``ds`` are (K,); the name joins the tracks' names with "+".
+    """
+    if not tracks:
+        raise JaxraceError("stack_tracks needs at least one track")
+    n_max = max(t.num_points for t in tracks)
+    fields = [f.name for f in dataclasses.fields(Track) if f.metadata.get("pytree_node", True)]
+
+    def leaf(t: Track, name: str):
+        a = np.asarray(getattr(t, name))
+        if name in ("length", "ds"):
+            return a
+        return a[np.arange(n_max) % a.shape[0]]
+
+    arrays = {name: jnp.asarray(np.stack([leaf(t, name) for t in tracks])) for name in fields}
+    return Track(**arrays, name="+".join(t.name for t in tracks))
