@@ -411,7 +411,7 @@ def _cmd_replay(args) -> int:
     if not 0 <= args.race < ds.num_races:
         raise JaxraceError(f"--race must be in 0..{ds.num_races - 1}, got {args.race}")
     race = ds.race(args.race)
-    shared = ds.track()
+    shared = ds.track(args.race)  # (the race's own track: a mixed dataset holds several)
     if args.out:
         if not args.out.endswith(".mcap"):
             raise JaxraceError(f"--out must name a .mcap file, got {args.out!r}")

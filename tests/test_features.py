@@ -542,3 +542,126 @@ def test_scene_weighting_repeats_the_samples_around_an_overtake(tmp_path):
             SceneWeighting(**bad)
     with pytest.raises(JaxraceError, match="weighting must be a SceneWeighting"):
         Loader(ds, [0, 1], cfg, weighting={"repeat": 3})
+
+
+# ---------------------------------------------------------------------------
+# Races on several tracks (a mixed dataset: each shard holds one track).
+
+CIRCLE_R = 150.0
+
+
+def circle_shared(radius=CIRCLE_R) -> dict:
+    """A CCW circle of ``radius`` (fewer points than the stadium), its race line 1.5 m inside."""
+    n = int(round(2 * math.pi * radius))
+    th = np.arange(n) * (2 * math.pi / n)
+    f = lambda v: np.full(n, v, np.float32)  # noqa: E731
+    return {"name": "circle", "length_m": 2 * math.pi * radius,
+            "xy": (radius * np.stack([np.cos(th), np.sin(th)], -1)).astype(np.float32),
+            "heading": np.arctan2(np.cos(th), -np.sin(th)).astype(np.float32), "curvature": f(1.0 / radius),
+            "w_left": f(5.0), "w_right": f(7.0), "bank": f(0.0), "raceline_ey": f(1.5), "raceline_v": f(50.0)}
+
+
+def _shard_records(poses, num_races=2, t_len=260, num_cars=3, seed=0):
+    """Records of ``num_races`` races whose cars drive at fixed offsets; ``poses(s, ey)`` -> x, y, yaw."""
+    rng = np.random.default_rng(seed)
+    recs = {name: [] for name in CAR_FIELDS}
+    for r in range(num_races):
+        v = rng.uniform(35, 50, num_cars)
+        ey = rng.uniform(-3, 3, num_cars)
+        s = rng.uniform(0, 500, num_cars)[None] + v[None] * DT * np.arange(t_len)[:, None]
+        x, y, yaw = poses(s, ey[None])
+        rec = records(x, y, yaw, v[None] * np.ones((t_len, 1)), s=s, seed=seed + r)
+        rec["ey"] = np.broadcast_to(ey, (t_len, num_cars)).astype(np.float32)
+        for name, f in CAR_FIELDS.items():
+            a = rec[name]
+            recs[name].append(np.clip(np.round(a), np.iinfo(f.np_dtype).min, np.iinfo(f.np_dtype).max)
+                              if f.np_dtype.kind in "iu" else a)
+    return {k: np.stack(v) for k, v in recs.items()}
+
+
+def on_circle(s, ey=0.0):
+    th = np.asarray(s) / CIRCLE_R
+    r = CIRCLE_R - ey  # (the left normal of a CCW circle points to its centre)
+    return r * np.cos(th), r * np.sin(th), np.arctan2(np.cos(th), -np.sin(th))
+
+
+@pytest.fixture(scope="module")
+def mixed(tmp_path_factory):
+    """Shards 0 and 2 on the stadium, shard 1 on the circle: two races each."""
+    folder = tmp_path_factory.mktemp("mixed_ds")
+    infos = []
+    for k, (shared, poses) in enumerate(((stadium_shared(), on_track), (circle_shared(), on_circle),
+                                         (stadium_shared(), on_track))):
+        meta = [{"track": shared["name"], "id": f"{k}/{j}"} for j in range(2)]
+        infos.append(S.write_shard(S.shard_path(folder, k), _shard_records(poses, seed=10 * k), meta, shared))
+    S.write_manifest(folder, {"seed": 0}, infos)
+    return S.Dataset(folder)
+
+
+def test_stacked_tracks_give_each_track_its_own_lookups():
+    from jaxrace.track.frenet import periodic_rows
+    from jaxrace.track.track import stack_tracks
+
+    one, two = Fe.track_from_shared(stadium_shared()), Fe.track_from_shared(circle_shared())
+    assert two.num_points < one.num_points
+    both = stack_tracks([one, two])
+    assert both.xy.shape == (2, one.num_points, 2) and both.length.shape == (2,)
+    # Any lap, the seam and the last point of the shorter track included.
+    for k, tr in enumerate((one, two)):
+        s = jnp.concatenate([jnp.linspace(-5.0, 3 * float(tr.length), 997),
+                             jnp.asarray([float(tr.length) - 1e-3, float(tr.length), 0.0])])
+        np.testing.assert_allclose(interp_periodic(both, both.raceline_ey, s, jnp.full(s.shape, k)),
+                                   interp_periodic(tr, tr.raceline_ey, s), atol=1e-6)
+        np.testing.assert_allclose(Fe.lines_ahead(both, s, which=k), Fe.lines_ahead(tr, s), atol=1e-4)
+        i, j, _ = periodic_rows(both, s, k)
+        assert int(i.min()) >= k * one.num_points and int(j.max()) < (k + 1) * one.num_points
+
+
+def test_loader_on_two_tracks_uses_each_samples_own_track(mixed):
+    cfg = Fe.FeatureConfig(past_interval_s=0.05)
+    loader = Loader(mixed, np.arange(6), cfg, batch_size=128, seed=2, kind="both", dropout=False)
+    assert [t.name for t in loader.tracks] == ["stadium", "circle"]
+    assert loader.track_of(2).name == "circle" and loader.track_of(5).name == "stadium"
+    with pytest.raises(JaxraceError, match="2 tracks \\(stadium, circle\\)"):
+        loader.track  # noqa: B018
+    batches = list(loader.epoch(0))
+    races = np.concatenate([b.race for b in batches])
+    assert {2, 3} & set(races.tolist()) and {0, 1, 4, 5} & set(races.tolist())
+    for b in batches[:2]:
+        for leaf in jax.tree_util.tree_leaves((b.tpp, b.rcp)):
+            assert np.isfinite(np.asarray(leaf)).all()
+        # Each sample's features are those computed on its own track alone.
+        for i in range(0, 128, 9):
+            r = int(b.race[i])
+            own = loader.track_of(r)
+            ra = Fe.race_arrays(mixed.race(r))
+            one = Fe.tpp_features(cfg, own, ra, int(b.t[i]), int(b.car[i]))
+            np.testing.assert_allclose(b.tpp.env[i], one.env, atol=1e-4)
+            np.testing.assert_allclose(b.tpp.future[i], one.future, atol=1e-4)
+            rcp = Fe.rcp_features(own, ra, int(b.t[i]), int(b.car[i]))
+            np.testing.assert_allclose(b.rcp.cross_track[i], rcp.cross_track, atol=1e-5)
+    # The cross-track error is to its own track's race line: 1.5 m left on the circle, 2 m on the stadium.
+    circle = np.isin(batches[0].race, [2, 3])
+    got = np.asarray(batches[0].rcp.cross_track)
+    want = np.where(circle, -1.5, -RACELINE_EY)
+    e_rec = np.array([mixed.race(int(r))["ey"][int(t), int(c)]
+                      for r, t, c in zip(batches[0].race, batches[0].t, batches[0].car)])
+    np.testing.assert_allclose(got - e_rec, want, atol=1e-5)
+    # A loader over one track's races keeps the single-track path.
+    single = Loader(mixed, [0, 1, 4, 5], cfg, batch_size=64, kind="tpp")
+    assert single.track.name == "stadium" and len(single.tracks) == 1
+
+
+def test_batch_features_checks_which_goes_with_stacked_tracks(track):
+    from jaxrace.track.track import stack_tracks
+
+    rec = records(*on_track(np.arange(5.0)[:, None] * np.ones((1, 2))), 30.0)
+    race = Fe.race_arrays(rec)
+    both = stack_tracks([track, Fe.track_from_shared(circle_shared())])
+    t, car = np.array([0, 1]), np.array([0, 1])
+    with pytest.raises(JaxraceError, match="stacked tracks"):
+        Fe.batch_features(Fe.FeatureConfig(), both, race, t, car, kind="rcp")
+    with pytest.raises(JaxraceError, match="stacked tracks"):
+        Fe.batch_features(Fe.FeatureConfig(), track, race, t, car, kind="rcp", which=np.array([0, 0]))
+    with pytest.raises(JaxraceError, match="which must be in 0..1"):
+        Fe.batch_features(Fe.FeatureConfig(), both, race, t, car, kind="rcp", which=np.array([0, 2]))

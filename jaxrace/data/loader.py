@@ -11,6 +11,13 @@ with ``weight`` 0), and its features are one jitted call
 (:func:`~jaxrace.data.features.batch_features`) that gathers every window by
 index from the device arrays. No per-sample Python work.
 
+Tracks. Races may come from several tracks (a mixed dataset: each shard
+holds races of one track). With one track the features take its geometry as
+it is; with several, the tracks are stacked
+(:func:`jaxrace.track.track.stack_tracks`) and every sample is computed on
+its own race's track (``which`` of :func:`~jaxrace.data.features.batch_features`),
+the same features it has on that track alone.
+
 Prefetch. JAX dispatch is asynchronous: calling the jitted extractor returns
 at once and the computation runs on XLA's threads. The loader keeps
 ``prefetch`` batches dispatched ahead of the one it hands out (double
@@ -60,6 +67,7 @@ from jaxrace.data import interactions
 from jaxrace.data.parallel import check_divisible, process_rows, shard_rows
 from jaxrace.data.store import Dataset
 from jaxrace.errors import JaxraceError
+from jaxrace.track.track import Track, stack_tracks
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,13 +138,6 @@ def _row_keys(key, size: int, start: int, stop: int):
     return jr.split(key, size)[start:stop]
 
 
-def _same_track(a: dict, b: dict) -> bool:
-    if a.get("name") != b.get("name") or np.shape(a.get("xy")) != np.shape(b.get("xy")):
-        return False
-    return bool(np.array_equal(np.asarray(a["xy"]), np.asarray(b["xy"]))
-                and np.array_equal(np.asarray(a.get("raceline_ey")), np.asarray(b.get("raceline_ey"))))
-
-
 class Loader:
     """Shuffled, fixed-shape feature batches over a set of races.
 
@@ -163,8 +164,12 @@ class Loader:
         :class:`SceneWeighting`: the samples around racing events of their
         ego car appear ``repeat`` times per epoch.
 
+    Races may be on several tracks (a mixed dataset): each sample's features
+    use the geometry of its own race's track (:attr:`tracks`,
+    :meth:`track_of`); races of one track take the single-track path.
+
     Raises:
-      JaxraceError: bad arguments, races on different tracks, no valid sample.
+      JaxraceError: bad arguments, no valid sample.
     """
 
     def __init__(self, dataset: Dataset, race_ids: Sequence[int], config: Fe.FeatureConfig = Fe.FeatureConfig(),
@@ -212,26 +217,28 @@ class Loader:
     def _build(self):
         ds, cfg = self.dataset, self.config
         rcp = self.kind != "tpp"
-        shared0, checked = None, set()
+        # The distinct tracks of the races (every race of a shard shares its shard's track), and
+        # the track of each race: features use the geometry of the track a sample was driven on.
+        shared_of: list[dict] = []
+        track_of_shard: dict[int, int] = {}
+        race_track = []
         packed, masks, around = [], [], []
         wt = self.weighting
         for k in self.race_ids:
             shard = ds.locate(int(k))[0]
-            if shard not in checked:  # every race of a shard shares its track
+            if shard not in track_of_shard:
                 shared = ds.track(int(k))
-                if shared0 is None:
-                    shared0 = shared
-                elif not _same_track(shared0, shared):
-                    raise JaxraceError(f"race {int(k)} is on track {shared.get('name')!r}, race "
-                                       f"{int(self.race_ids[0])} on {shared0.get('name')!r}: a Loader "
-                                       "takes races of one track")
-                checked.add(shard)
+                same = [i for i, other in enumerate(shared_of) if Fe.same_track(other, shared)]
+                if not same:
+                    shared_of.append(shared)
+                track_of_shard[shard] = same[0] if same else len(shared_of) - 1
+            race_track.append(track_of_shard[shard])
             rec = ds.race(int(k))
             h = Fe.host_race_arrays(rec, rcp=rcp)
             if wt is not None:
                 dt = 1.0 / Fe.SAMPLE_RATE_HZ
                 ev = interactions.race_events(rec, dt=dt, car_length_m=interactions.car_lengths(rec["meta"]),
-                                              track_length_m=shared0.get("length_m"))
+                                              track_length_m=shared_of[race_track[-1]].get("length_m"))
                 around.append(interactions.within_window(interactions.car_events(ev, wt.events),
                                                          round(wt.before_s / dt), round(wt.after_s / dt)))
             del rec
@@ -282,11 +289,37 @@ class Loader:
         if self.drop_last and self._epoch_samples.size < self.batch_size:
             raise JaxraceError(f"{self._rows.size} valid samples make no full batch of {self.batch_size}")
         pose, s_arr, rcp_arr = stack("pose"), stack("s"), stack("rcp")
-        self.track = Fe.track_from_shared(shared0)
+        self.tracks = [Fe.track_from_shared(shared) for shared in shared_of]
+        # One track: the features take it as it is (which None). Several: stacked, each sample
+        # with the index of its race's track.
+        if len(self.tracks) == 1:
+            self._feature_track, self._race_track = self.tracks[0], None
+        else:
+            self._feature_track = stack_tracks(self.tracks)
+            self._race_track = np.asarray(race_track, np.int32)
         self.races = Fe.RaceArrays(pose=jnp.asarray(pose), s=jnp.asarray(s_arr),
                                    rcp=None if rcp_arr is None else jnp.asarray(rcp_arr))
         self._race_ids32 = self.race_ids.astype(np.int32)
         self._base_key = jr.PRNGKey(self.seed)
+
+    @property
+    def track(self) -> Track:
+        """The track of every sample (a Loader over races of one track; :attr:`tracks` lists them all).
+
+        Raises:
+          JaxraceError: the races are on several tracks.
+        """
+        if len(self.tracks) > 1:
+            raise JaxraceError(f"the loader's races are on {len(self.tracks)} tracks "
+                               f"({', '.join(t.name for t in self.tracks)}), not one: use track_of(race) or tracks")
+        return self.tracks[0]
+
+    def track_of(self, race: int) -> Track:
+        """The track of global race id ``race`` (one of the loader's races)."""
+        j = int(np.searchsorted(self.race_ids, race))
+        if j >= self.race_ids.size or self.race_ids[j] != race:
+            raise JaxraceError(f"race {race} is not one of the loader's races")
+        return self.tracks[0 if self._race_track is None else int(self._race_track[j])]
 
     # Sizes.
 
@@ -324,9 +357,10 @@ class Loader:
             idx, weight = idx[mine], weight[mine]
             key = _row_keys(key, self.batch_size, mine.start, mine.stop) if self.dropout else key
         rows, cars = self._rows[idx], self._cars[idx]
-        tpp, rcp = Fe.batch_features(self.config, self.track, self.races, rows, cars,
-                                     key if self.dropout else None, kind=self.kind)
         ri = self._race_index[idx]
+        which = None if self._race_track is None else self._race_track[ri]
+        tpp, rcp = Fe.batch_features(self.config, self._feature_track, self.races, rows, cars,
+                                     key if self.dropout else None, kind=self.kind, which=which)
         t = rows - ri * self._t_len
         batch = Batch(tpp=tpp, rcp=rcp, race=self._race_ids32[ri], t=t, car=cars, weight=weight)
         return batch if self.mesh is None else shard_rows(batch, self.mesh)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -225,14 +226,24 @@ def race_samples(track, rec: dict, config: RCPConfig, fwd_fn=None) -> tuple[RCPS
 
 
 def dataset_samples(dataset: Dataset, race_ids, config: RCPConfig) -> tuple[RCPSamples, dict]:
-    """:func:`race_samples` over ``race_ids`` (one track), concatenated."""
+    """:func:`race_samples` over ``race_ids``, concatenated; each race on its own shard's track."""
     ids = np.asarray(race_ids, np.int64).reshape(-1)
     if ids.size == 0:
         raise JaxraceError("no races to take RCP samples from")
-    track = Fe.track_from_shared(dataset.track(int(ids[0])))
-    fwd_fn = _fwd_raceline_fn(track)
+    # Every race of a shard shares its track; one track and forward function per distinct track.
+    tracks: list[tuple[dict, Any, Any]] = []  # (shared geometry, Track, forward function)
+    of_shard: dict[int, int] = {}
     parts, counts = [], {"active": 0, "kept": 0}
     for k in np.sort(ids):
+        shard = dataset.locate(int(k))[0]
+        if shard not in of_shard:
+            shared = dataset.track(int(k))
+            same = [i for i, (other, _, _) in enumerate(tracks) if Fe.same_track(other, shared)]
+            if not same:
+                track = Fe.track_from_shared(shared)
+                tracks.append((shared, track, _fwd_raceline_fn(track)))
+            of_shard[shard] = same[0] if same else len(tracks) - 1
+        _, track, fwd_fn = tracks[of_shard[shard]]
         smp, n = race_samples(track, dataset.race(int(k)), config, fwd_fn)
         parts.append(smp)
         counts = {key: counts[key] + n[key] for key in counts}
