@@ -35,7 +35,8 @@ CONFIG_FLAGS: dict[str, dict[str, str]] = {
     "generate": {"GenerateConfig.hours": "--hours", "GenerateConfig.max_cars": "--cars",
                  "GenerateConfig.seed": "--seed", "GenerateConfig.races_per_shard": "--races-per-shard",
                  "GenerateConfig.episode_steps": "--episode-steps", "GenerateConfig.randomize": "--randomize",
-                 "GenerateConfig.track": "--track", "GenerateConfig.episodes_per_start": "--episodes-per-start"},
+                 "GenerateConfig.track": "--track", "GenerateConfig.track_shares": "--track-share",
+                 "GenerateConfig.episodes_per_start": "--episodes-per-start"},
     "evaluate rcp": {"LapConfig.num_laps": "--laps", "hours": "--hours", "references": "--reference"},
     "evaluate tables": {"hours": "--hours", "seed": "--seed", "tpp_steps": "--tpp-steps",
                         "baseline_steps": "--baseline-steps", "ablation_steps": "--ablation-steps",
@@ -301,7 +302,10 @@ def _cmd_generate(args) -> int:
         raise JaxraceError(str(e)) from None
     from jaxrace.data.generate import GenerateConfig, generate
 
-    config = GenerateConfig(hours=args.hours, track=args.track, max_cars=args.cars, seed=args.seed,
+    tracks = args.track or ["lvms"]
+    config = GenerateConfig(hours=args.hours, track=tracks[0] if len(tracks) == 1 else tuple(tracks),
+                            track_shares=None if args.track_share is None else tuple(args.track_share),
+                            max_cars=args.cars, seed=args.seed,
                             races_per_shard=args.races_per_shard, episode_steps=args.episode_steps,
                             episodes_per_start=args.episodes_per_start, randomize=args.randomize)
     manifest = generate(args.out, config, progress=not args.quiet)
@@ -322,6 +326,8 @@ def _inspect_text(folder) -> str:
     for key, value in summary.items():
         if key == "interactions":
             lines += _interaction_lines(value)
+        elif key == "tracks":
+            lines.append(f"  tracks: {_track_shares(summary)}")
         elif isinstance(value, dict):
             inner = ", ".join(f"{k}: {v}" for k, v in value.items())
             lines.append(f"  {key}: {inner}")
@@ -330,6 +336,16 @@ def _inspect_text(folder) -> str:
         else:
             lines.append(f"  {key}: {value}")
     return "\n".join(lines)
+
+
+def _track_shares(summary: dict) -> str:
+    """Races and car-hours of each track, and its share of the car-hours."""
+    total = summary["car_hours"] or 1.0
+    parts = []
+    for track, races in summary["tracks"].items():
+        hours = summary["interactions"].get(track, {}).get("car_hours", 0.0)
+        parts.append(f"{track}: {races} races, {hours:.4g} car-hours ({100 * hours / total:.1f} %)")
+    return "; ".join(parts)
 
 
 def _figure(v) -> str:
@@ -378,7 +394,13 @@ def _add_data(sub):
     p.add_argument("--hours", type=FINITE, default=0.5,
                    help="car-hours of 100 Hz driving (default 0.5)")
     p.add_argument("--out", default="data/lvms", type=OUT_FOLDER, help="dataset folder (default data/lvms)")
-    p.add_argument("--track", default="lvms", help="lvms (default), procedural:<seed> or a track CSV")
+    p.add_argument("--track", action="append", metavar="TRACK",
+                   help="lvms (default), procedural:<seed> or a track CSV; repeat it for a mixed dataset "
+                        "(--track lvms --track Monza.csv): the hours are split between the tracks and each "
+                        "shard holds races of one")
+    p.add_argument("--track-share", action="append", type=FINITE, metavar="SHARE",
+                   help="share of the hours of each --track, one per --track in the same order (relative "
+                        "weights: 0.7 and 0.3, or 7 and 3; default equal shares)")
     p.add_argument("--cars", type=integer(), default=11, help="most cars per race (default 11)")
     p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--races-per-shard", type=integer(), default=512,

@@ -464,3 +464,138 @@ def test_logged_forward_commands_equal_the_forward_controller():
     got_b = jax.jit(jax.vmap(fn, in_axes=(jax.tree_util.tree_map(lambda _: 0, batch[0]), 0, 0)))(*batch)
     np.testing.assert_allclose(got_b[0][0], got[0], rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(got_b[0][1], got[0][::-1], rtol=1e-6, atol=1e-7)
+
+
+# ---------------------------------------------------------------------------
+# Mixed-track datasets: several --track, the hours split by --track-share.
+
+import dataclasses  # noqa: E402
+
+# Twice the hours on lvms as on a small procedural road course: 3 + 2 shards of SMALL's size.
+MIXED = dataclasses.replace(SMALL, hours=0.06, track=("lvms", "procedural:1"), track_shares=(2.0, 1.0))
+MIXED_ARGS = ["--track", "lvms", "--track", "procedural:1", "--track-share", "2", "--track-share", "1"]
+
+
+@pytest.fixture(scope="module")
+def mixed(tmp_path_factory):
+    out = tmp_path_factory.mktemp("mixed")
+    return out, generate(out, MIXED, progress=False)
+
+
+def test_a_mixed_dataset_holds_each_track_in_its_own_shards(mixed):
+    out, manifest = mixed
+    assert manifest["config"]["track"] == ["lvms", "procedural:1"]
+    assert manifest["config"]["track_shares"] == pytest.approx([2 / 3, 1 / 3])
+    assert manifest["shard_config"]["GenerateConfig"] == manifest["config"]
+    rows = manifest["extra"]["tracks"]
+    assert [r["track"] for r in rows] == ["lvms", "procedural:1"]
+    assert [r["first_shard"] for r in rows] == [0, rows[0]["shards"]]
+    assert sum(r["shards"] for r in rows) == manifest["totals"]["shards"] == MIXED.num_shards()
+    ds = Dataset(out, verify=True)
+    hours = {}
+    for i in range(ds.num_shards):
+        shard = ds.shard(i)
+        names = {meta["track"] for meta in shard.race_meta}
+        assert len(names) == 1  # one track per shard, its geometry the shard's shared metadata
+        track = names.pop()
+        assert shard.shared["name"] == track
+        hours[track] = hours.get(track, 0.0) + int(np.count_nonzero(shard.records["active"])) / 360000
+    # Every track gets at least its share of the hours, and the split is near the shares.
+    for row in rows:
+        assert hours[row["track"]] == pytest.approx(row["car_hours"])
+        assert row["car_hours"] >= row["hours_requested"] == pytest.approx(MIXED.hours * row["share"])
+    assert hours["lvms"] / sum(hours.values()) == pytest.approx(2 / 3, abs=0.08)
+    assert sum(hours.values()) == pytest.approx(manifest["totals"]["car_hours"])
+
+
+def test_inspect_reports_each_track(mixed, capsys):
+    out, manifest = mixed
+    rows = {r["track"]: r for r in manifest["extra"]["tracks"]}
+    assert main(["inspect", str(out)]) == 0
+    text = capsys.readouterr().out
+    line = next(ln for ln in text.splitlines() if ln.strip().startswith("tracks:"))
+    for track, row in rows.items():
+        assert f"{track}: {row['races']} races, {row['car_hours']:.4g} car-hours" in line
+        assert f"racing on {track}: {row['races']} races" in text
+    assert main(["inspect", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["tracks"] == {t: r["races"] for t, r in rows.items()}
+    for track, row in rows.items():
+        assert summary["interactions"][track]["car_hours"] == pytest.approx(row["car_hours"])
+
+
+def test_the_loader_computes_each_mixed_sample_on_its_own_track(mixed):
+    from jaxrace.data import features as Fe
+    from jaxrace.data.loader import Loader
+
+    out, _ = mixed
+    ds = Dataset(out)
+    cfg = Fe.FeatureConfig(past_interval_s=0.05, horizons_s=(0.5,))  # (windows inside a 1.5 s race)
+    loader = Loader(ds, np.arange(len(ds)), cfg, batch_size=64, seed=1, kind="both", dropout=False)
+    assert sorted(t.name for t in loader.tracks) == ["lvms", "procedural:1"]
+    batch = next(iter(loader))
+    for leaf in jax_leaves(batch.tpp) + jax_leaves(batch.rcp):
+        assert np.isfinite(leaf).all()
+    names = [ds.race_meta(int(r))["track"] for r in batch.race]
+    assert set(names) == {"lvms", "procedural:1"}
+    for i in range(0, 64, 7):
+        r = int(batch.race[i])
+        own = Fe.track_from_shared(ds.track(r))
+        assert loader.track_of(r).name == own.name == names[i]
+        ra = Fe.race_arrays(ds.race(r))
+        one = Fe.tpp_features(cfg, own, ra, int(batch.t[i]), int(batch.car[i]))
+        np.testing.assert_allclose(batch.tpp.env[i], one.env, atol=1e-3)
+        rcp = Fe.rcp_features(own, ra, int(batch.t[i]), int(batch.car[i]))
+        np.testing.assert_allclose(batch.rcp.cross_track[i], rcp.cross_track, atol=1e-4)
+
+
+def jax_leaves(tree):
+    import jax
+
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def test_a_mixed_run_resumes_and_refuses_another_mix(mixed, tmp_path, capsys):
+    out, _ = mixed
+    target = tmp_path / "resumed"
+    target.mkdir()
+    for p in sorted(out.glob("shard-*.mcap"))[1:]:  # shard 0 (lvms) missing, as after a kill
+        (target / p.name).write_bytes(p.read_bytes())
+    assert main(["generate", "--out", str(target), "--hours", "0.06"] + MIXED_ARGS + SMALL_ARGS[2:]) == 0
+    capsys.readouterr()
+    assert _digests(target) == _digests(out)
+    # Other shares (or another track set) are another dataset: refused, the folder untouched.
+    before = _digests(target)
+    other = MIXED_ARGS[:-1] + ["2"]
+    assert main(["generate", "--out", str(target), "--hours", "0.06"] + other + SMALL_ARGS[2:]) == 2
+    assert "another configuration" in capsys.readouterr().err
+    from jaxrace.errors import JaxraceError
+
+    with pytest.raises(JaxraceError, match="another configuration"):
+        generate(target, dataclasses.replace(MIXED, track=("lvms",), track_shares=None), progress=False)
+    assert _digests(target) == before
+
+
+def test_one_track_in_a_tuple_is_the_single_track_dataset(reference):
+    from jaxrace.data.generate import _config_dict, shard_identity
+
+    one = dataclasses.replace(SMALL, track=("lvms",), track_shares=(5.0,))
+    assert _config_dict(one) == _config_dict(SMALL) and "track_shares" not in _config_dict(SMALL)
+    assert shard_identity(one.parts()[0].sized()) == shard_identity(SMALL.sized())
+    assert one.num_shards() == SMALL.num_shards()
+
+
+def test_the_identity_of_a_mix_holds_every_track_file(shared_tracks, tmp_path):
+    from jaxrace.data.generate import shard_identity
+    from jaxrace.errors import JaxraceError
+
+    copy = tmp_path / "Norisring.csv"
+    copy.write_bytes((shared_tracks / "tracks" / "Norisring.csv").read_bytes())
+    config = dataclasses.replace(SMALL, track=("lvms", str(copy)))
+    identity = shard_identity(config)
+    assert identity["track_file_sha256"] == {str(copy): hashlib.sha256(copy.read_bytes()).hexdigest()}
+    copy.write_bytes(copy.read_bytes() + b"\n")  # an edited file is another track
+    assert shard_identity(config) != identity
+    # The same file spelt two ways is the same track, given twice.
+    with pytest.raises(JaxraceError, match="given twice"):
+        dataclasses.replace(SMALL, track=(str(copy), str(tmp_path / "." / "Norisring.csv"))).validate()

@@ -75,6 +75,7 @@ import math
 import numbers
 import pathlib
 import time
+from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -127,12 +128,26 @@ def _real(x) -> bool:
     return isinstance(x, numbers.Real) and not isinstance(x, (bool, np.bool_)) and math.isfinite(x)
 
 
+def _track_key(name: str) -> str:
+    """What makes two ``--track`` values the same track: a file's resolved path, else the name."""
+    return str(pathlib.Path(name).resolve()) if _track_file(name) is not None else name
+
+
 @dataclasses.dataclass(frozen=True)
 class GenerateConfig:
-    """What ``jaxrace generate`` makes (all of it goes into the manifest)."""
+    """What ``jaxrace generate`` makes (all of it goes into the manifest).
+
+    ``track`` is one track, or a tuple of several for a mixed dataset: the
+    hours are split between them by ``track_shares`` (relative weights,
+    normalised; None: equal shares) and every shard holds the races of one
+    track (:meth:`parts`: one single-track configuration per track, each
+    planned on its own). One track, as a string or a 1-tuple, makes the
+    dataset it always made (the shares are then moot and left out of the
+    manifest).
+    """
 
     hours: float = 0.5
-    track: str = "lvms"
+    track: str | tuple[str, ...] = "lvms"
     max_cars: int = 11
     solo_fraction: float = 0.15
     races_per_shard: int = 512
@@ -142,6 +157,53 @@ class GenerateConfig:
     randomize: float = 0.0
     mu_range: tuple[float, float] = (1.0, 1.0)
     speed_range: tuple[float, float] = (45.0, 80.0)
+    track_shares: tuple[float, ...] | None = None
+
+    @property
+    def tracks(self) -> tuple[str, ...]:
+        """The tracks, in the order given."""
+        return (self.track,) if isinstance(self.track, str) else tuple(self.track)
+
+    @property
+    def is_mixed(self) -> bool:
+        return len(self.tracks) > 1
+
+    @property
+    def shares(self) -> tuple[float, ...]:
+        """Each track's share of the hours, summing to 1 (equal without ``track_shares``)."""
+        if self.track_shares is None:
+            return tuple(1.0 / len(self.tracks) for _ in self.tracks)
+        total = math.fsum(self.track_shares)
+        return tuple(float(w) / total for w in self.track_shares)
+
+    def parts(self) -> list["GenerateConfig"]:
+        """One single-track configuration per track, with that track's share of the hours
+        (one track: this configuration with ``track`` its name)."""
+        self.validate()
+        if not self.is_mixed:
+            return [dataclasses.replace(self, track=self.tracks[0], track_shares=None)]
+        return [dataclasses.replace(self, track=name, track_shares=None, hours=self.hours * share)
+                for name, share in zip(self.tracks, self.shares)]
+
+    def _validate_tracks(self):
+        tracks = self.tracks
+        if not tracks or not all(isinstance(t, str) and t for t in tracks):
+            raise JaxraceError(f"--track must name a track, got {self.track!r}")
+        keys = [_track_key(t) for t in tracks]
+        twice = [t for i, t in enumerate(tracks) if keys[i] in keys[:i]]
+        if twice:
+            raise JaxraceError(f"--track {twice[0]} is given twice ({', '.join(tracks)}): give each track once, "
+                               "and --track-share to weigh one more")
+        if self.track_shares is None:
+            return
+        shares = self.track_shares
+        if not isinstance(shares, (tuple, list)) or len(shares) != len(tracks):
+            count = len(shares) if isinstance(shares, (tuple, list)) else shares
+            raise JaxraceError(f"--track-share given {count} times for {len(tracks)} track(s) ({', '.join(tracks)}): "
+                               "give one per --track, in the same order, or none for equal shares")
+        for w in shares:
+            if not (_real(w) and w > 0):
+                raise JaxraceError(f"--track-share must be positive and finite, got {w!r}")
 
     def validate(self):
         """Checks every setting on the host; messages name the ``jaxrace generate`` flags."""
@@ -152,8 +214,7 @@ class GenerateConfig:
         integer("--seed", self.seed, 0, SEED_MAX, what=f"an integer in 0..{SEED_MAX} (64 bits)")
         # vehicle.params.randomize's scale: U(1 - r, 1 + r) factors, positive for r < 1.
         number("--randomize", self.randomize, 0.0, 1.0, high_open=True)
-        if not isinstance(self.track, str) or not self.track:
-            raise JaxraceError(f"--track must name a track, got {self.track!r}")
+        self._validate_tracks()
         integer("--episodes-per-start", self.episodes_per_start, 1, self.races_per_shard,
                 what=f"between 1 and the races per shard ({self.races_per_shard})")
         number("solo fraction", self.solo_fraction, 0.0, 1.0)
@@ -192,8 +253,10 @@ class GenerateConfig:
         """(shards, races per shard): the fewest shards of at most ``races_per_shard`` races, then the
         fewest races per shard (a multiple of ``episodes_per_start``: whole starts), whose field sizes
         hold at least the requested car-hours plus :data:`RETIRE_MARGIN` (cars that retire before
-        the episode ends stop being logged)."""
+        the episode ends stop being logged). A mixed configuration plans each of its :meth:`parts`."""
         self.validate()
+        if self.is_mixed:
+            raise JaxraceError(f"a configuration of {len(self.tracks)} tracks is planned per track: plan its parts()")
         target = self.hours * SAMPLES_PER_CAR_HOUR * (1.0 + RETIRE_MARGIN)
         cap, steps = self.starts_per_shard, self.start_steps
         shards = max(1, math.ceil(target / (cap * steps * self.expected_cars)))
@@ -205,6 +268,9 @@ class GenerateConfig:
             shards += 1
 
     def num_shards(self) -> int:
+        """Shards of the dataset (of all its tracks)."""
+        if self.is_mixed:
+            return sum(part.num_shards() for part in self.parts())
         return self.plan()[0]
 
     def sized(self) -> "GenerateConfig":
@@ -641,19 +707,27 @@ def _mesh_put(tree, num_races: int):
     return jax.tree_util.tree_map(put, tree)
 
 
-def shard_identity(config: GenerateConfig, track_source: str | None = None) -> dict:
-    """What makes a shard's bytes: the sized configuration, the format version and the track file.
+def shard_identity(config: GenerateConfig) -> dict:
+    """What makes a shard's bytes: the configuration (sized, for one track), the format version and
+    the track files.
 
     Every shard carries it (:func:`jaxrace.data.store.write_races`'s
     ``config``) and a resumed run compares it, so a folder never mixes the
-    shards of two configurations. ``track_source``: the track file's path when
-    ``config.track`` names one (its SHA-256 is part of the identity: an edited
-    file is another track); None for a built-in track, which the name and the
-    package define.
+    shards of two configurations. A track file's SHA-256 is part of the
+    identity (an edited file is another track); a built-in track is defined by
+    its name and the package. One track: ``track_file_sha256`` is that file's
+    digest; several (every shard of a mixed dataset carries the whole mix):
+    {track as given: digest} of those that are files.
     """
     identity = {"format_version": FORMAT_VERSION, "GenerateConfig": _config_dict(config)}
-    if track_source is not None:
-        identity["track_file_sha256"] = hashlib.sha256(pathlib.Path(track_source).read_bytes()).hexdigest()
+    files = {name: _track_file(name) for name in config.tracks}
+    digests = {name: hashlib.sha256(pathlib.Path(path).read_bytes()).hexdigest()
+               for name, path in files.items() if path is not None}
+    if config.is_mixed:
+        if digests:
+            identity["track_file_sha256"] = digests
+    elif digests:
+        identity["track_file_sha256"] = digests[config.tracks[0]]
     return identity
 
 
@@ -664,17 +738,19 @@ def _track_file(name: str) -> str | None:
     return name if pathlib.Path(name).is_file() else None
 
 
-def check_resources(config: GenerateConfig, out: pathlib.Path, num_todo: int | None = None) -> None:
+def check_resources(config: GenerateConfig, out: pathlib.Path,
+                    todo: Sequence[tuple[GenerateConfig, int]] | None = None) -> None:
     """Refuses a request whose shards cannot fit the memory or the disk, before anything is allocated.
 
     Memory: a shard's records, (worlds, steps, car slots) x 70 bytes, exist
     once on the device and, while the writer encodes one shard and the next
-    is simulated, twice on the host. Disk: the shards still to write, at
-    :data:`MIN_STORED_BYTES_PER_SAMPLE`; without ``num_todo`` (before the
-    shard plan, whose search grows with the hours) the requested car-hours
-    less the shards already in ``out``. All are lower bounds (see
-    :mod:`jaxrace.resources`). ``config`` need not be sized: a shard holds at
-    most the races the hours need.
+    is simulated, twice on the host. Disk: the shards still to write
+    (``todo``: (sized single-track configuration, shards of it still to
+    write) per track), at :data:`MIN_STORED_BYTES_PER_SAMPLE`; without
+    ``todo`` (before the shard plan, whose search grows with the hours) the
+    requested car-hours less the shards already in ``out``. All are lower
+    bounds (see :mod:`jaxrace.resources`). ``config`` need not be sized: a
+    shard holds at most the races the hours need.
     """
     target = config.hours * SAMPLES_PER_CAR_HOUR * (1.0 + RETIRE_MARGIN)
     races = min(config.races_per_shard,
@@ -686,22 +762,40 @@ def check_resources(config: GenerateConfig, out: pathlib.Path, num_todo: int | N
     if where != "host":
         resources.check_memory(what, shard_bytes, have, where)
     resources.check_memory(what, 2 * shard_bytes, resources.host_memory_available(), "host")
-    if num_todo is None:
+    if todo is None:
         samples = config.hours * SAMPLES_PER_CAR_HOUR
         present = sum(p.stat().st_size for p in out.glob("*.mcap")) if out.is_dir() else 0
         resources.check_disk(f"--hours {config.hours:g} ({samples:.3g} samples)",
                              samples * MIN_STORED_BYTES_PER_SAMPLE - present, out)
     else:
-        samples = num_todo * config.start_steps * int(config.field_sizes(config.starts_per_shard).sum())
+        num_todo = sum(n for _, n in todo)
+        samples = sum(n * part.start_steps * int(part.field_sizes(part.starts_per_shard).sum()) for part, n in todo)
         resources.check_disk(f"--hours {config.hours:g} ({num_todo} shards still to write, {samples:.3g} samples)",
                              samples * MIN_STORED_BYTES_PER_SAMPLE, out)
+
+
+class _Part(NamedTuple):
+    """One track's share of a dataset: its sized single-track configuration, its track and its shards."""
+
+    config: GenerateConfig
+    track: object  # jaxrace.track.track.Track, with its race line
+    first: int  # dataset index of its first shard
+    num_shards: int
+
+
+def _race_track_of(name: str):
+    """The track ``--track name`` names, with its race line; errors name the flag where they do not."""
+    try:
+        return race_track(name)
+    except JaxraceError as e:
+        raise JaxraceError(str(e) if name in str(e) else f"--track {name}: {e}") from None
 
 
 def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=print) -> dict:
     """Generates (or resumes) a dataset in ``out_dir``; returns the manifest dict.
 
     Everything is checked before the folder is made: the settings, the output
-    path, the track, the memory a shard needs and the disk the dataset needs
+    path, the tracks, the memory a shard needs and the disk the dataset needs
     (:func:`check_resources`), and that the shards and manifest already in the
     folder were made with this configuration (:func:`shard_identity`). A run
     stopped before its first shard (an error, Ctrl-C, SIGTERM through the
@@ -709,11 +803,18 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     finishes the shard being written and keeps the complete ones, and a
     rerun resumes from them.
 
+    Several tracks (``config.track`` a tuple): each track's share of the
+    hours is planned as a dataset of its own (:meth:`GenerateConfig.parts`)
+    and its shards follow the previous track's, so every shard holds races of
+    one track and shard k's races are still a pure function of (seed, k) and
+    the configuration; the manifest's ``extra["tracks"]`` lists each track
+    with its share, shards, races and car-hours.
+
     The manifest's ``extra["phases_s"]`` gives this process's seconds in each
-    phase: ``setup`` (track, race line, the shard plan), ``compile`` (tracing
-    and compiling the chunk), ``simulate`` (the chunks and their host-side
-    packing; the writer compresses and writes beside it in its thread) and
-    ``write`` (waiting for the writer after the last chunk).
+    phase: ``setup`` (tracks, race lines, the shard plan), ``compile`` (tracing
+    and compiling the chunk, once per track), ``simulate`` (the chunks and
+    their host-side packing; the writer compresses and writes beside it in its
+    thread) and ``write`` (waiting for the writer after the last chunk).
 
     Raises:
       JaxraceError: a bad setting, path or track, a request too large for
@@ -724,7 +825,9 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     out = paths.output_folder(out_dir, "--out")
     # The cheap bound first: plan() below sizes arrays by races_per_shard.
     check_resources(config, out)
-    config = config.sized()
+    sized = [part.sized() for part in config.parts()]
+    # One track: the sized configuration is the dataset's (as it always was); several: the mix as given.
+    config = sized[0] if not config.is_mixed else config
     manifest_path = out / "manifest.json"
     if manifest_path.exists():
         old_config = store.load_manifest(out).get("config")
@@ -736,76 +839,85 @@ def generate(out_dir, config: GenerateConfig, *, progress: bool = True, log=prin
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
     try:
         # The gain schedule's program compiles in the writer's thread while
-        # this one builds the track and its race line; the drivers built below
-        # (in make_chunk_fn) then find it compiled.
+        # this one builds the tracks and their race lines; the drivers built
+        # below (in make_chunk_fn) then find it compiled.
         pool.submit(expert_controller)
-        track = race_track(config.track)
-        identity = shard_identity(config, _track_file(config.track))
-        num_shards = config.num_shards()
+        parts, first = [], 0
+        for part in sized:
+            n = part.num_shards()
+            parts.append(_Part(part, _race_track_of(part.track), first, n))
+            first += n
+        identity = shard_identity(config)
         done = store.complete_shards(out, identity) if out.is_dir() else set()
-        check_resources(config, out, num_shards - len(done))
+        check_resources(config, out, [(p.config, len(set(range(p.first, p.first + p.num_shards)) - done))
+                                      for p in parts])
         with paths.made_folder(out):
-            return _generate(out, config, track, identity, done, pool, progress, t_start)
+            return _generate(out, config, parts, identity, done, pool, progress, t_start)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)  # a write under way finishes; queued ones do not start
 
 
-def _generate(out: pathlib.Path, config: GenerateConfig, track, identity: dict, done: set[int], pool,
-              progress: bool, t_start: float) -> dict:
+def _generate(out: pathlib.Path, config: GenerateConfig, parts: list[_Part], identity: dict, done: set[int],
+              pool, progress: bool, t_start: float) -> dict:
     """:func:`generate` once everything is checked and the folder exists."""
     race_config = RaceConfig()
-    num_shards = config.num_shards()
+    num_shards = sum(p.num_shards for p in parts)
     pid, nproc = jax.process_index(), jax.process_count()
-    todo = [k for k in range(pid, num_shards, nproc) if k not in done]
+    todo = [[k for k in range(p.first, p.first + p.num_shards) if k % nproc == pid and k not in done]
+            for p in parts]
     t0 = time.perf_counter()
-    arrays = _shard_arrays(config)
     base_key = jr.PRNGKey(config.seed)
     samples_done = 0
     target = config.hours * SAMPLES_PER_CAR_HOUR
-    pending = []
+    pending, written_by = [], []
+    phases = {"setup": time.perf_counter() - t_start, "compile": 0.0, "simulate": 0.0}
+    bar = progress_bar(sum(len(ks) for ks in todo), "generating", enabled=progress, unit="shard")
+    for part, ks in zip(parts, todo):
+        if not ks:
+            continue
+        pc, track = part.config, part.track
+        mark = time.perf_counter()
+        arrays = _shard_arrays(pc)
 
-    def write(k, races, metas):
-        return store.write_races(store.shard_path(out, k), races, metas, _shared_meta(track),
-                                 num_cars=config.max_cars, config=identity)
+        def write(k, races, metas, pc=pc, track=track):
+            return store.write_races(store.shard_path(out, k), races, metas, _shared_meta(track),
+                                     num_cars=pc.max_cars, config=identity)
 
-    def shard(k):
-        return _shard_races(config, track, jr.fold_in(base_key, k), arrays)
+        def shard(k, pc=pc, track=track, arrays=arrays):
+            return _shard_races(pc, track, jr.fold_in(base_key, k), arrays)
 
-    # The chunk is traced for a shard's shapes (one core of Python), then the
-    # first shard's races are made in the writer's thread while it compiles
-    # (XLA's compile lets go of the interpreter; traced beside it, each of the
-    # two took twice as long).
-    run = first = None
-    phases = {"setup": time.perf_counter() - t_start}
-    if todo:
-        chunk = make_chunk_fn(config, track, race_config)
-        params_a, states_a, keys_a = _shard_shapes(config, track, arrays)
+        # The chunk is traced for a shard's shapes (one core of Python), then the
+        # first shard's races are made in the writer's thread while it compiles
+        # (XLA's compile lets go of the interpreter; traced beside it, each of the
+        # two took twice as long).
+        chunk = make_chunk_fn(pc, track, race_config)
+        params_a, states_a, keys_a = _shard_shapes(pc, track, arrays)
         lowered = chunk.lower(params_a.replace(track=track), states_a, keys_a)
-        first = pool.submit(shard, todo[0])
+        first = pool.submit(shard, ks[0])
         run = lowered.compile()
-
-    phases["compile"] = time.perf_counter() - t_start - sum(phases.values())
-    bar = progress_bar(len(todo), "generating", enabled=progress, unit="shard")
-    for j, k in enumerate(todo):
-        world_params, states, n, keys, params, packing = first.result() if j == 0 else shard(k)
-        w = packing.num_worlds
-        params_s, states_s, keys_s = _mesh_put((world_params.replace(track=None), states, keys), w)
-        rec, pers, overflow = run(params_s.replace(track=track), states_s, keys_s)
-        # The writer copies each race's cars from the world records as it
-        # encodes them (padding worlds unread), in its thread while the next
-        # chunk computes.
-        races = race_records(rec, overflow, packing, n, config.episodes_per_start)
-        pers = jax.tree_util.tree_map(lambda x: packing.unpack(np.asarray(x)[:w]), pers)
-        metas = _race_meta(config, k, n, pers, params, race_config.dt)
-        pending.append(pool.submit(write, k, races, metas))
-        samples_done += sum(int(np.count_nonzero(race["active"])) for race in races)
-        bar.set_postfix_str(f"{samples_done / SAMPLES_PER_CAR_HOUR:.2f} car-h, "
-                            f"{samples_done / max(time.perf_counter() - t0, 1e-9) / 1e3:.1f} k samples/s",
-                            refresh=False)
-        bar.update(1)
+        phases["compile"] += time.perf_counter() - mark
+        mark = time.perf_counter()
+        for j, k in enumerate(ks):
+            world_params, states, n, keys, params, packing = first.result() if j == 0 else shard(k)
+            w = packing.num_worlds
+            params_s, states_s, keys_s = _mesh_put((world_params.replace(track=None), states, keys), w)
+            rec, pers, overflow = run(params_s.replace(track=track), states_s, keys_s)
+            # The writer copies each race's cars from the world records as it
+            # encodes them (padding worlds unread), in its thread while the next
+            # chunk computes.
+            races = race_records(rec, overflow, packing, n, pc.episodes_per_start)
+            pers = jax.tree_util.tree_map(lambda x: packing.unpack(np.asarray(x)[:w]), pers)
+            metas = _race_meta(pc, k, n, pers, params, race_config.dt)
+            pending.append(pool.submit(write, k, races, metas))
+            written_by.append(k)
+            samples_done += sum(int(np.count_nonzero(race["active"])) for race in races)
+            bar.set_postfix_str(f"{samples_done / SAMPLES_PER_CAR_HOUR:.2f} car-h, "
+                                f"{samples_done / max(time.perf_counter() - t0, 1e-9) / 1e3:.1f} k samples/s",
+                                refresh=False)
+            bar.update(1)
+        phases["simulate"] += time.perf_counter() - mark
     bar.close()
-    phases["simulate"] = time.perf_counter() - t_start - sum(phases.values())
-    written = {k: f.result() for k, f in zip(todo, pending)}
+    written = {k: f.result() for k, f in zip(written_by, pending)}
     phases["write"] = time.perf_counter() - t_start - sum(phases.values())
     if nproc > 1:
         _wait_for_all_processes("jaxrace-generate-shards")
@@ -819,14 +931,30 @@ def _generate(out: pathlib.Path, config: GenerateConfig, track, identity: dict, 
             if k not in written:
                 store.check_shard_config(store.shard_path(out, k), identity)
             infos.append(written[k] if k in written else store.shard_info(store.shard_path(out, k)))
-        store.write_manifest(out, _config_dict(config), infos, extra={
+        extra = {
             "seeds": {"base": config.seed, "shard_key": "fold_in(PRNGKey(seed), shard)"},
             "target_samples": int(target), "processes": nproc,
             "devices_per_process": len(jax.local_devices()),
             "generation_s": round(time.perf_counter() - t0, 2),
-            "phases_s": {name: round(seconds, 3) for name, seconds in phases.items()}}, shard_config=identity)
+            "phases_s": {name: round(seconds, 3) for name, seconds in phases.items()}}
+        if config.is_mixed:
+            extra["tracks"] = _track_table(config, parts, infos)
+        store.write_manifest(out, _config_dict(config), infos, extra=extra, shard_config=identity)
         manifest = store.load_manifest(out)
     return manifest
+
+
+def _track_table(config: GenerateConfig, parts: list[_Part], infos) -> list[dict]:
+    """Each track of a mixed dataset: its share, the hours asked of it, its shards and what they hold."""
+    rows = []
+    for part, share in zip(parts, config.shares):
+        mine = infos[part.first:part.first + part.num_shards]
+        samples = sum(int(info.samples) for info in mine)
+        rows.append({"track": part.config.track, "name": part.track.name, "share": share,
+                     "hours_requested": part.config.hours, "first_shard": part.first, "shards": part.num_shards,
+                     "races_per_shard": part.config.races_per_shard, "races": sum(int(i.races) for i in mine),
+                     "samples": samples, "car_hours": samples / SAMPLES_PER_CAR_HOUR})
+    return rows
 
 
 BARRIER_TIMEOUT_S = 24 * 3600  # processes may finish their shards hours apart
@@ -854,7 +982,15 @@ def _wait_for_all_processes(name: str) -> None:
 
 
 def _config_dict(config: GenerateConfig) -> dict:
+    """The configuration as the manifest and the shard identity record it. One track: ``track`` its
+    name and no shares (what a single-track dataset has always recorded); several: the list of
+    tracks and their normalised ``track_shares``."""
     d = dataclasses.asdict(config)
     d["mu_range"] = list(d["mu_range"])
     d["speed_range"] = list(d["speed_range"])
+    if config.is_mixed:
+        d["track"], d["track_shares"] = list(config.tracks), list(config.shares)
+    else:
+        d["track"] = config.tracks[0]
+        del d["track_shares"]
     return d
