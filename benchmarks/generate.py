@@ -2,6 +2,7 @@
 
     python benchmarks/generate.py --hours 60 --out /tmp/jaxrace-60h
     python benchmarks/generate.py --hours 60 --race-races 256 --save
+    python benchmarks/generate.py --hours 60 --track lvms --track $TRACKS/Monza.csv --reference --save
 
 Runs the CLI in a fresh process (imports, track and race line, compile,
 simulation, compression and writing all included; the install excluded) with
@@ -17,6 +18,14 @@ interaction's count, per car-hour and per car per 10 laps. With
 same experts (``--cars`` the dataset's most cars, 5 laps, N races) and adds
 its rates (``race_*``) and the dataset's rate over the race command's
 (``*_vs_race``): whether the demonstrations hold the racing of full races.
+
+Mixed tracks: ``--track`` repeated (and ``--track-share``, one per track) is
+passed to the command as it is; the row's ``tracks`` lists each track's
+share, races and car-hours from the manifest, and ``racing`` each track's
+counts. ``--reference`` then also times the LVMS-only run of the same hours
+and settings, in this process right after (same machine, same conditions),
+and reports its seconds and ``time_ratio`` (mixed over LVMS-only). With
+``--save`` the rows of a mixed dataset go to ``generate_mixed.jsonl``.
 """
 
 from __future__ import annotations
@@ -38,6 +47,12 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--hours", type=float, default=60.0)
     parser.add_argument("--out", default="/tmp/jaxrace-bench-generate")
+    parser.add_argument("--track", action="append", default=None,
+                        help="track of the dataset (default lvms); repeat it for a mixed dataset")
+    parser.add_argument("--track-share", action="append", type=float, default=None,
+                        help="share of the hours of each --track, in the same order (default equal)")
+    parser.add_argument("--reference", action="store_true",
+                        help="also time the LVMS-only run of the same hours and report time_ratio")
     parser.add_argument("--races-per-shard", type=int, default=512)
     parser.add_argument("--episode-steps", type=int, default=1000)
     parser.add_argument("--episodes-per-start", type=int, default=None,
@@ -50,21 +65,18 @@ def main():
                         help="JAX CPU devices for the command (default: one per core; 1: no split)")
     add_save_option(parser, "generate")
     args = parser.parse_args()
-    results = Rows("generate", args.save)
+    tracks = args.track or ["lvms"]
+    if args.race_races and len(tracks) > 1:
+        parser.error("--race-races compares the racing of one track: give one --track")
+    # A mixed dataset's rows go to their own results file: the LVMS figures and targets read generate.jsonl.
+    results = Rows("generate" if len(tracks) == 1 else "generate_mixed", args.save)
     out = pathlib.Path(args.out)
-    shutil.rmtree(out, ignore_errors=True)
     env = dict(os.environ)
     if not args.warm_cache:
         env["JAXRACE_CACHE_DIR"] = "off"
     if args.cpu_devices is not None:
         env["JAXRACE_CPU_DEVICES"] = str(args.cpu_devices)
-    cmd = [sys.executable, "-m", "jaxrace.cli", "generate", "--hours", str(args.hours), "--out", str(out),
-           "--races-per-shard", str(args.races_per_shard), "--episode-steps", str(args.episode_steps), "--quiet"]
-    if args.episodes_per_start is not None:
-        cmd += ["--episodes-per-start", str(args.episodes_per_start)]
-    t0 = time.perf_counter()
-    subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
-    seconds = time.perf_counter() - t0
+    seconds = _timed_run(args, env, out, tracks, args.track_share)
     manifest = json.loads((out / "manifest.json").read_text())
     totals = manifest["totals"]
     size = sum(p.stat().st_size for p in out.iterdir())
@@ -81,6 +93,8 @@ def main():
         "shards": totals["shards"], "devices": manifest["extra"]["devices_per_process"],
         "races_per_shard": args.races_per_shard, "episode_steps": args.episode_steps,
         "episodes_per_start": config.get("episodes_per_start", 1), "track": config["track"],
+        "tracks": manifest["extra"].get("tracks") or [{"track": config["track"], "share": 1.0,
+                                                        "races": totals["races"], "car_hours": totals["car_hours"]}],
         "cold_cache": not args.warm_cache, "device": jax.devices()[0].platform, "cpu_count": os.cpu_count(),
         "machine": platform.machine(),
         # the command's own seconds per phase (setup, compile, simulate, write; jaxrace.data.generate);
@@ -88,8 +102,42 @@ def main():
         "phases_s": manifest["extra"].get("phases_s")}
     summary = Dataset(out).summary()
     row["starts"] = summary["starts"]
-    racing = next(iter(summary["interactions"].values()))  # (one track per generated dataset)
-    row["laps"] = racing["laps"]
+    if len(tracks) == 1:
+        row.update(_racing(next(iter(summary["interactions"].values()))))
+    else:
+        row["racing"] = {track: _racing(racing) for track, racing in summary["interactions"].items()}
+    if not args.keep:
+        shutil.rmtree(out, ignore_errors=True)
+    if args.race_races:
+        row.update(_race_comparison(env, config["track"], config["max_cars"], args.race_races, row))
+    if args.reference:
+        ref = out.with_name(out.name + "-reference")
+        row["reference_track"] = "lvms"
+        row["reference_seconds"] = round(_timed_run(args, env, ref, ["lvms"], None), 2)
+        row["time_ratio"] = round(seconds / row["reference_seconds"], 4)
+        shutil.rmtree(ref, ignore_errors=True)
+    results.emit(row)
+
+
+def _timed_run(args, env, out: pathlib.Path, tracks, shares) -> float:
+    """Seconds of one ``jaxrace generate`` of ``tracks`` into a fresh ``out``, in its own process."""
+    shutil.rmtree(out, ignore_errors=True)
+    cmd = [sys.executable, "-m", "jaxrace.cli", "generate", "--hours", str(args.hours), "--out", str(out),
+           "--races-per-shard", str(args.races_per_shard), "--episode-steps", str(args.episode_steps), "--quiet"]
+    for track in tracks:
+        cmd += ["--track", track]
+    for share in shares or ():
+        cmd += ["--track-share", str(share)]
+    if args.episodes_per_start is not None:
+        cmd += ["--episodes-per-start", str(args.episodes_per_start)]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
+def _racing(racing: dict) -> dict:
+    """One track's racing as ``jaxrace inspect`` counts it: laps, counts, rates and shares, flat."""
+    row = {"laps": racing["laps"]}
     for key, value in racing.items():
         if isinstance(value, dict):
             row[key] = value["count"]
@@ -97,11 +145,7 @@ def main():
             row[f"{key}_per_car_per_10_laps"] = value["per_car_per_10_laps"]
         elif key.endswith("_share"):
             row[key] = value
-    if not args.keep:
-        shutil.rmtree(out, ignore_errors=True)
-    if args.race_races:
-        row.update(_race_comparison(env, config["track"], config["max_cars"], args.race_races, row))
-    results.emit(row)
+    return row
 
 
 RACE_COUNTS = ("overtakes", "overtake_attempts", "drafts", "defends", "yields", "contacts")
