@@ -113,6 +113,7 @@ from jaxrace.race.state import RaceConfig, RaceParams
 from jaxrace.race.step import race_step
 from jaxrace.race.tracks import race_track
 from jaxrace.track.builtin import BUILTIN, PROCEDURAL_PREFIX
+from jaxrace.track.track import Track
 from jaxrace.vehicle.params import av21, broadcast, randomize
 
 
@@ -778,7 +779,7 @@ class _Part(NamedTuple):
     """One track's share of a dataset: its sized single-track configuration, its track and its shards."""
 
     config: GenerateConfig
-    track: object  # jaxrace.track.track.Track, with its race line
+    track: Track  # with its race line
     first: int  # dataset index of its first shard
     num_shards: int
 
