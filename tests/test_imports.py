@@ -4,7 +4,7 @@ The layers, lowest first, are :data:`LAYERS` (the one place the order is
 written down); a module's layer is the sub-package it lives in
 (``jaxrace.race.step`` is in ``race``, ``jaxrace.cli`` is ``cli``). The
 top-level modules other than the CLI (``errors``, ``constants``,
-``results``, ``_cache``, ``_runtime``) sit outside the layers: any module
+``results``, ``resources``, ``pretrained``, ``_cache``, ``_runtime``) sit outside the layers: any module
 may import them, and they import none of the layers.
 """
 

@@ -244,8 +244,10 @@ def test_bad_options(track, kwargs, match):
 def test_bad_planner_and_registry_options(track, tmp_path):
     with pytest.raises(JaxraceError, match="feature_config"):
         planner_driver(track, object())
-    with pytest.raises(JaxraceError, match="needs planner"):
-        learned_from_options(track)
+    with pytest.raises(JaxraceError, match="no shipped TPP checkpoint for track 'nowhere' \\(shipped: lvms\\)"):
+        learned_from_options(track.replace(name="nowhere"))  # (lvms has one: test_pretrained.py)
+    with pytest.raises(JaxraceError, match="no shipped RCP checkpoint for track 'nowhere'"):
+        learned_from_options(track.replace(name="nowhere"), planner="constant_velocity", rcp="pretrained")
     with pytest.raises(JaxraceError, match="not a folder"):
         learned_from_options(track, planner=str(tmp_path / "missing"))
     with pytest.raises(JaxraceError, match="not a planner folder"):

@@ -178,10 +178,11 @@ register("rcp", "jaxrace.policies.rcp:rcp_driver",
              "reference": Option(str, "the line tracked", ("raceline", "centerline")),
          })
 register("learned", "jaxrace.policies.learned:learned_from_options",
-         "a trajectory planner (planner=<folder>|'constant_velocity') tracked by the forward "
-         "controller (+ rcp=<policy folder>), plan_every_steps / plan_hz", options={
-             "planner": Option(str, "planner folder, TPP run folder or constant_velocity"),
-             "rcp": Option(str, "RCP policy folder"),
+         "a trajectory planner (planner=<folder>|'constant_velocity'; default the shipped TPP) tracked "
+         "by the forward controller (+ rcp=<policy folder>|'forward'; default the shipped RCP with the "
+         "shipped TPP), plan_every_steps / plan_hz", options={
+             "planner": Option(str, "planner folder, TPP run folder, constant_velocity or pretrained (default)"),
+             "rcp": Option(str, "RCP policy folder, pretrained or forward"),
              "plan_every_steps": Option(int, "steps between plans"),
              "plan_hz": Option(float, "planning rate, Hz (divides 100)"),
              "plan_method": Option(str, "a TPP's most-likely-path search", ("lattice", "ascent")),

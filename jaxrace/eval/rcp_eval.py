@@ -271,14 +271,23 @@ def _cached_policy(folder: str) -> Policy | None:
     return None
 
 
+CLOSED_LOOP_STAGES = ("rcp_finetuned", "learned_qr", "rcp_learned_qr")
+
+
 def prepare_policies(track_name: str, work_dir: str, config: TableConfig | None = None, *, progress: bool = True,
-                     log=print) -> dict[str, Policy | None]:
+                     log=print, stages: tuple[str, ...] = CLOSED_LOOP_STAGES) -> dict[str, Policy | None]:
     """Makes (or reuses) every controller of the table in ``work_dir``.
 
     Layout: ``data/`` (dataset), ``rcp/`` (supervised run), ``rcp_finetuned/``,
     ``learned_qr/``, ``rcp_learned_qr/`` (closed-loop runs), each with a
-    ``policy/`` folder; a step whose policy exists is skipped.
+    ``policy/`` folder; a step whose policy exists is skipped. ``stages``:
+    the closed-loop runs made (a subset of :data:`CLOSED_LOOP_STAGES`;
+    ``rcp_learned_qr`` needs ``rcp_finetuned``).
     """
+    unknown = set(stages) - set(CLOSED_LOOP_STAGES)
+    if unknown or ("rcp_learned_qr" in stages and "rcp_finetuned" not in stages):
+        raise JaxraceError(f"stages must be among {CLOSED_LOOP_STAGES} (rcp_learned_qr with rcp_finetuned), "
+                           f"got {stages}")
     config = TableConfig() if config is None else config
     os.makedirs(work_dir, exist_ok=True)
     track = race_track(track_name)
@@ -300,19 +309,19 @@ def prepare_policies(track_name: str, work_dir: str, config: TableConfig | None 
     policies["rcp"] = sup
     if not config.closed_loop:
         return policies
-    names = ("rcp_finetuned", "learned_qr", "rcp_learned_qr")
-    cached = {n: _cached_policy(os.path.join(work_dir, n)) for n in names}
-    if any(p is None for p in cached.values()):
+    cached = {n: _cached_policy(os.path.join(work_dir, n)) for n in CLOSED_LOOP_STAGES if n in stages}
+    missing = [n for n, p in cached.items() if p is None]
+    if missing:
         learner = ClosedLoop(track, sup.model, config.finetune)
-        if cached["rcp_finetuned"] is None:
+        if "rcp_finetuned" in missing:
             cached["rcp_finetuned"], _ = learner.finetune_residual(
                 sup, run_dir=os.path.join(work_dir, "rcp_finetuned"), progress=progress)
             log(f"residual fine-tuned through the simulator ({time.perf_counter() - t0:.0f} s)")
-        if cached["learned_qr"] is None:
+        if "learned_qr" in missing:
             cached["learned_qr"], _, _ = learner.learn_qr(None, run_dir=os.path.join(work_dir, "learned_qr"),
                                                           progress=progress)
             log(f"Q/R learned through the DARE ({time.perf_counter() - t0:.0f} s)")
-        if cached["rcp_learned_qr"] is None:
+        if "rcp_learned_qr" in missing:
             cached["rcp_learned_qr"], _, _ = learner.learn_qr(
                 cached["rcp_finetuned"], run_dir=os.path.join(work_dir, "rcp_learned_qr"), progress=progress)
             log(f"Q/R learned with the fine-tuned residual ({time.perf_counter() - t0:.0f} s)")

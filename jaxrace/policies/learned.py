@@ -83,6 +83,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx, struct
 
+from jaxrace import pretrained
 from jaxrace.config import integer, number
 from jaxrace.control.forward import ForwardConfig, Reference, make_forward_controller, raceline_reference
 from jaxrace.data.features import FeatureConfig
@@ -644,8 +645,11 @@ def learned_from_options(track, vehicle=None, *, planner: str | None = None, rcp
 
     Options:
       planner: a planner folder or TPP run folder (:func:`load_planner_checkpoint`),
-        or ``"constant_velocity"`` (needs ``features``, default FeatureConfig()).
-      rcp: an RCP policy folder (None: the forward controller alone).
+        ``"constant_velocity"`` (needs ``features``, default FeatureConfig()), or
+        ``"pretrained"``/None: the TPP shipped for ``track`` (:mod:`jaxrace.pretrained`).
+      rcp: an RCP policy folder, ``"pretrained"`` (the RCP shipped for ``track``) or
+        ``"forward"`` (the forward controller alone). None: the shipped RCP with the
+        shipped TPP, the forward controller alone with any other planner.
       plan_every_steps / plan_hz: the planning rate (plan_hz must divide 100 Hz).
       plan_method: a TPP's most-likely-path search, "lattice" or "ascent"
         (:class:`~jaxrace.models.tpp.PlanConfig`; None: the model's).
@@ -655,8 +659,13 @@ def learned_from_options(track, vehicle=None, *, planner: str | None = None, rcp
       keep_distance: the keep-distance layer (default True; False: the planner and controller alone).
       the rest: :func:`planner_driver`'s keywords (cars, speed, forward_config, edge_margin_m).
     """
-    if planner is None:
-        raise JaxraceError("the learned driver needs planner=<planner folder, TPP run folder or 'constant_velocity'>")
+    shipped = planner is None or planner == pretrained.DEFAULT
+    if shipped:
+        planner = pretrained.folder(track.name, "tpp")
+    if rcp == pretrained.DEFAULT or (rcp is None and shipped):
+        rcp = pretrained.folder(track.name, "rcp")
+    elif rcp == "forward":
+        rcp = None
     integer("plan_steps", plan_steps, 0, none=True)
     steps = _plan_steps(plan_every_steps, plan_hz)
     if planner == "constant_velocity":
