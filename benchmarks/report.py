@@ -182,6 +182,24 @@ SPECS: dict[str, Spec] = {
                 Col("side_by_side_share", "side by side", ".3f"), Col("multi_car_share", "car within 60 m", ".3f")),
                title="The racing in the dataset, as `jaxrace inspect` counts it from the records "
                      "(`--race-races N` adds the rate of `jaxrace race` with the same experts)"),)),
+    "generate_mixed": Spec(
+        "`jaxrace generate` of a mixed-track dataset end to end from a cold start, with (``--reference``) the "
+        "LVMS-only dataset of the same hours timed in the same process.",
+        "python benchmarks/generate.py --hours 60 --track lvms --track $JAXRACE_TRACKS/Monza.csv --reference --save",
+        (Table((c("hours_requested", "car-hours asked"), c("track", "tracks")),
+               (Col("seconds", "wall (s)", ".1f"), Col("reference_seconds", "LVMS only (s)", ".1f"),
+                Col("time_ratio", "x LVMS only", ".2f"), Col("bytes", "size (GB)", ".3f", 1e-9),
+                Col("car_hours", "car-hours", ".1f"), Col("races", "races", ",d"), LOAD_AT_SAVE),
+               spread="seconds"),)),
+    "pretrained": Spec(
+        "The checkpoints shipped in the package, made from nothing by one command: stage wall times, the "
+        "export's size and the TPP's validation NLL (nats per 2-D point).",
+        "python train/pretrained.py --work WORK --save",
+        (Table((c("track"), c("tpp_hours", "TPP car-hours"), c("tpp_steps", "TPP steps")),
+               (Col("tpp_data_s", "TPP data (s)", ".0f"), Col("tpp_train_s", "TPP training (s)", ".0f"),
+                Col("rcp_s", "RCP (s)", ".0f"), Col("total_s", "total (s)", ".0f"),
+                Col("size_mb", "size (MB)", ".2f"), Col("nll_1s", "val NLL 1 s", ".2f"),
+                Col("nll_1.5s", "val NLL 1.5 s", ".2f"), LOAD_AT_SAVE)),)),
     "train_throughput": Spec(
         "Training steps per second (samples = batch x steps / s) of the TPP, its flow alone and flowjax's "
         "nearest flows, and the TPP's most-likely-path search, on synthetic features.",
