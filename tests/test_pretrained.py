@@ -74,3 +74,21 @@ def test_the_default_learned_driver_drives_lvms_with_the_shipped_models(drives):
     assert np.all(ey < w_left) and np.all(ey > -w_right)  # on the track throughout
     assert np.min(vx) > 40.0  # no spin, no stop
     assert s[-1] - s[0] > 0.9 * (s_f[-1] - s_f[0])  # at racing pace: within 10 % of the forward controller
+
+
+def test_the_recipe_refuses_too_little_data_before_any_work(tmp_path):
+    import importlib.util
+    import pathlib
+
+    from jaxrace.errors import JaxraceError
+    from jaxrace.eval.rcp_eval import prepare_policies
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "train" / "pretrained.py"
+    spec = importlib.util.spec_from_file_location("train_pretrained", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    with pytest.raises(JaxraceError, match="--hours must be at least 10 car-hours"):
+        script.main(["--work", str(tmp_path / "w"), "--hours", "5"])
+    assert not (tmp_path / "w").exists()
+    with pytest.raises(JaxraceError, match="stages must be among"):
+        prepare_policies("lvms", str(tmp_path / "t"), stages=("rcp_learned_qr",))
