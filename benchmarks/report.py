@@ -327,8 +327,8 @@ SPECS: dict[str, Spec] = {
         "An ego driver in the middle of the grid against expert opponents (`jaxrace evaluate closed-loop`, "
         "`benchmarks/closed_loop.py`). " + CLOSED_LOOP_NOTE,
         "jaxrace evaluate closed-loop --ego expert --races 16 --laps 5 --json --save",
-        (Table((c("ego"), c("driver"), c("track"), c("races"), c("laps"), c("cars", "cars in the row")),
-               CLOSED_LOOP),)),
+        (Table((c("ego"), c("ego_options", "ego options"), c("driver"), c("track"), c("races"), c("laps"),
+                c("cars", "cars in the row")), CLOSED_LOOP),)),
     "closed_loop_learned": Spec(
         "The learned driver (a planner with the forward controller or the residual policy) and reference planners "
         "against expert opponents. " + CLOSED_LOOP_NOTE,

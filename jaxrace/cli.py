@@ -615,7 +615,8 @@ def _cmd_evaluate_closed_loop(args) -> int:
                                  progress=moved)
     rows = report_rows(result, ego_label=args.ego)
     # (the ego's name on every row: the pooled opponents' row says whose race it was)
-    context = {"ego": args.ego, "track": track.name, "races": args.races, "laps": args.laps, "cars": args.cars}
+    context = {"ego": args.ego, "ego_options": " ".join(args.ego_option) or "-", "track": track.name,
+               "races": args.races, "laps": args.laps, "cars": args.cars}
     print(json_rows(rows, **context) if args.json else markdown_table(rows))
     _save(args, [{**r, **context} for r in rows])
     if args.png:

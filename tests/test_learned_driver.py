@@ -22,11 +22,14 @@ from jaxrace.policies.learned import (
     FOLLOW_GAP_S,
     FOLLOW_SPEED_GAIN,
     following_accel_cap,
+    hold_line,
+    is_defending,
     learned_from_options,
     load_planner_checkpoint,
     plan_reference,
     planner_driver,
     planner_function,
+    reference_from_offsets,
 )
 from jaxrace.race.grid import init_state, race_batch, race_params, rolling_grid
 from jaxrace.race.rollout import batched_rollout, params_axes, rollout
@@ -233,6 +236,7 @@ def test_checkpoint_round_trip_and_registry(track, tmp_path):
     (dict(cars="ego"), "cars"),
     (dict(edge_margin_m=-1.0), "edge_margin_m"),
     (dict(keep_distance="yes"), "keep_distance"),
+    (dict(one_move=1), "one_move"),
     (dict(features=FeatureConfig()), "feature_config"),
     (dict(rcp_policy=3), "rcp_policy"),
 ])
@@ -305,3 +309,30 @@ def test_keep_distance_brakes_behind_a_slow_car(track):
     u_off, _ = off.act(off.init(None, params, state), params, state, jr.PRNGKey(0))
     u_on, _ = on.act(on.init(None, params, state), params, state, jr.PRNGKey(0))
     assert float(u_on.accel[0]) < 0.0 < float(u_off.accel[0])
+
+
+def test_the_one_move_layer_lets_a_defender_only_return_toward_the_race_line(track):
+    base = raceline_reference(track)
+    ref = reference_from_offsets(track, track.raceline_ey + 2.0, base.v, base.ax)  # a plan 2 m left of the line
+    off = lambda r: np.asarray(r.ey - track.raceline_ey)  # noqa: E731
+    np.testing.assert_allclose(off(hold_line(track, ref, 1.0, True)), 1.0, atol=1e-5)  # holds its own line
+    np.testing.assert_allclose(off(hold_line(track, ref, 3.0, True)), 2.0, atol=1e-5)  # may return toward it
+    np.testing.assert_allclose(off(hold_line(track, ref, -1.0, True)), 0.0, atol=1e-5)  # no crossing over
+    np.testing.assert_allclose(off(hold_line(track, ref, -1.0, False)), 2.0, atol=1e-5)  # free when not defending
+    held = hold_line(track, ref, 1.0, True)
+    np.testing.assert_allclose(np.asarray(held.v), np.asarray(ref.v))  # the speed is the plan's
+
+
+@pytest.mark.parametrize("others, defending", [
+    ((80.0,), True),            # a car 20 m behind
+    ((50.0,), False),           # 50 m behind: too far to attack
+    ((80.0, 130.0), False),     # a car 30 m ahead too: racing it, not defending
+    ((80.0, 160.0), True),      # the car ahead is 60 m away
+    ((99.0,), False),           # alongside (within half a car length) is not behind
+])
+def test_defending_needs_an_attacker_behind_and_no_car_close_ahead(track, others, defending):
+    n = 1 + len(others)
+    params = race_params(track, av21(), n)
+    state = rolling_grid(params, n, n, 60.0)
+    state = state.replace(s=jnp.asarray((100.0,) + others, jnp.float32))
+    assert bool(is_defending(params, state, 0)) is defending

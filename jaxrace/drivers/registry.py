@@ -191,4 +191,5 @@ register("learned", "jaxrace.policies.learned:learned_from_options",
              "speed": Option(str, "the planner's timing or the race line's speed profile", ("plan", "profile")),
              "edge_margin_m": Option(float, "m kept inside the track edges"),
              "keep_distance": Option(bool, "cap the acceleration behind a car in the lane"),
+             "one_move": Option(bool, "while defending, move the lateral reference only back toward the race line"),
          })

@@ -25,7 +25,12 @@ Per driven car slot, every step (0.01 s):
    lane, v <= v_lead + k (gap - g_min). It is a safety layer of this driver
    outside the learned policies (the plans are not collision-free at racing
    speed); ``keep_distance=False`` (``--ego-option keep_distance=false`` of
-   ``jaxrace evaluate closed-loop``) measures the driver without it.
+   ``jaxrace evaluate closed-loop``) measures the driver without it;
+5. the one-move layer (``one_move``, on by default; :func:`hold_line`):
+   while the car defends (:func:`is_defending`) a new plan moves the
+   lateral reference only back toward the race line, so the car never
+   weaves in front of an attacker; ``one_move=False`` measures the plans
+   as they are.
 
 Path -> reference (a lane offset from the race line, on the track's points).
 The planned points p_1..p_H (ego frame) go to the world frame,
@@ -106,6 +111,12 @@ SPEEDS = ("plan", "profile")
 BEHIND_M = 50.0  # the reference keeps the car's own offset this far behind the plan's start, m
 MIN_SEGMENT_M = 1e-3  # planned progress is made strictly increasing by at least this, m
 SMOOTH_POINTS = 4  # half-width of the smoothing of the planned offset, track points (about 1 m each on lvms)
+DEFEND_M = 30.0  # a car this close behind puts the driver on the defence (hold_line), m
+LEAD_M = 40.0  # ... unless a car is this close ahead (then it is attacking), m
+# The shipped TPP's lateral path with the race line's speed profile (capped by the keep-distance layer):
+# its own timing, the mode of the demonstrations' speeds in traffic, laps slower and loses places
+# (benchmarks/results/closed_loop.jsonl, the rows with speed=plan).
+SHIPPED_SPEED = "profile"
 # Following distance (``keep_distance``): the experts' traffic rule, v <= v_lead + k (gap - g_min).
 FOLLOW_GAP_M = 4.0  # g_min = FOLLOW_GAP_M + FOLLOW_GAP_S * v, bumper to bumper
 FOLLOW_GAP_S = 0.15
@@ -142,6 +153,36 @@ def following_accel_cap(params, state, car):
     v_cap = v[j] + FOLLOW_GAIN * (bumper[j] - (FOLLOW_GAP_M + FOLLOW_GAP_S * v_i))
     cap = FOLLOW_SPEED_GAIN * (v_cap - v_i) + resistance_accel(veh, v_i)
     return jnp.where(jnp.any(ahead), cap, jnp.inf)
+
+
+def is_defending(params, state, car):
+    """Whether car ``car`` (one race) is defending: an active car within :data:`DEFEND_M` behind it
+    (past half a car length) and none within :data:`LEAD_M` ahead (a car racing the one ahead is
+    attacking, not defending). Progress gaps are wrapped to the nearest lap."""
+    c = state.active.shape[0]
+    raw = state.s - state.s[car]
+    gap = raw - jnp.floor(raw / params.track.length + 0.5) * params.track.length
+    other = state.active & (jnp.arange(c) != car)
+    behind = other & (gap < -0.5 * params.vehicle.length[car]) & (gap > -DEFEND_M)
+    ahead = other & (gap > 0.0) & (gap < LEAD_M)
+    return jnp.any(behind) & ~jnp.any(ahead)
+
+
+def hold_line(track: Track, ref: Reference, off_car, defending) -> Reference:
+    """The one-move layer: while defending, the reference moves only back toward the race line.
+
+    The planned offset from the race line, o(s) = ey_ref(s) - raceline_ey(s),
+    is clipped to the interval between 0 and the car's own offset ``off_car``
+    (a car on the race line stays on it; one off it may return, or hold its
+    line). The rulebook allows one change of direction in defence
+    (:mod:`jaxrace.eval.courtesy`'s weaves); the flow's most likely path, a
+    fresh guess at the experts' next move every plan, makes several, so the
+    layer makes none.
+    """
+    off = ref.ey - track.raceline_ey
+    held = jnp.clip(off, jnp.minimum(0.0, off_car), jnp.maximum(0.0, off_car))
+    clipped = reference_from_offsets(track, track.raceline_ey + held, ref.v, ref.ax)
+    return jax.tree.map(lambda a, b: jnp.where(defending, a, b), clipped, ref)
 
 
 # ---------------------------------------------------------------------------
@@ -505,7 +546,7 @@ def _car_slots(cars) -> tuple[int, ...]:
 def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: int = 10,
                    features: FeatureConfig | None = None, cars: int | Sequence[int] = 0, speed: str = "plan",
                    vehicle: VehicleParams | None = None, forward_config: ForwardConfig | None = None,
-                   edge_margin_m: float = 1.5, keep_distance: bool = True) -> Driver:
+                   edge_margin_m: float = 1.5, keep_distance: bool = True, one_move: bool = True) -> Driver:
     """A trajectory planner plus the forward controller (and RCP residual) as a Driver.
 
     Args:
@@ -531,6 +572,9 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
         nearest car in the lane (:func:`following_accel_cap`). On by
         default; False measures the planner and controller alone (the
         study's driver had no such layer).
+      one_move: the one-move layer (:func:`hold_line`): while defending, a
+        plan moves the lateral reference only back toward the race line. On
+        by default; False measures the plans as they are.
 
     Returns:
       Driver(init, act) with :class:`LearnedState` as its state.
@@ -550,8 +594,9 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
         raise JaxraceError(f"speed must be one of {', '.join(SPEEDS)}, got {speed!r}")
     if not isinstance(edge_margin_m, (int, float)) or isinstance(edge_margin_m, bool) or edge_margin_m < 0:
         raise JaxraceError(f"edge_margin_m must be a number >= 0, got {edge_margin_m!r}")
-    if not isinstance(keep_distance, (bool, np.bool_)):
-        raise JaxraceError(f"keep_distance must be True or False, got {keep_distance!r}")
+    for name, flag in (("keep_distance", keep_distance), ("one_move", one_move)):
+        if not isinstance(flag, (bool, np.bool_)):
+            raise JaxraceError(f"{name} must be True or False, got {flag!r}")
     if forward_config is None:
         forward_config = ForwardConfig(speed_scale=1.0) if speed == "plan" else ForwardConfig()
     if not isinstance(forward_config, ForwardConfig):
@@ -571,17 +616,18 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
     plan_dt_s = plan_every_steps / SAMPLE_RATE_HZ  # time between plans
 
     def plan_batch(per, trk):
-        hist, car, old_plan, old_origin, has_plan = per
+        hist, car, old_plan, old_origin, has_plan, off_car, defending = per
 
         f = jax.vmap(lambda h, c: history_features(features, trk, h, c))(hist, car)
         origin = jax.vmap(lambda h, c: h.pose[-1, c, :3])(hist, car)
         previous = jax.vmap(lambda p, o, n: advance_plan(p, o, n, plan_dt_s, rate))(old_plan, old_origin, origin)
         paths = plan_fn(f, previous, has_plan).astype(jnp.float32)
 
-        def one_ref(h, c, path):
-            return plan_reference(trk, path, h.pose[-1, c, :3], h.s[-1, c], speed, rate, edge_margin_m)
+        def one_ref(h, c, path, off, dfd):
+            ref = plan_reference(trk, path, h.pose[-1, c, :3], h.s[-1, c], speed, rate, edge_margin_m)
+            return hold_line(trk, ref, off, dfd) if one_move else ref
 
-        return jax.vmap(one_ref)(hist, car, paths), paths, origin
+        return jax.vmap(one_ref)(hist, car, paths, off_car, defending), paths, origin
 
     def init(key, params, state) -> LearnedState:
         if state.active.shape[0] <= max(slots):
@@ -598,8 +644,10 @@ def planner_driver(track: Track, planner, *, rcp_policy=None, plan_every_steps: 
         due = ds.step % plan_every_steps == 0
 
         def update(car, ref, plan, origin, count):
-            return gated_update(plan_batch, due, (hist, car, plan, origin, count > 0), params.track,
-                                (ref, plan, origin))
+            off_car = state.ey[car] - interp_periodic(params.track, params.track.raceline_ey, state.s[car])
+            defending = is_defending(params, state, car)
+            return gated_update(plan_batch, due, (hist, car, plan, origin, count > 0, off_car, defending),
+                                params.track, (ref, plan, origin))
 
         ref, plan, origin = jax.vmap(update)(car_idx, ds.ref, ds.plan, ds.plan_origin, ds.num_plans)
 
@@ -646,7 +694,8 @@ def learned_from_options(track, vehicle=None, *, planner: str | None = None, rcp
     Options:
       planner: a planner folder or TPP run folder (:func:`load_planner_checkpoint`),
         ``"constant_velocity"`` (needs ``features``, default FeatureConfig()), or
-        ``"pretrained"``/None: the TPP shipped for ``track`` (:mod:`jaxrace.pretrained`).
+        ``"pretrained"``/None: the TPP shipped for ``track`` (:mod:`jaxrace.pretrained`),
+        driven with ``speed`` :data:`SHIPPED_SPEED` unless ``speed`` is given.
       rcp: an RCP policy folder, ``"pretrained"`` (the RCP shipped for ``track``) or
         ``"forward"`` (the forward controller alone). None: the shipped RCP with the
         shipped TPP, the forward controller alone with any other planner.
@@ -662,6 +711,7 @@ def learned_from_options(track, vehicle=None, *, planner: str | None = None, rcp
     shipped = planner is None or planner == pretrained.DEFAULT
     if shipped:
         planner = pretrained.folder(track.name, "tpp")
+        options.setdefault("speed", SHIPPED_SPEED)
     if rcp == pretrained.DEFAULT or (rcp is None and shipped):
         rcp = pretrained.folder(track.name, "rcp")
     elif rcp == "forward":
