@@ -114,8 +114,8 @@ SMOOTH_POINTS = 4  # half-width of the smoothing of the planned offset, track po
 DEFEND_M = 30.0  # a car this close behind puts the driver on the defence (hold_line), m
 LEAD_M = 40.0  # ... unless a car is this close ahead (then it is attacking), m
 # The shipped TPP's lateral path with the race line's speed profile (capped by the keep-distance layer):
-# its own timing, the mode of the demonstrations' speeds in traffic, laps slower and loses places
-# (benchmarks/results/closed_loop.jsonl, the rows with speed=plan).
+# its own timing (speed="plan"), the mode of the demonstrations' speeds, accelerates more gently than the
+# car can, so the ego laps slower and drops back (`--ego-option speed=plan` measures it).
 SHIPPED_SPEED = "profile"
 # Following distance (``keep_distance``): the experts' traffic rule, v <= v_lead + k (gap - g_min).
 FOLLOW_GAP_M = 4.0  # g_min = FOLLOW_GAP_M + FOLLOW_GAP_S * v, bumper to bumper
