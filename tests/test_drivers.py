@@ -39,7 +39,8 @@ def _raceline_state(track, params, s, speed, offset=None):
 
 
 # drivers built from trained weights: their contracts run in tests/test_rcp.py and tests/test_learned_driver.py
-NEEDS_WEIGHTS = {"rcp": "checkpoint", "learned": "planner"}
+# (the learned driver's shipped lvms weights: tests/test_pretrained.py); on a track without shipped weights
+NEEDS_WEIGHTS = {"rcp": "checkpoint", "learned": "no shipped TPP checkpoint"}
 
 
 @pytest.mark.parametrize("name", sorted(NEEDS_WEIGHTS))
@@ -48,7 +49,7 @@ def test_learned_drivers_ask_for_their_weights(name):
 
     assert name in names()
     with pytest.raises(JaxraceError, match=NEEDS_WEIGHTS[name]):
-        make_driver(name, _track())
+        make_driver(name, _track().replace(name="nowhere"))
 
 
 @pytest.mark.parametrize("name", [n for n in names() if n not in NEEDS_WEIGHTS])
