@@ -126,6 +126,12 @@ FOLLOW_LANE_M = 0.8  # a car ahead is in my lane when |dey| < my width + this
 FOLLOW_RANGE_M = 120.0  # cars further ahead are not looked at
 
 
+def _gaps(params, state, car):
+    """Progress of every car past car ``car`` (one race), wrapped to the nearest lap, m (> 0: ahead)."""
+    raw = state.s - state.s[car]
+    return raw - jnp.floor(raw / params.track.length + 0.5) * params.track.length
+
+
 def following_accel_cap(params, state, car):
     """The acceleration the following-distance rule allows car ``car`` (one race), m/s^2.
 
@@ -139,11 +145,9 @@ def following_accel_cap(params, state, car):
     speed against drag and rolling resistance. +inf with no such car.
     """
     c = state.active.shape[0]
-    track_length = params.track.length
     take = lambda x: x[car]  # noqa: E731
     veh = jax.tree.map(take, params.vehicle)
-    raw = state.s - state.s[car]
-    gap = raw - jnp.floor(raw / track_length + 0.5) * track_length
+    gap = _gaps(params, state, car)
     v = state.cars.vx
     lane = jnp.abs(state.ey - state.ey[car]) < veh.width + FOLLOW_LANE_M
     ahead = state.active & (jnp.arange(c) != car) & (gap > 0.0) & (gap < FOLLOW_RANGE_M) & lane
@@ -160,8 +164,7 @@ def is_defending(params, state, car):
     (past half a car length) and none within :data:`LEAD_M` ahead (a car racing the one ahead is
     attacking, not defending). Progress gaps are wrapped to the nearest lap."""
     c = state.active.shape[0]
-    raw = state.s - state.s[car]
-    gap = raw - jnp.floor(raw / params.track.length + 0.5) * params.track.length
+    gap = _gaps(params, state, car)
     other = state.active & (jnp.arange(c) != car)
     behind = other & (gap < -0.5 * params.vehicle.length[car]) & (gap > -DEFEND_M)
     ahead = other & (gap > 0.0) & (gap < LEAD_M)
